@@ -1,0 +1,1 @@
+"""rndf_training."""

@@ -1,0 +1,167 @@
+"""``rndf-train``: datasets, training and evaluation from the command line.
+
+    rndf-train data  --robot iiwa --configs 50000 --seed 0 --out data/iiwa-train
+    rndf-train stats data/iiwa-train
+    rndf-train check-gt --robot iiwa
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Sequence
+
+__all__ = ["main"]
+
+logger = logging.getLogger("rndf_training")
+
+
+def _package_map(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
+    pairs = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise argparse.ArgumentTypeError(f"--package-map takes NAME=DIR, got {item!r}")
+        pairs.append((name, path))
+    return tuple(pairs)
+
+
+def _add_robot_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--robot", default="iiwa",
+                        help="preset name (iiwa, allegro) or path to a URDF file (default: iiwa)")
+    parser.add_argument("--package-map", action="append", default=[], metavar="NAME=DIR",
+                        help="directory for package://NAME/ mesh URIs (repeatable)")
+    parser.add_argument("--geometry", choices=["collision", "visual"], default=None,
+                        help="URDF geometry to use (default: the preset's, else collision)")
+
+
+def _cmd_data(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from rndf_training.dataset import RobotSpec, generate_dataset
+    from rndf_training.sampler import SamplerConfig
+
+    workspace = tuple(args.workspace) if args.workspace else ()
+    config = SamplerConfig(
+        points_per_link=args.points_per_link,
+        limit_expansion=args.limit_expansion,
+        surface_band=args.surface_band,
+        near_margin=args.near_margin,
+        fraction_surface=args.mix[0],
+        fraction_inside=args.mix[1],
+        fraction_near=args.mix[2],
+        fraction_far=args.mix[3],
+        workspace=workspace,
+    )
+    spec = RobotSpec(args.robot, _package_map(args.package_map), args.geometry)
+    with tqdm(total=args.configs, unit="config", desc="ground truth", disable=args.quiet) as bar:
+        result = generate_dataset(
+            spec,
+            args.out,
+            n_configs=args.configs,
+            seed=args.seed,
+            sampler_config=config,
+            shard_size=args.shard_size,
+            workers=args.workers,
+            progress=bar.update,
+        )
+    m, stats = result.manifest, result.manifest["statistics"]
+    print(f"dataset {args.out}: {m['n_configs']} configurations x {m['points_per_config']} points "
+          f"= {m['n_samples']} samples, {len(m['robot']['link_names'])} links each")
+    print(f"shards: {result.generated_shards} generated, {result.reused_shards} reused; "
+          f"{result.seconds:.1f} s, {result.samples_per_second:,.0f} labelled samples/s")
+    print(f"inside {stats['inside_fraction']:.3f}, within 30 mm {stats['within_30mm_fraction']:.3f}, "
+          f"within 100 mm {stats['within_100mm_fraction']:.3f}")
+    return 0
+
+
+def _cmd_stats(args: argparse.Namespace) -> int:
+    from rndf_training.dataset import Dataset, dataset_statistics
+    from rndf_training.reports import statistics_markdown
+
+    dataset = Dataset(args.data)
+    stats = dataset_statistics(dataset)
+    print(json.dumps(stats, indent=2) if args.json else statistics_markdown(dataset, stats))
+    return 0
+
+
+def _cmd_check_gt(args: argparse.Namespace) -> int:
+    from rndf_training.reference_checks import run_checks
+
+    spec_robot = args.robot
+    report = run_checks(spec_robot, dict(_package_map(args.package_map)), args.geometry,
+                        n_configs=args.configs, n_points=args.points, seed=args.seed,
+                        fk_configs=args.fk_configs)
+    print(json.dumps(report, indent=2) if args.json else report["markdown"])
+    return 0 if report["passed"] else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rndf-train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    data = sub.add_parser("data", help="generate an exact ground-truth dataset (resumable)")
+    _add_robot_arguments(data)
+    data.add_argument("--configs", type=int, required=True, help="number of configurations")
+    data.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    data.add_argument("--out", required=True, help="output directory")
+    data.add_argument("--points-per-link", type=int, default=25,
+                      help="points per configuration and link (default 25)")
+    data.add_argument("--limit-expansion", type=float, default=0.05,
+                      help="widen joint limits by this fraction of their range (default 0.05)")
+    data.add_argument("--surface-band", type=float, default=0.03,
+                      help="d_s in metres: surface points within this of the surface (0.03)")
+    data.add_argument("--near-margin", type=float, default=0.1,
+                      help="near points: link bounding box grown by this (m, default 0.1)")
+    data.add_argument("--mix", type=float, nargs=4, default=[0.44, 0.20, 0.20, 0.16],
+                      metavar=("SURFACE", "INSIDE", "NEAR", "FAR"),
+                      help="fractions of point kinds (default 0.44 0.20 0.20 0.16)")
+    data.add_argument("--workspace", type=float, nargs=6, default=None,
+                      metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                      help="box for far points (m; default: the robot's reach + near margin)")
+    data.add_argument("--shard-size", type=int, default=500, help="configurations per shard")
+    data.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    data.add_argument("--quiet", action="store_true", help="no progress bar")
+    data.set_defaults(run=_cmd_data)
+
+    stats = sub.add_parser("stats", help="print a dataset's sampling statistics")
+    stats.add_argument("data", help="dataset directory")
+    stats.add_argument("--json", action="store_true", help="print JSON instead of markdown")
+    stats.set_defaults(run=_cmd_stats)
+
+    check = sub.add_parser("check-gt", help="check FK and ground truth against PyBullet, "
+                                            "trimesh and python-fcl")
+    _add_robot_arguments(check)
+    check.add_argument("--configs", type=int, default=20, help="configurations (default 20)")
+    check.add_argument("--points", type=int, default=2000, help="points per configuration")
+    check.add_argument("--fk-configs", type=int, default=1000, help="configurations for FK check")
+    check.add_argument("--seed", type=int, default=7)
+    check.add_argument("--json", action="store_true")
+    check.set_defaults(run=_cmd_check_gt)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    from rndf.assets import RobotAssetError
+    from rndf_training.dataset import DatasetError
+
+    try:
+        return int(args.run(args))
+    except (RobotAssetError, DatasetError, ValueError, argparse.ArgumentTypeError) as exc:
+        print(f"rndf-train {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"rndf-train {args.command}: interrupted; run it again to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
