@@ -98,6 +98,25 @@ def _cmd_check_gt(args: argparse.Namespace) -> int:
     return 0 if report["passed"] else 1
 
 
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from rndf_training.train import TrainConfig, fit
+
+    config = TrainConfig(
+        arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+        final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
+        weight_decay=args.weight_decay, epoch_samples=args.epoch_samples,
+        val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
+        device=args.device, threads=args.threads, max_minutes=args.max_minutes,
+        model_id=args.model_id or "", model_version=args.model_version,
+    )
+    summary = fit(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
+    print(f"{summary['model_id']}: best validation RMSE {summary['best_val_rmse_mm']:.3f} mm at epoch "
+          f"{summary['best_epoch']} of {summary['epochs_done']} ({summary['stop_reason']}); "
+          f"{summary['train_seconds'] / 60:.1f} min on {summary['hardware']}")
+    print(f"checkpoint: {args.out}/best.safetensors")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rndf-train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -133,6 +152,32 @@ def build_parser() -> argparse.ArgumentParser:
     stats.add_argument("--json", action="store_true", help="print JSON instead of markdown")
     stats.set_defaults(run=_cmd_stats)
 
+    fit = sub.add_parser("fit", help="train RNDF or a baseline (resumable)")
+    fit.add_argument("--data", required=True, help="training dataset directory")
+    fit.add_argument("--out", required=True, help="run directory (checkpoints, logs)")
+    fit.add_argument("--arch", choices=["rndf", "multihead", "njsdf"], default="rndf")
+    fit.add_argument("--k", type=int, default=64, help="RNDF feature size K (64 or 128)")
+    fit.add_argument("--epochs", type=int, default=100)
+    fit.add_argument("--batch-size", type=int, default=4096)
+    fit.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (cosine decay)")
+    fit.add_argument("--final-lr-ratio", type=float, default=0.01)
+    fit.add_argument("--warmup-steps", type=int, default=500)
+    fit.add_argument("--weight-decay", type=float, default=0.0)
+    fit.add_argument("--epoch-samples", type=int, default=0,
+                     help="samples per epoch (default: the whole training split)")
+    fit.add_argument("--val-fraction", type=float, default=0.02)
+    fit.add_argument("--patience", type=int, default=15, help="early-stopping patience (epochs)")
+    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    fit.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    fit.add_argument("--max-minutes", type=float, default=0.0,
+                     help="stop after this much training; continue later with --resume")
+    fit.add_argument("--model-id", default=None, help="default: ROBOT-ARCH[-kK]")
+    fit.add_argument("--model-version", default="1.0.0")
+    fit.add_argument("--resume", action="store_true", help="continue the run in --out")
+    fit.add_argument("--quiet", action="store_true")
+    fit.set_defaults(run=_cmd_fit)
+
     check = sub.add_parser("check-gt", help="check FK and ground truth against PyBullet, "
                                             "trimesh and python-fcl")
     _add_robot_arguments(check)
@@ -151,11 +196,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")
     from rndf.assets import RobotAssetError
+    from rndf.checkpoint import CheckpointError
     from rndf_training.dataset import DatasetError
 
     try:
         return int(args.run(args))
-    except (RobotAssetError, DatasetError, ValueError, argparse.ArgumentTypeError) as exc:
+    except (RobotAssetError, DatasetError, CheckpointError, ValueError, argparse.ArgumentTypeError) as exc:
         print(f"rndf-train {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -1,0 +1,262 @@
+"""Checkpoint format: one ``.safetensors`` file holding the weights and, in its
+header, the JSON metadata needed to rebuild, validate and describe the model.
+
+Metadata (``metadata["rndf"]``, a JSON object):
+
+    format, format_version   "rndf-checkpoint", CHECKPOINT_FORMAT_VERSION
+    model_id, model_version  e.g. "iiwa-rndf-k64", "1.0.0"
+    network                  NetworkConfig.to_dict()
+    robot                    name, urdf_text, urdf_sha256, geometry, joint_names,
+                             joint_limits [[lo, hi], ...], link_names
+    units, sign              {"length": "m", "angle": "rad"}, "negative inside"
+    parameters               number of trainable parameters (checked on load)
+    dataset                  manifest_sha256 and settings of the training data
+    training, evaluation     free-form records (settings, time, hardware; figures)
+    created, rndf_version
+
+Loading checks all of it and raises :class:`CheckpointError` saying what is wrong.
+One file means weights and metadata can never be separated or mismatched.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
+
+__all__ = [
+    "CHECKPOINT_FORMAT_VERSION",
+    "Checkpoint",
+    "CheckpointError",
+    "RobotInfo",
+    "load_checkpoint",
+    "save_checkpoint",
+]
+
+CHECKPOINT_FORMAT_VERSION = 1
+_METADATA_KEY = "rndf"
+_REQUIRED = ("format", "format_version", "model_id", "model_version", "network", "robot",
+             "units", "sign", "parameters")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is unreadable, inconsistent, or not for the robot asked for."""
+
+
+@dataclass(frozen=True)
+class RobotInfo:
+    """What a checkpoint records about its robot (enough to serve it without the URDF)."""
+
+    name: str
+    joint_names: tuple[str, ...]
+    joint_limits: tuple[tuple[float, float], ...]
+    link_names: tuple[str, ...]
+    urdf_sha256: str
+    urdf_text: str = ""
+    geometry: str = "collision"
+
+    @classmethod
+    def from_description(cls, robot) -> RobotInfo:
+        """From an :class:`rndf.robot.RobotDescription`."""
+        return cls(
+            name=robot.name,
+            joint_names=tuple(robot.joint_names),
+            joint_limits=tuple((float(lo), float(hi)) for lo, hi in robot.joint_limits),
+            link_names=tuple(robot.link_names),
+            urdf_sha256=robot.urdf_sha256,
+            urdf_text=robot.urdf_text,
+            geometry=robot.geometry,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "joint_names": list(self.joint_names),
+            "joint_limits": [list(pair) for pair in self.joint_limits],
+            "link_names": list(self.link_names),
+            "urdf_sha256": self.urdf_sha256,
+            "urdf_text": self.urdf_text,
+            "geometry": self.geometry,
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RobotInfo:
+        try:
+            info = cls(
+                name=str(d["name"]),
+                joint_names=tuple(d["joint_names"]),
+                joint_limits=tuple((float(lo), float(hi)) for lo, hi in d["joint_limits"]),
+                link_names=tuple(d["link_names"]),
+                urdf_sha256=str(d["urdf_sha256"]),
+                urdf_text=str(d.get("urdf_text", "")),
+                geometry=str(d.get("geometry", "collision")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"robot metadata is incomplete or malformed: {exc!r}") from exc
+        if len(info.joint_limits) != len(info.joint_names):
+            raise CheckpointError("robot metadata: joint_limits and joint_names differ in length")
+        if info.urdf_text and hashlib.sha256(info.urdf_text.encode()).hexdigest() != info.urdf_sha256:
+            raise CheckpointError("robot metadata: urdf_text does not match urdf_sha256")
+        return info
+
+
+@dataclass(frozen=True, eq=False)
+class Checkpoint:
+    """A loaded (or about to be saved) model with its metadata."""
+
+    network: DistanceNetwork
+    model_id: str
+    model_version: str
+    robot: RobotInfo
+    dataset: dict[str, Any] = field(default_factory=dict)
+    training: dict[str, Any] = field(default_factory=dict)
+    evaluation: dict[str, Any] = field(default_factory=dict)
+    created: str = ""
+    path: Path | None = None
+
+    @property
+    def config(self) -> NetworkConfig:
+        return self.network.config
+
+    def metadata(self) -> dict[str, Any]:
+        from rndf import __version__
+
+        return {
+            "format": "rndf-checkpoint",
+            "format_version": CHECKPOINT_FORMAT_VERSION,
+            "model_id": self.model_id,
+            "model_version": self.model_version,
+            "network": self.config.to_dict(),
+            "robot": self.robot.to_dict(),
+            "units": {"length": "m", "angle": "rad"},
+            "sign": "negative inside",
+            "parameters": count_parameters(self.network),
+            "dataset": self.dataset,
+            "training": self.training,
+            "evaluation": self.evaluation,
+            "created": self.created or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "rndf_version": __version__,
+        }
+
+
+def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike) -> Path:
+    """Write ``checkpoint`` atomically to ``path`` (a ``.safetensors`` file)."""
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous()
+               for k, v in checkpoint.network.state_dict().items()}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={_METADATA_KEY: json.dumps(checkpoint.metadata())})
+    os.replace(tmp, path)
+    return path
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The JSON metadata of a checkpoint, without loading its weights."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            raw = (f.metadata() or {}).get(_METADATA_KEY)
+    except Exception as exc:  # safetensors raises its own error types for bad files
+        raise CheckpointError(f"{path} is not a readable safetensors file "
+                              f"(truncated or corrupt?): {exc}") from exc
+    if raw is None:
+        raise CheckpointError(f"{path} has no rndf metadata; it is not an rndf checkpoint")
+    try:
+        metadata = json.loads(raw)
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: rndf metadata is not valid JSON: {exc}") from exc
+    return metadata
+
+
+def load_checkpoint(
+    path: str | os.PathLike,
+    *,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    expect_robot: str | None = None,
+    expect_urdf_sha256: str | None = None,
+) -> Checkpoint:
+    """Load and validate a checkpoint; the network is in eval mode on ``device``.
+
+    expect_robot / expect_urdf_sha256: fail unless the checkpoint is for this robot.
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    metadata = read_metadata(path)
+    missing = [k for k in _REQUIRED if k not in metadata]
+    if metadata.get("format") != "rndf-checkpoint":
+        raise CheckpointError(f"{path}: not an rndf checkpoint (format {metadata.get('format')!r})")
+    if metadata.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+        raise CheckpointError(
+            f"{path}: checkpoint format version {metadata.get('format_version')!r} is not supported "
+            f"(this rndf reads version {CHECKPOINT_FORMAT_VERSION}); upgrade rndf or re-export it")
+    if missing:
+        raise CheckpointError(f"{path}: metadata lacks {missing}")
+    if metadata["units"] != {"length": "m", "angle": "rad"} or metadata["sign"] != "negative inside":
+        raise CheckpointError(f"{path}: unsupported units/sign convention "
+                              f"{metadata['units']} / {metadata['sign']!r}")
+    try:
+        config = NetworkConfig.from_dict(metadata["network"])
+    except (ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: bad network config: {exc}") from exc
+    robot = RobotInfo.from_dict(metadata["robot"])
+    if len(robot.joint_names) != config.n_joints or len(robot.link_names) != config.n_links:
+        raise CheckpointError(
+            f"{path}: the network takes {config.n_joints} joints and gives {config.n_links} links, "
+            f"but the robot {robot.name!r} has {len(robot.joint_names)} joints and "
+            f"{len(robot.link_names)} links")
+    if expect_robot is not None and robot.name != expect_robot:
+        raise CheckpointError(f"{path}: checkpoint is for robot {robot.name!r}, not {expect_robot!r}")
+    if expect_urdf_sha256 is not None and robot.urdf_sha256 != expect_urdf_sha256:
+        raise CheckpointError(f"{path}: checkpoint was trained on another URDF of {robot.name!r} "
+                              f"(sha256 {robot.urdf_sha256[:12]}, expected {expect_urdf_sha256[:12]})")
+
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, RuntimeError) as exc:
+        raise CheckpointError(f"{path}: cannot read weights (truncated or corrupt?): {exc}") from exc
+    network = build_network(config)
+    expected = network.state_dict()
+    if set(tensors) != set(expected):
+        extra, absent = sorted(set(tensors) - set(expected)), sorted(set(expected) - set(tensors))
+        raise CheckpointError(f"{path}: weights do not match a {config.arch} network "
+                              f"(unexpected {extra[:5]}, missing {absent[:5]})")
+    for name, tensor in tensors.items():
+        if tensor.shape != expected[name].shape:
+            raise CheckpointError(f"{path}: weight {name} has shape {tuple(tensor.shape)}, "
+                                  f"expected {tuple(expected[name].shape)}")
+        if not torch.isfinite(tensor).all():
+            raise CheckpointError(f"{path}: weight {name} contains NaN or infinite values")
+    network.load_state_dict(tensors)
+    if count_parameters(network) != metadata["parameters"]:
+        raise CheckpointError(f"{path}: metadata says {metadata['parameters']} parameters, "
+                              f"the network has {count_parameters(network)}")
+    network = network.to(device=device, dtype=dtype).eval()
+    return Checkpoint(
+        network=network,
+        model_id=str(metadata["model_id"]),
+        model_version=str(metadata["model_version"]),
+        robot=robot,
+        dataset=dict(metadata.get("dataset") or {}),
+        training=dict(metadata.get("training") or {}),
+        evaluation=dict(metadata.get("evaluation") or {}),
+        created=str(metadata.get("created", "")),
+        path=path,
+    )

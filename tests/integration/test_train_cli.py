@@ -1,0 +1,68 @@
+"""``rndf-train fit``: a tiny end-to-end training run, resume, and refusals."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from rndf.checkpoint import load_checkpoint
+from rndf_training.cli import main
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("train") / "data"
+    assert main(["data", "--configs", "40", "--points-per-link", "4", "--shard-size", "20",
+                 "--seed", "11", "--out", str(out), "--workers", "1", "--quiet"]) == 0
+    return out
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+FIT = ["--batch-size", "128", "--warmup-steps", "5", "--lr", "3e-3", "--val-fraction", "0.1",
+       "--quiet", "--threads", "1"]
+
+
+def test_fit_resume_and_checkpoint(tiny_data, tmp_path, capsys):
+    run = tmp_path / "run"
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "4", *FIT]) == 0
+    rows = _rows(run / "log.csv")
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
+    assert float(rows[-1]["val_rmse_mm"]) < float(rows[0]["val_rmse_mm"])  # it learns
+    ckpt = load_checkpoint(run / "best.safetensors", expect_robot="iiwa")
+    assert ckpt.model_id == "iiwa-rndf-k64"
+    assert ckpt.training["config"]["arch"] == "rndf" and ckpt.training["parameters"] == 95098
+    assert ckpt.dataset["n_samples"] == 40 * 32
+
+    # Without --resume an existing run is not overwritten.
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "4", *FIT]) == 2
+    assert "--resume" in capsys.readouterr().err
+    # With --resume it continues from epoch 4; changing the architecture is refused.
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "6", "--resume",
+                 *FIT]) == 0
+    rows = _rows(run / "log.csv")
+    assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["epochs_done"] == 6
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "8", "--resume",
+                 "--arch", "njsdf", *FIT]) == 2
+    assert "other settings" in capsys.readouterr().err
+
+
+def test_fit_is_deterministic(tiny_data, tmp_path):
+    for name in ("a", "b"):
+        assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / name), "--epochs", "2",
+                     "--arch", "multihead", *FIT]) == 0
+    a = _rows(tmp_path / "a" / "log.csv")
+    b = _rows(tmp_path / "b" / "log.csv")
+    assert [r["val_rmse_mm"] for r in a] == [r["val_rmse_mm"] for r in b]
+
+
+def test_fit_bad_input(tmp_path, capsys):
+    assert main(["fit", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r")]) == 2
+    assert "is not a dataset" in capsys.readouterr().err

@@ -1,0 +1,358 @@
+"""Training loop: RNDF or a baseline on a ground-truth dataset, RMSE loss.
+
+    rndf-train fit --data data/iiwa-train --arch rndf --k 64 --out runs/iiwa-rndf-k64
+
+Validation runs every epoch on configurations held out from training (so the
+validation q were never seen); the best model by validation RMSE is kept as
+``OUT/best.safetensors`` (a full checkpoint), the full training state as
+``OUT/state.pt`` (model, optimiser, schedule, RNG, history) after every epoch, so
+``--resume`` continues exactly where an interrupted run stopped. ``OUT/log.csv``
+holds one row per epoch (and TensorBoard logs go to ``OUT/tb`` when installed).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import logging
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
+from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
+from rndf_training.dataset import Dataset
+
+__all__ = ["TrainConfig", "TrainingData", "fit", "select_device"]
+
+logger = logging.getLogger(__name__)
+
+CLOSE_M = 0.1  # "close" points: |d| <= 100 mm (the paper's split)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything that decides a training run. Saved into the checkpoint."""
+
+    arch: str = "rndf"  # rndf | multihead | njsdf
+    k: int = 64  # RNDF feature size
+    epochs: int = 100  # upper bound; early stopping may end sooner
+    batch_size: int = 4096  # (q, p) samples per step
+    lr: float = 2e-3  # peak learning rate (Adam), cosine-decayed to lr * final_lr_ratio
+    final_lr_ratio: float = 0.01
+    warmup_steps: int = 500  # linear warm-up from 0
+    weight_decay: float = 0.0
+    epoch_samples: int = 0  # samples per epoch; 0 = the whole training split
+    val_fraction: float = 0.02  # of configurations, held out for validation
+    val_max_samples: int = 400_000  # cap on validation samples per evaluation
+    patience: int = 15  # early stop after this many epochs without a better validation RMSE
+    seed: int = 0
+    device: str = "auto"  # auto | cpu | cuda | cuda:N
+    threads: int = 0  # torch CPU threads; 0 = torch's default
+    max_minutes: float = 0.0  # stop (resumably) after this much training time; 0 = no limit
+    model_id: str = ""  # default: {robot}-{arch}[-k{K}]
+    model_version: str = "1.0.0"
+
+    def network_config(self, n_joints: int, n_links: int) -> NetworkConfig:
+        return NetworkConfig(arch=self.arch, n_joints=n_joints, n_links=n_links, k=self.k)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+def select_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} asked for, but CUDA is not available")
+    return device
+
+
+class TrainingData:
+    """A dataset in memory as flat tensors, split by configuration into train / validation.
+
+    q: (C, m); points: (C, P, 3); sdf: (C, P, L). A sample index i means configuration
+    i // P, point i % P.
+    """
+
+    def __init__(self, dataset: Dataset, val_fraction: float, seed: int, device: torch.device):
+        arrays = dataset.load(("q", "points", "sdf"))
+        C, P = arrays["points"].shape[:2]
+        self.P = P
+        self.q = torch.from_numpy(arrays["q"]).to(device)
+        self.points = torch.from_numpy(arrays["points"].reshape(C * P, 3)).to(device)
+        self.sdf = torch.from_numpy(arrays["sdf"].reshape(C * P, -1)).to(device)
+        order = np.random.default_rng(seed).permutation(C)
+        n_val = max(1, round(val_fraction * C)) if C > 1 else 0
+        self.val_configs = np.sort(order[:n_val])
+        self.train_configs = np.sort(order[n_val:])
+        if len(self.train_configs) == 0:
+            raise ValueError(f"the dataset has {C} configuration(s): too few to hold out validation")
+
+    def sample_indices(self, configs: np.ndarray) -> torch.Tensor:
+        """All sample indices of the given configurations, (len(configs) * P,) int64."""
+        c = torch.from_numpy(configs).long()
+        return (c[:, None] * self.P + torch.arange(self.P)[None, :]).reshape(-1)
+
+    def batch(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """index (B,) sample indices -> q (B, m), p (B, 3), d (B, L)."""
+        index = index.to(self.points.device)
+        return self.q[index // self.P], self.points[index], self.sdf[index]
+
+
+@torch.no_grad()
+def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Tensor,
+                  batch_size: int = 16384) -> dict:
+    """RMSE (mm) over all links, close (|d| <= 100 mm) and far points, and per link."""
+    was_training = network.training
+    network.eval()
+    L = data.sdf.shape[1]
+    sq_sum = torch.zeros(L, dtype=torch.float64)
+    sq_close, n_close = torch.zeros(L, dtype=torch.float64), torch.zeros(L, dtype=torch.float64)
+    for start in range(0, len(index), batch_size):
+        q, p, d = data.batch(index[start:start + batch_size])
+        err = (network(q, p) - d).double().cpu() ** 2  # (B, L)
+        close = (d.abs() <= CLOSE_M).cpu()
+        sq_sum += err.sum(0)
+        sq_close += (err * close).sum(0)
+        n_close += close.sum(0)
+    network.train(was_training)
+    n = len(index)
+    n_far = n - n_close
+    per_link = torch.sqrt(sq_sum / n) * 1e3
+    return {
+        "rmse_mm": float(torch.sqrt(sq_sum.sum() / (n * L)) * 1e3),
+        "rmse_close_mm": float(torch.sqrt(sq_close.sum() / n_close.sum().clamp(min=1)) * 1e3),
+        "rmse_far_mm": float(torch.sqrt((sq_sum - sq_close).sum() / n_far.sum().clamp(min=1)) * 1e3),
+        "per_link_rmse_mm": [float(x) for x in per_link],
+    }
+
+
+def _lr_factor(step: int, total: int, config: TrainConfig) -> float:
+    if step < config.warmup_steps:
+        return (step + 1) / config.warmup_steps
+    progress = min(1.0, (step - config.warmup_steps) / max(1, total - config.warmup_steps))
+    r = config.final_lr_ratio
+    return r + (1 - r) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def _hardware(device: torch.device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
+
+
+def fit(
+    data_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    config: TrainConfig,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> dict:
+    """Train; returns the summary written to ``OUT/summary.json``."""
+    out = Path(out)
+    state_path = out / "state.pt"
+    if state_path.exists() and not resume:
+        raise ValueError(f"{out} already holds a training run; pass --resume to continue it "
+                         "or choose another --out")
+    if resume and not state_path.exists():
+        raise ValueError(f"--resume: {state_path} does not exist")
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = select_device(config.device)
+    dataset = Dataset(data_dir)
+    from rndf.robot import RobotDescription  # robot metadata is taken from the dataset's URDF
+
+    robot_spec = dataset.manifest["robot"]["spec"]
+    robot = RobotDescription.load(robot_spec)
+    if robot.urdf_sha256 != dataset.manifest["robot"]["urdf_sha256"]:
+        raise ValueError(f"the dataset was made from another URDF of {robot_spec!r} than the one "
+                         "installed here")
+    torch.manual_seed(config.seed)
+    data = TrainingData(dataset, config.val_fraction, config.seed, device)
+    train_index = data.sample_indices(data.train_configs)
+    val_index = data.sample_indices(data.val_configs)
+    if len(val_index) > config.val_max_samples:
+        keep = torch.from_numpy(np.random.default_rng(config.seed + 1).choice(
+            len(val_index), config.val_max_samples, replace=False))
+        val_index = val_index[keep.sort().values]
+
+    network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
+    optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    epoch_samples = config.epoch_samples or len(train_index)
+    steps_per_epoch = max(1, epoch_samples // config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: _lr_factor(step, total_steps, config))
+    generator = torch.Generator().manual_seed(config.seed)
+
+    history: list[dict] = []
+    epoch, best_rmse, best_epoch, train_seconds = 0, math.inf, -1, 0.0
+    if resume:
+        state = torch.load(state_path, map_location=device, weights_only=False)
+        if state["config"] != config.to_dict():
+            changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
+            allowed = {"epochs", "max_minutes", "patience", "threads", "device"}
+            if set(changed) - allowed:
+                raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
+                                 "may change")
+        network.load_state_dict(state["network"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])
+        epoch, best_rmse, best_epoch = state["epoch"], state["best_rmse"], state["best_epoch"]
+        history, train_seconds = state["history"], state["train_seconds"]
+        logger.info("resumed %s at epoch %d (best %.3f mm)", out, epoch, best_rmse)
+    out.mkdir(parents=True, exist_ok=True)
+
+    model_id = config.model_id or (f"{robot.name}-{config.arch}"
+                                   + (f"-k{config.k}" if config.arch == "rndf" else ""))
+    dataset_record = {
+        "manifest_sha256": dataset.manifest_sha256,
+        "path": str(data_dir),
+        "seed": dataset.manifest["seed"],
+        "n_configs": dataset.manifest["n_configs"],
+        "n_samples": dataset.n_samples,
+        "sampler": dataset.manifest["sampler"],
+    }
+    writer = _tensorboard(out / "tb")
+    log_path = out / "log.csv"
+    fields = ["epoch", "lr", "train_rmse_mm", "val_rmse_mm", "val_rmse_close_mm", "val_rmse_far_mm",
+              "seconds", "samples_per_s"]
+    if not log_path.exists():
+        with open(log_path, "w", newline="") as f:
+            csv.writer(f).writerow(fields)
+
+    from tqdm import tqdm
+
+    started = time.perf_counter()
+    stop_reason = "epochs"
+    network.train()
+    while epoch < config.epochs:
+        if config.max_minutes and train_seconds >= 60 * config.max_minutes:
+            stop_reason = "time budget"
+            break
+        if epoch - best_epoch > config.patience and best_epoch >= 0:
+            stop_reason = "early stop"
+            break
+        t0 = time.perf_counter()
+        order = train_index[torch.randperm(len(train_index), generator=generator)[:epoch_samples]]
+        sq_sum, n_seen = 0.0, 0
+        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
+                   disable=not progress, leave=False, unit="step")
+        for step in bar:
+            q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
+            mse = torch.mean((network(q, p) - d) ** 2)
+            loss = torch.sqrt(mse)  # RMSE, the paper's loss
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            sq_sum += float(mse.detach()) * len(q)
+            n_seen += len(q)
+            if step % 50 == 0:
+                bar.set_postfix(train_mm=f"{1e3 * math.sqrt(sq_sum / n_seen):.2f}")
+        seconds = time.perf_counter() - t0
+        train_seconds += seconds
+        epoch += 1
+        val = evaluate_rmse(network, data, val_index)
+        row = {
+            "epoch": epoch,
+            "lr": scheduler.get_last_lr()[0],
+            "train_rmse_mm": 1e3 * math.sqrt(sq_sum / max(n_seen, 1)),
+            "val_rmse_mm": val["rmse_mm"],
+            "val_rmse_close_mm": val["rmse_close_mm"],
+            "val_rmse_far_mm": val["rmse_far_mm"],
+            "seconds": seconds,
+            "samples_per_s": n_seen / seconds,
+        }
+        history.append({**row, "val_per_link_rmse_mm": val["per_link_rmse_mm"]})
+        with open(log_path, "a", newline="") as f:
+            csv.writer(f).writerow([row[k] for k in fields])
+        if writer is not None:
+            for k, v in row.items():
+                if k != "epoch":
+                    writer.add_scalar(k, v, epoch)
+        if progress:
+            print(f"epoch {epoch}: train {row['train_rmse_mm']:.3f} mm, val {val['rmse_mm']:.3f} mm "
+                  f"(close {val['rmse_close_mm']:.3f}, far {val['rmse_far_mm']:.3f}), "
+                  f"{row['samples_per_s']:,.0f} samples/s", flush=True)
+        improved = val["rmse_mm"] < best_rmse
+        if improved:
+            best_rmse, best_epoch = val["rmse_mm"], epoch
+        training_record = {
+            "config": config.to_dict(),
+            "epochs_done": epoch,
+            "best_epoch": best_epoch,
+            "best_val_rmse_mm": best_rmse,
+            "train_seconds": train_seconds,
+            "hardware": _hardware(device),
+            "device": str(device),
+            "torch": torch.__version__,
+            "parameters": count_parameters(network),
+        }
+        if improved:
+            save_checkpoint(Checkpoint(
+                network=network, model_id=model_id, model_version=config.model_version,
+                robot=RobotInfo.from_description(robot), dataset=dataset_record,
+                training={**training_record, "validation": val},
+            ), out / "best.safetensors")
+        _save_state(state_path, {
+            "config": config.to_dict(),
+            "network": network.state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "scheduler": scheduler.state_dict(),
+            "generator": generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "epoch": epoch,
+            "best_rmse": best_rmse,
+            "best_epoch": best_epoch,
+            "history": history,
+            "train_seconds": train_seconds,
+        })
+        if on_epoch is not None:
+            on_epoch(row)
+    if writer is not None:
+        writer.close()
+    summary = {
+        "out": str(out),
+        "model_id": model_id,
+        "stop_reason": stop_reason,
+        "epochs_done": epoch,
+        "best_epoch": best_epoch,
+        "best_val_rmse_mm": best_rmse,
+        "train_seconds": train_seconds,
+        "wall_seconds_this_run": time.perf_counter() - started,
+        "hardware": _hardware(device),
+        "parameters": count_parameters(network),
+        "config": config.to_dict(),
+        "dataset": dataset_record,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _save_state(path: Path, state: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def _tensorboard(path: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is optional
+        return None
+    return SummaryWriter(str(path))
