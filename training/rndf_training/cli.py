@@ -3,6 +3,7 @@
     rndf-train data  --robot iiwa --configs 50000 --seed 0 --out data/iiwa-train
     rndf-train stats data/iiwa-train
     rndf-train check-gt --robot iiwa
+    rndf-train eval --model runs/iiwa-rndf-k64/best.safetensors --data data/iiwa-test
 """
 
 from __future__ import annotations
@@ -117,6 +118,36 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from rndf_training.evaluate import (
+        EvalConfig,
+        default_out_dir,
+        evaluate_checkpoint,
+        report_markdown,
+        write_outputs,
+    )
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    config = EvalConfig(chunk_size=args.chunk_size, jacobian_samples=args.jacobian_samples,
+                        iso_configs=args.iso_configs, iso_resolution=args.iso_resolution,
+                        seed=args.seed)
+    evaluation = evaluate_checkpoint(args.model, args.data, device=args.device, config=config,
+                                     robot=args.robot)
+    out = args.out if args.out else default_out_dir(args.model)
+    paths = write_outputs(evaluation, out)
+    if args.json:
+        with open(paths["report_json"]) as f:
+            print(f.read(), end="")
+    else:
+        print(report_markdown(evaluation.results))
+    for path in paths.values():
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rndf-train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -177,6 +208,26 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--resume", action="store_true", help="continue the run in --out")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(run=_cmd_fit)
+
+    ev = sub.add_parser("eval", help="evaluate a checkpoint on a held-out dataset "
+                                     "(Table I metrics, Jacobians, figures)")
+    ev.add_argument("--model", required=True, help="checkpoint (.safetensors)")
+    ev.add_argument("--data", required=True, help="test dataset directory")
+    ev.add_argument("--out", default=None,
+                    help="output directory (default: <model dir>/<model stem>-eval)")
+    ev.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    ev.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
+    ev.add_argument("--chunk-size", type=int, default=16384, help="samples per forward pass")
+    ev.add_argument("--jacobian-samples", type=int, default=500,
+                    help="samples for the dd/dq check against finite differences (0: skip)")
+    ev.add_argument("--iso-configs", type=int, default=3,
+                    help="test configurations in isosurface.png (0: no figure)")
+    ev.add_argument("--iso-resolution", type=int, default=80, help="marching-cubes grid per axis")
+    ev.add_argument("--seed", type=int, default=0, help="draws the Jacobian samples and iso configs")
+    ev.add_argument("--robot", default=None,
+                    help="robot preset or URDF for meshes and ground truth (default: the model's)")
+    ev.add_argument("--json", action="store_true", help="print report.json instead of markdown")
+    ev.set_defaults(run=_cmd_eval)
 
     check = sub.add_parser("check-gt", help="check FK and ground truth against PyBullet, "
                                             "trimesh and python-fcl")

@@ -94,6 +94,8 @@ def _init_worker(spec: RobotSpec, sampler_config: dict, workspace: list, threads
     import torch
 
     torch.set_num_threads(threads)
+    # The parent process has already reported the robot's mesh problems once.
+    logging.getLogger("rndf.robot").setLevel(logging.ERROR)
     robot = spec.load()
     field = RobotDistanceField(robot)
     config = SamplerConfig.from_dict({**sampler_config, "workspace": tuple(workspace)})

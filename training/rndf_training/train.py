@@ -175,7 +175,7 @@ def fit(
     from rndf.robot import RobotDescription  # robot metadata is taken from the dataset's URDF
 
     robot_spec = dataset.manifest["robot"]["spec"]
-    robot = RobotDescription.load(robot_spec)
+    robot = RobotDescription.load(robot_spec, geometry=dataset.manifest["robot"].get("geometry"))
     if robot.urdf_sha256 != dataset.manifest["robot"]["urdf_sha256"]:
         raise ValueError(f"the dataset was made from another URDF of {robot_spec!r} than the one "
                          "installed here")
