@@ -1,0 +1,294 @@
+"""The asyncio client, `AsyncDistanceClient` (grpc.aio), and its stream `AsyncDistanceStream`.
+
+Same arguments, shapes, results and errors as the blocking `DistanceClient`;
+only the waiting differs. Create and use it inside one running event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import logging
+from collections.abc import AsyncIterator, Callable
+from types import TracebackType
+from typing import Any
+
+import grpc
+import grpc.aio
+import numpy.typing as npt
+
+from rndf_client import _messages
+from rndf_client._base import BaseClient, StreamDispatcher
+from rndf_client._errors import Cancelled, Internal, ProtocolError, RndfError, error_from_rpc
+from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
+
+__all__ = ["AsyncDistanceClient", "AsyncDistanceStream"]
+
+logger = logging.getLogger(__name__)
+
+
+class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
+    """asyncio client of an rndf server; see `DistanceClient` for every method::
+
+        async with AsyncDistanceClient("localhost:50051") as client:
+            result = await client.distance(q, points)
+
+    Concurrent calls from many tasks share the client's connections. See
+    `BaseClient` for the constructor's arguments.
+    """
+
+    def _open_channel(
+        self, target: str, credentials: grpc.ChannelCredentials | None, options: list[tuple[str, Any]]
+    ) -> grpc.aio.Channel:
+        if credentials is None:
+            return grpc.aio.insecure_channel(target, options=options)
+        return grpc.aio.secure_channel(target, credentials, options=options)
+
+    async def close(self) -> None:
+        """Close every channel; calls in flight are cancelled."""
+        for channel in self._channels:
+            await channel.close()
+
+    async def __aenter__(self) -> AsyncDistanceClient:
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        await self.close()
+
+    async def _call(self, method: str, request: Any, timeout: float | None) -> Any:
+        """One unary call, retried on UNAVAILABLE within the deadline, errors translated."""
+        deadline = self._deadline(timeout)
+        for attempt in itertools.count(1):
+            stub_method = getattr(self._next_stub(), method)
+            try:
+                return await stub_method(request, timeout=self._remaining(deadline), metadata=self._metadata)
+            except grpc.RpcError as exc:
+                wait = self._retry_wait(exc, attempt, deadline)
+                if wait is None:
+                    raise error_from_rpc(exc) from exc
+            logger.debug("%s: UNAVAILABLE on attempt %d, retrying in %.3f s", method, attempt, wait)
+            await asyncio.sleep(wait)
+        raise AssertionError("unreachable")
+
+    async def list_models(self, *, timeout: float | None = None) -> ModelList:
+        """As `DistanceClient.list_models`."""
+        response = await self._call("ListModels", rndf_service_pb2.ListModelsRequest(), timeout)
+        return _messages.parse_models(response)
+
+    async def get_model(self, model_id: str | None = None, *, timeout: float | None = None) -> ModelInfo:
+        """As `DistanceClient.get_model`."""
+        request = rndf_service_pb2.GetModelRequest(model_id=model_id or self.model_id or "")
+        return _messages.parse_model((await self._call("GetModel", request, timeout)).model)
+
+    async def distance(
+        self,
+        q: npt.ArrayLike,
+        points: npt.ArrayLike,
+        *,
+        mode: PointMode | None = None,
+        jacobian: bool = False,
+        point_gradient: bool = False,
+        min_over_links: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+        timeout: float | None = None,
+    ) -> DistanceResult:
+        """As `DistanceClient.distance`: q ``(B, m)`` or ``(m,)``, points ``(B, 3)``/``(N, 3)``/``(3,)``."""
+        request, plan = self._distance_request(
+            q,
+            points,
+            mode=mode,
+            jacobian=jacobian,
+            point_gradient=point_gradient,
+            min_over_links=min_over_links,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id,
+        )
+        return _messages.parse_distance(await self._call("Distance", request, timeout), plan)
+
+    async def check_collision(
+        self,
+        q: npt.ArrayLike,
+        obstacle_points: npt.ArrayLike,
+        *,
+        safety_margin: float = 0.0,
+        link_collided: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+        timeout: float | None = None,
+    ) -> CollisionResult:
+        """As `DistanceClient.check_collision`: q ``(B, m)`` or ``(m,)``, obstacles ``(N, 3)``."""
+        request, plan = self._collision_request(
+            q,
+            obstacle_points,
+            safety_margin=safety_margin,
+            link_collided=link_collided,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id,
+        )
+        return _messages.parse_collision(await self._call("CheckCollision", request, timeout), plan)
+
+    def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> AsyncDistanceStream:
+        """Open an `AsyncDistanceStream` (call from a coroutine); arguments as `DistanceClient.stream`."""
+        return AsyncDistanceStream(self, self._next_stub(), model_id=model_id, timeout=timeout)
+
+
+class AsyncDistanceStream:
+    """Queries over one StreamDistance call; each returns an ``asyncio.Future`` to await.
+
+    The query is sent when the method returns, so several can be in flight
+    before the first is awaited::
+
+        async with client.stream() as stream:
+            futures = [stream.distance(q, points) for q in batch]
+            results = await asyncio.gather(*futures)
+
+    Matching, failures and closing as `DistanceStream`.
+    """
+
+    def __init__(
+        self,
+        client: AsyncDistanceClient,
+        stub: rndf_service_pb2_grpc.RndfServiceStub,
+        *,
+        model_id: str | None,
+        timeout: float | None,
+    ) -> None:
+        self._client = client
+        self._model_id = model_id
+        self._dispatcher = StreamDispatcher()
+        self._requests: asyncio.Queue[rndf_service_pb2.StreamDistanceRequest | None] = asyncio.Queue()
+        self._closed = False
+        self._loop = asyncio.get_running_loop()
+        self._call = stub.StreamDistance(self._request_iterator(), timeout=timeout, metadata=client._metadata)
+        self._reader = self._loop.create_task(self._read())
+
+    async def _request_iterator(self) -> AsyncIterator[rndf_service_pb2.StreamDistanceRequest]:
+        while (request := await self._requests.get()) is not None:
+            yield request
+
+    async def _read(self) -> None:
+        """Reader task: resolve futures as answers arrive; fail the rest when the call ends."""
+        try:
+            async for response in self._call:
+                if not self._dispatcher.resolve(response):
+                    logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
+        except grpc.RpcError as exc:
+            self._dispatcher.fail_all(lambda e=exc: _stream_error(e))  # bind: `exc` is unset after the block
+        except asyncio.CancelledError:  # the call (or this task) was cancelled
+            self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
+            raise
+        else:
+            self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
+        finally:
+            self._requests.put_nowait(None)  # lets gRPC's request-sending task finish
+
+    def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> asyncio.Future[Any]:
+        if self._closed:
+            raise RuntimeError("the stream is closed")
+        future: asyncio.Future[Any] = self._loop.create_future()
+        request_id = self._dispatcher.add(future, kind, parse)
+        if request_id is not None:  # else the stream is over and the future failed already
+            self._requests.put_nowait(
+                rndf_service_pb2.StreamDistanceRequest(request_id=request_id, **{kind: query})
+            )
+        return future
+
+    def distance(
+        self,
+        q: npt.ArrayLike,
+        points: npt.ArrayLike,
+        *,
+        mode: PointMode | None = None,
+        jacobian: bool = False,
+        point_gradient: bool = False,
+        min_over_links: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+    ) -> asyncio.Future[DistanceResult]:
+        """Send a distance query now; await the returned future for its `DistanceResult`."""
+        request, plan = self._client._distance_request(
+            q,
+            points,
+            mode=mode,
+            jacobian=jacobian,
+            point_gradient=point_gradient,
+            min_over_links=min_over_links,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id or self._model_id,
+        )
+        return self._submit("distance", request, lambda r: _messages.parse_distance(r, plan))
+
+    def check_collision(
+        self,
+        q: npt.ArrayLike,
+        obstacle_points: npt.ArrayLike,
+        *,
+        safety_margin: float = 0.0,
+        link_collided: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+    ) -> asyncio.Future[CollisionResult]:
+        """Send a collision query now; await the returned future for its `CollisionResult`."""
+        request, plan = self._client._collision_request(
+            q,
+            obstacle_points,
+            safety_margin=safety_margin,
+            link_collided=link_collided,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id or self._model_id,
+        )
+        return self._submit("check_collision", request, lambda r: _messages.parse_collision(r, plan))
+
+    @property
+    def pending(self) -> int:
+        """Queries sent and not answered yet."""
+        return self._dispatcher.pending
+
+    async def close(self, timeout: float | None = None) -> None:
+        """Half-close: wait (up to ``timeout`` s) for answers in flight, then end the call."""
+        if not self._closed:
+            self._closed = True
+            self._requests.put_nowait(None)
+        _, still_running = await asyncio.wait({self._reader}, timeout=timeout)
+        if still_running:
+            await self.cancel()
+
+    async def cancel(self) -> None:
+        """End the call now; pending queries fail with `Cancelled`."""
+        self._closed = True
+        self._call.cancel()
+        await asyncio.wait({self._reader})
+
+    async def __aenter__(self) -> AsyncDistanceStream:
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            await self.close()
+        else:
+            await self.cancel()
+
+
+def _stream_error(exc: grpc.RpcError) -> RndfError:
+    """Translate the error that ended a stream, explaining grpc.aio's lost-status case.
+
+    When the server ends a stream (e.g. UNAUTHENTICATED at its start) while a
+    query is being written, grpc.aio replaces the server's status with
+    INTERNAL "Internal error from Core" (grpc/grpc#36066, open in grpcio 1.86).
+    The real status cannot be recovered; say so instead of blaming the server.
+    """
+    error = error_from_rpc(exc)
+    debug = exc.debug_error_string() if callable(getattr(exc, "debug_error_string", None)) else ""
+    if error.code == grpc.StatusCode.INTERNAL and "execute_batch" in debug:
+        error = Internal(
+            f"{error.details}: the server ended the stream while a query was being sent, and grpc.aio "
+            "lost the server's status (grpc/grpc#36066); the sync DistanceStream reports it"
+        )
+        error.__cause__ = exc
+    return error

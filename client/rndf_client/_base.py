@@ -1,0 +1,257 @@
+"""What the sync and async clients share: settings, channels, round-robin, retries, streams.
+
+The subclasses add only the I/O: how a channel is opened, how a call is awaited,
+how a retry waits.
+"""
+
+from __future__ import annotations
+
+import itertools
+import random
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, Generic, Protocol, TypeVar
+
+import grpc
+import numpy.typing as npt
+
+from rndf_client import _messages, _options
+from rndf_client._errors import DeadlineExceeded, ProtocolError, RndfError, error_from_code
+from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._options import DEFAULT_MAX_MESSAGE_BYTES, Keepalive, RetryPolicy, TlsConfig
+from rndf_client._results import PointMode
+
+ChannelT = TypeVar("ChannelT")
+T = TypeVar("T")
+
+DEFAULT_TIMEOUT_S = 10.0
+
+
+class BaseClient(Generic[ChannelT]):
+    """Settings, channels and request building shared by the sync and async clients.
+
+    Args:
+        address: ``"host:port"``, a comma-separated list of them, or a list of
+            any gRPC targets (``dns:///rndf:50051``, ``unix:/run/rndf.sock``).
+            Several addresses get one channel each and calls rotate over them
+            round-robin (a retry moves to the next one); each channel also
+            balances round-robin over every address its target resolves to.
+        timeout: default deadline of each call in seconds, retries included;
+            None for none. Every method takes ``timeout=`` to override it.
+        retry: retries on UNAVAILABLE; ``RetryPolicy(max_attempts=1)`` turns them off.
+        tls: None for plaintext, True for TLS with gRPC's bundled public roots,
+            or a `TlsConfig` (own CA, mTLS client certificate, name override).
+        token: bearer token sent as ``authorization: Bearer <token>`` metadata
+            on every call. Use TLS with it outside a trusted network.
+        model_id: default model of every query; None means the server's default.
+        max_message_bytes: largest request and response, both ways (64 MiB,
+            as the server). gRPC's own default is 4 MiB.
+        keepalive: HTTP/2 keepalive pings; None (the default) sends none.
+        channel_options: further gRPC channel arguments, applied last.
+    """
+
+    def __init__(
+        self,
+        address: str | Sequence[str] = "localhost:50051",
+        *,
+        timeout: float | None = DEFAULT_TIMEOUT_S,
+        retry: RetryPolicy | None = None,
+        tls: TlsConfig | bool | None = None,
+        token: str | None = None,
+        model_id: str | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        keepalive: Keepalive | None = None,
+        channel_options: Sequence[tuple[str, Any]] = (),
+    ) -> None:
+        if timeout is not None and not timeout > 0:
+            raise ValueError(f"timeout: expected seconds > 0 or None, got {timeout}")
+        self.addresses: tuple[str, ...] = tuple(_options.parse_addresses(address))
+        self.timeout = timeout
+        self.retry = RetryPolicy() if retry is None else retry
+        self.tls: TlsConfig | None = TlsConfig() if tls is True else (tls or None)
+        self.model_id = model_id
+        self.max_message_bytes = max_message_bytes
+        self.keepalive = keepalive
+        self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        self._rng = random.Random()  # jitter of retry waits; per client, no global state
+        self._turn = itertools.count()  # round-robin position; next() is atomic under the GIL
+        options = _options.channel_options(
+            max_message_bytes=max_message_bytes,
+            keepalive=keepalive,
+            tls=self.tls,
+            extra=channel_options,
+        )
+        credentials = None if self.tls is None else self.tls.credentials()
+        self._channels: list[ChannelT] = [self._open_channel(a, credentials, options) for a in self.addresses]
+        self._stubs = [rndf_service_pb2_grpc.RndfServiceStub(c) for c in self._channels]
+
+    def _open_channel(
+        self, target: str, credentials: grpc.ChannelCredentials | None, options: list[tuple[str, Any]]
+    ) -> ChannelT:
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({list(self.addresses)!r}, timeout={self.timeout})"
+
+    # --- calls --------------------------------------------------------------------------------
+
+    def _next_stub(self) -> rndf_service_pb2_grpc.RndfServiceStub:
+        return self._stubs[next(self._turn) % len(self._stubs)]
+
+    def _deadline(self, timeout: float | None) -> float | None:
+        """Absolute monotonic deadline of a call with ``timeout`` (None: the client's default)."""
+        seconds = self.timeout if timeout is None else timeout
+        return None if seconds is None else time.monotonic() + seconds
+
+    @staticmethod
+    def _remaining(deadline: float | None) -> float | None:
+        """Seconds left until ``deadline``, for the next attempt's timeout."""
+        if deadline is None:
+            return None
+        left = deadline - time.monotonic()
+        if left <= 0:
+            raise DeadlineExceeded("deadline passed between retries")
+        return left
+
+    def _retry_wait(self, exc: grpc.RpcError, attempt: int, deadline: float | None) -> float | None:
+        """Seconds to wait before retrying after ``attempt`` failed with ``exc``; None: give up."""
+        code = exc.code() if callable(getattr(exc, "code", None)) else None
+        if code != grpc.StatusCode.UNAVAILABLE or attempt >= self.retry.max_attempts:
+            return None
+        wait = self.retry.backoff(attempt, self._rng)
+        if deadline is not None and time.monotonic() + wait >= deadline:
+            return None  # no time left for another try: report the UNAVAILABLE itself
+        return wait
+
+    # --- requests -----------------------------------------------------------------------------
+
+    def _distance_request(
+        self,
+        q: npt.ArrayLike,
+        points: npt.ArrayLike,
+        *,
+        mode: PointMode | None,
+        jacobian: bool,
+        point_gradient: bool,
+        min_over_links: bool,
+        strict_joint_limits: bool,
+        model_id: str | None,
+    ) -> tuple[rndf_service_pb2.DistanceRequest, _messages.DistancePlan]:
+        return _messages.build_distance(
+            q,
+            points,
+            mode=mode,
+            jacobian=jacobian,
+            point_gradient=point_gradient,
+            min_over_links=min_over_links,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id or self.model_id,
+        )
+
+    def _collision_request(
+        self,
+        q: npt.ArrayLike,
+        obstacle_points: npt.ArrayLike,
+        *,
+        safety_margin: float,
+        link_collided: bool,
+        strict_joint_limits: bool,
+        model_id: str | None,
+    ) -> tuple[rndf_service_pb2.CheckCollisionRequest, _messages.CollisionPlan]:
+        return _messages.build_collision(
+            q,
+            obstacle_points,
+            safety_margin=safety_margin,
+            link_collided=link_collided,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id or self.model_id,
+        )
+
+
+# --- streams ----------------------------------------------------------------------------------
+
+
+class FutureLike(Protocol[T]):
+    """What both ``concurrent.futures.Future`` and ``asyncio.Future`` offer."""
+
+    def set_result(self, result: T) -> None: ...
+    def set_exception(self, exception: BaseException) -> None: ...
+    def done(self) -> bool: ...
+
+
+Parser = Callable[[rndf_service_pb2.StreamDistanceResponse], Any]
+
+
+class StreamDispatcher:
+    """Matches StreamDistance responses to their queries by request_id.
+
+    Shared by the sync and async streams. Thread-safe: the sync stream adds from
+    the caller's threads and resolves from its reader thread.
+    """
+
+    def __init__(self) -> None:
+        self._ids = itertools.count(1)
+        self._pending: dict[str, tuple[FutureLike[Any], Parser]] = {}
+        self._lock = threading.Lock()
+        self._failure: Callable[[], RndfError] | None = None  # set once the stream is over
+
+    def add(
+        self,
+        future: FutureLike[Any],
+        kind: str,
+        parse: Callable[[Any], Any],
+    ) -> str | None:
+        """Register ``future`` for a query whose answer is the ``kind`` field; returns its id.
+
+        If the stream is already over, fails ``future`` with the stream's failure
+        instead and returns None: there is nothing to send.
+        """
+
+        def parser(response: rndf_service_pb2.StreamDistanceResponse) -> Any:
+            got = response.WhichOneof("result")
+            if got != kind:
+                raise ProtocolError(f"malformed response: {kind} query answered with {got!r}")
+            return parse(getattr(response, kind))
+
+        with self._lock:
+            failure = self._failure
+            if failure is None:
+                request_id = str(next(self._ids))
+                self._pending[request_id] = (future, parser)
+                return request_id
+        future.set_exception(failure())
+        return None
+
+    def resolve(self, response: rndf_service_pb2.StreamDistanceResponse) -> bool:
+        """Complete the future of ``response``; False when its request_id is unknown."""
+        with self._lock:
+            entry = self._pending.pop(response.request_id, None)
+        if entry is None:
+            return False
+        future, parser = entry
+        if future.done():  # an asyncio future the caller cancelled
+            return True
+        if response.WhichOneof("result") == "error":
+            future.set_exception(error_from_code(response.error.code, response.error.message))
+            return True
+        try:
+            future.set_result(parser(response))
+        except RndfError as exc:
+            future.set_exception(exc)
+        return True
+
+    def fail_all(self, failure: Callable[[], RndfError]) -> None:
+        """End the stream: every pending query and every later one fails with ``failure()``."""
+        with self._lock:
+            if self._failure is None:
+                self._failure = failure
+            pending, self._pending = self._pending, {}
+        for future, _ in pending.values():
+            if not future.done():
+                future.set_exception(failure())
+
+    @property
+    def pending(self) -> int:
+        """Queries sent and not yet answered."""
+        return len(self._pending)

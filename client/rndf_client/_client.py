@@ -1,0 +1,343 @@
+"""The blocking client, `DistanceClient`, and its streaming session `DistanceStream`."""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import Future
+from types import TracebackType
+from typing import Any
+
+import grpc
+import numpy.typing as npt
+
+from rndf_client import _messages
+from rndf_client._base import BaseClient, StreamDispatcher
+from rndf_client._errors import ProtocolError, error_from_rpc
+from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
+
+__all__ = ["DistanceClient", "DistanceStream"]
+
+logger = logging.getLogger(__name__)
+
+
+class DistanceClient(BaseClient[grpc.Channel]):
+    """Blocking client of an rndf server: numpy in, numpy out.
+
+    Thread-safe; share one client across threads (each call is multiplexed on
+    the same connections). Close it, or use it as a context manager::
+
+        with DistanceClient("localhost:50051") as client:
+            result = client.distance(q, points)       # q (B, m), points (B, 3)
+            result.d                                  # (B, L) metres
+
+    Failed calls raise a subclass of `RndfError` chosen by the status code;
+    bad arguments raise ``ValueError``/``TypeError`` before anything is sent.
+    See `BaseClient` for the constructor's arguments.
+    """
+
+    def _open_channel(
+        self, target: str, credentials: grpc.ChannelCredentials | None, options: list[tuple[str, Any]]
+    ) -> grpc.Channel:
+        if credentials is None:
+            return grpc.insecure_channel(target, options=options)
+        return grpc.secure_channel(target, credentials, options=options)
+
+    def close(self) -> None:
+        """Close every channel; calls in flight are cancelled."""
+        for channel in self._channels:
+            channel.close()
+
+    def __enter__(self) -> DistanceClient:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _call(self, method: str, request: Any, timeout: float | None) -> Any:
+        """One unary call, retried on UNAVAILABLE within the deadline, errors translated."""
+        deadline = self._deadline(timeout)
+        for attempt in itertools.count(1):
+            stub_method = getattr(self._next_stub(), method)
+            try:
+                return stub_method(request, timeout=self._remaining(deadline), metadata=self._metadata)
+            except grpc.RpcError as exc:
+                wait = self._retry_wait(exc, attempt, deadline)
+                if wait is None:
+                    raise error_from_rpc(exc) from exc
+            logger.debug("%s: UNAVAILABLE on attempt %d, retrying in %.3f s", method, attempt, wait)
+            time.sleep(wait)
+        raise AssertionError("unreachable")
+
+    # --- methods ------------------------------------------------------------------------------
+
+    def list_models(self, *, timeout: float | None = None) -> ModelList:
+        """Every model the server has loaded, ordered by id, and the default model's id."""
+        response = self._call("ListModels", rndf_service_pb2.ListModelsRequest(), timeout)
+        return _messages.parse_models(response)
+
+    def get_model(self, model_id: str | None = None, *, timeout: float | None = None) -> ModelInfo:
+        """One model's description; None means the client's, else the server's, default.
+
+        Raises:
+            NotFound: no model with this id.
+        """
+        request = rndf_service_pb2.GetModelRequest(model_id=model_id or self.model_id or "")
+        return _messages.parse_model(self._call("GetModel", request, timeout).model)
+
+    def distance(
+        self,
+        q: npt.ArrayLike,
+        points: npt.ArrayLike,
+        *,
+        mode: PointMode | None = None,
+        jacobian: bool = False,
+        point_gradient: bool = False,
+        min_over_links: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+        timeout: float | None = None,
+    ) -> DistanceResult:
+        """Signed distances from every link of the robot at ``q`` to ``points``.
+
+        Args:
+            q: joint configurations, ``(B, m)``, or ``(m,)`` for one (then the
+                B axis is dropped from every output). Radians / metres in the
+                model's joint order (``ModelInfo.joint_names``). Any real dtype;
+                sent as float32.
+            points: metres in the robot's base frame. Paired mode: ``(B, 3)``,
+                point b evaluated at configuration b. Cloud mode: ``(N, 3)``,
+                every point at every configuration. ``(3,)`` is one point (in
+                cloud mode the N axis is then dropped from every output).
+            mode: ``"paired"`` or ``"cloud"``. None infers it: paired when
+                points has B rows (one per configuration), else cloud. Pass it
+                when N happens to equal B but you mean a cloud.
+            jacobian: also return dd/dq.
+            point_gradient: also return dd/dp.
+            min_over_links: return only the minimum over links and its link index.
+            strict_joint_limits: have the server reject (INVALID_ARGUMENT)
+                configurations outside the joint limits instead of evaluating them.
+            model_id: the model; None means the client's, else the server's, default.
+            timeout: deadline in seconds, retries included; None: the client's.
+
+        Returns:
+            A `DistanceResult`; with P the leading axes, ``(B,)`` paired or
+            ``(B, N)`` cloud: ``d (*P, L)``, ``jacobian (*P, L, m)``,
+            ``point_gradient (*P, L, 3)``; with ``min_over_links`` the L axis
+            is dropped and ``closest_link (*P,)`` is set.
+
+        Raises:
+            ValueError, TypeError: a bad argument (shape, NaN/inf, dtype), before sending.
+            InvalidArgument: the server rejected the request (e.g. wrong m).
+            NotFound: unknown model. Other `RndfError` subclasses by status.
+        """
+        request, plan = self._distance_request(
+            q,
+            points,
+            mode=mode,
+            jacobian=jacobian,
+            point_gradient=point_gradient,
+            min_over_links=min_over_links,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id,
+        )
+        return _messages.parse_distance(self._call("Distance", request, timeout), plan)
+
+    def check_collision(
+        self,
+        q: npt.ArrayLike,
+        obstacle_points: npt.ArrayLike,
+        *,
+        safety_margin: float = 0.0,
+        link_collided: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+        timeout: float | None = None,
+    ) -> CollisionResult:
+        """Whether the robot at each configuration comes within ``safety_margin`` of the obstacles.
+
+        Args:
+            q: ``(B, m)``, or ``(m,)`` for one configuration (outputs are then scalars).
+            obstacle_points: ``(N, 3)`` metres in the base frame (N may be 0), or ``(3,)``.
+            safety_margin: clearance in metres, >= 0; a configuration collides
+                when its minimum signed distance is strictly less.
+            link_collided: also return which links collide, ``(B, L)``.
+            strict_joint_limits, model_id, timeout: as for `distance`.
+
+        Returns:
+            A `CollisionResult` with ``collided``, ``min_distance``, ``closest_link``
+            and ``closest_point``, each ``(B,)``.
+        """
+        request, plan = self._collision_request(
+            q,
+            obstacle_points,
+            safety_margin=safety_margin,
+            link_collided=link_collided,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id,
+        )
+        return _messages.parse_collision(self._call("CheckCollision", request, timeout), plan)
+
+    def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> DistanceStream:
+        """Open a `DistanceStream`: many queries over one long-lived call.
+
+        Args:
+            model_id: default model of the stream's queries.
+            timeout: deadline of the whole stream in seconds; None (the default)
+                for none, since a planner may keep a stream open for long.
+                Bound single queries with ``future.result(timeout=...)``.
+        """
+        return DistanceStream(self, self._next_stub(), model_id=model_id, timeout=timeout)
+
+
+class DistanceStream:
+    """Queries over one StreamDistance call; each returns a ``concurrent.futures.Future``.
+
+    For planners that query in a loop: no per-call setup, and many queries can be
+    in flight at once. Answers may arrive in any order and are matched to their
+    queries by request_id. A failed query fails only its future (with an
+    `RndfError`); a failure of the whole stream (UNAVAILABLE, UNAUTHENTICATED,
+    the stream's deadline) fails every pending and later query. Not retried::
+
+        with client.stream() as stream:
+            futures = [stream.distance(q, points) for q in batch]
+            results = [f.result() for f in futures]
+
+    Leaving the block half-closes the stream and waits for the answers still
+    in flight; leaving it with an exception cancels them.
+    """
+
+    def __init__(
+        self,
+        client: DistanceClient,
+        stub: rndf_service_pb2_grpc.RndfServiceStub,
+        *,
+        model_id: str | None,
+        timeout: float | None,
+    ) -> None:
+        self._client = client
+        self._model_id = model_id
+        self._dispatcher = StreamDispatcher()
+        self._requests: queue.SimpleQueue[rndf_service_pb2.StreamDistanceRequest | None] = queue.SimpleQueue()
+        self._closed = False
+        self._call = stub.StreamDistance(self._request_iterator(), timeout=timeout, metadata=client._metadata)
+        self._reader = threading.Thread(target=self._read, name="rndf-stream-reader", daemon=True)
+        self._reader.start()
+
+    def _request_iterator(self) -> Iterator[rndf_service_pb2.StreamDistanceRequest]:
+        while (request := self._requests.get()) is not None:
+            yield request
+
+    def _read(self) -> None:
+        """Reader thread: resolve futures as answers arrive; fail the rest when the call ends."""
+        try:
+            for response in self._call:
+                if not self._dispatcher.resolve(response):
+                    logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
+        except grpc.RpcError as exc:
+            self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))  # bind: `exc` is unset after the block
+        else:
+            self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
+        finally:
+            self._requests.put(None)  # lets gRPC's request-sending thread finish
+
+    def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> Future[Any]:
+        if self._closed:
+            raise RuntimeError("the stream is closed")
+        future: Future[Any] = Future()
+        future.set_running_or_notify_cancel()  # cannot be cancelled once sent
+        request_id = self._dispatcher.add(future, kind, parse)
+        if request_id is not None:  # else the stream is over and the future failed already
+            self._requests.put(rndf_service_pb2.StreamDistanceRequest(request_id=request_id, **{kind: query}))
+        return future
+
+    def distance(
+        self,
+        q: npt.ArrayLike,
+        points: npt.ArrayLike,
+        *,
+        mode: PointMode | None = None,
+        jacobian: bool = False,
+        point_gradient: bool = False,
+        min_over_links: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+    ) -> Future[DistanceResult]:
+        """Send a distance query; arguments, shapes and result as `DistanceClient.distance`.
+
+        Raises ValueError/TypeError at once for bad arguments; the future
+        raises an `RndfError` if the query or the stream fails.
+        """
+        request, plan = self._client._distance_request(
+            q,
+            points,
+            mode=mode,
+            jacobian=jacobian,
+            point_gradient=point_gradient,
+            min_over_links=min_over_links,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id or self._model_id,
+        )
+        return self._submit("distance", request, lambda r: _messages.parse_distance(r, plan))
+
+    def check_collision(
+        self,
+        q: npt.ArrayLike,
+        obstacle_points: npt.ArrayLike,
+        *,
+        safety_margin: float = 0.0,
+        link_collided: bool = False,
+        strict_joint_limits: bool = False,
+        model_id: str | None = None,
+    ) -> Future[CollisionResult]:
+        """Send a collision query; arguments and result as `DistanceClient.check_collision`."""
+        request, plan = self._client._collision_request(
+            q,
+            obstacle_points,
+            safety_margin=safety_margin,
+            link_collided=link_collided,
+            strict_joint_limits=strict_joint_limits,
+            model_id=model_id or self._model_id,
+        )
+        return self._submit("check_collision", request, lambda r: _messages.parse_collision(r, plan))
+
+    @property
+    def pending(self) -> int:
+        """Queries sent and not answered yet."""
+        return self._dispatcher.pending
+
+    def close(self, timeout: float | None = None) -> None:
+        """Half-close: wait (up to ``timeout`` s) for answers in flight, then end the call.
+
+        Queries still unanswered after ``timeout`` are cancelled.
+        """
+        if not self._closed:
+            self._closed = True
+            self._requests.put(None)
+        self._reader.join(timeout)
+        if self._reader.is_alive():
+            self.cancel()
+
+    def cancel(self) -> None:
+        """End the call now; pending queries fail with `Cancelled`."""
+        self._closed = True
+        self._call.cancel()
+        self._reader.join()
+
+    def __enter__(self) -> DistanceStream:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.cancel()

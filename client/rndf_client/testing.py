@@ -1,0 +1,405 @@
+"""An in-process fake rndf server, for testing code that uses the client without a model.
+
+The fake robot's links are spheres whose centres move linearly with q:
+``centre_l(q) = base_l + A_l @ q`` and ``d_l(q, p) = |p - centre_l(q)| - radius_l``,
+so distances, dd/dq and dd/dp are exact and cheap (`FakeRobot.evaluate` is the
+float64 reference). The service speaks the whole rndf.v1 contract, checks
+requests the way the real server does, and can be told to fail or stall::
+
+    with FakeRndfServer() as server:
+        server.service.fail(grpc.StatusCode.UNAVAILABLE, times=2)
+        with DistanceClient(server.address) as client:
+            client.distance(np.zeros(3), [0.5, 0.0, 0.5])   # retried, then answered
+
+Not a model of any real robot; imports only grpc and numpy.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent import futures
+from dataclasses import dataclass, field
+from types import TracebackType
+
+import grpc
+import numpy as np
+
+from rndf_client._arrays import ArrayDecodeError, decode, encode
+from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, rndf_service_pb2_grpc, tensor_pb2
+
+__all__ = ["CallRecord", "FakeRndfServer", "FakeRndfService", "FakeRobot"]
+
+_F32, _I32, _BOOL = tensor_pb2.DATA_TYPE_FLOAT32, tensor_pb2.DATA_TYPE_INT32, tensor_pb2.DATA_TYPE_BOOL
+
+
+@dataclass(frozen=True)
+class FakeRobot:
+    """Spheres around fake links, moving linearly with q.
+
+    Attributes:
+        joint_names: m names; joints are revolute with limits ``lower``/``upper``.
+        link_names: L names.
+        base: float64 ``(L, 3)`` sphere centres at q = 0, metres.
+        motion: float64 ``(L, 3, m)`` d(centre)/dq.
+        radius: float64 ``(L,)`` metres.
+        lower, upper: float64 ``(m,)`` joint limits, radians.
+    """
+
+    joint_names: tuple[str, ...]
+    link_names: tuple[str, ...]
+    base: np.ndarray
+    motion: np.ndarray
+    radius: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @classmethod
+    def make(cls, num_joints: int = 3, num_links: int = 4, seed: int = 0) -> FakeRobot:
+        """A reproducible robot of ``num_joints`` joints and ``num_links`` links."""
+        rng = np.random.default_rng(seed)
+        base = np.stack([np.zeros(num_links), np.zeros(num_links), np.linspace(0.1, 0.8, num_links)], -1)
+        return cls(
+            joint_names=tuple(f"joint_{i}" for i in range(num_joints)),
+            link_names=tuple(f"link_{i}" for i in range(num_links)),
+            base=base,
+            motion=rng.uniform(-0.2, 0.2, (num_links, 3, num_joints)),
+            radius=np.linspace(0.12, 0.05, num_links),
+            lower=np.full(num_joints, -2.5),
+            upper=np.full(num_joints, 2.5),
+        )
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.joint_names)
+
+    def evaluate(
+        self, q: np.ndarray, points: np.ndarray, mode: str
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distances and derivatives in float64.
+
+        Args:
+            q: ``(B, m)``.
+            points: ``(B, 3)`` when ``mode == "paired"``, ``(N, 3)`` when ``"cloud"``.
+
+        Returns:
+            ``d (*P, L)``, ``dd/dq (*P, L, m)``, ``dd/dp (*P, L, 3)`` with P = (B,)
+            paired or (B, N) cloud.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        points = np.asarray(points, dtype=np.float64)
+        centres = self.base + np.einsum("lkm,bm->blk", self.motion, q)  # (B, L, 3)
+        if mode == "paired":
+            offset = points[:, None, :] - centres  # (B, L, 3)
+        else:
+            offset = points[None, :, None, :] - centres[:, None]  # (B, N, L, 3)
+        norm = np.maximum(np.linalg.norm(offset, axis=-1), 1e-12)  # (*P, L)
+        grad_p = offset / norm[..., None]  # (*P, L, 3)
+        grad_q = -np.einsum("...lk,lkm->...lm", grad_p, self.motion)  # (*P, L, m)
+        return norm - self.radius, grad_q, grad_p
+
+    def model(self, model_id: str, version: str) -> model_pb2.Model:
+        """This robot as a Model message."""
+        return model_pb2.Model(
+            id=model_id,
+            version=version,
+            architecture="fake-spheres",
+            compute_dtype="float64",
+            device="cpu",
+            robot=model_pb2.Robot(
+                name="fake",
+                link_names=self.link_names,
+                joints=[
+                    model_pb2.Joint(name=n, type=model_pb2.JOINT_TYPE_REVOLUTE, lower=lo, upper=hi)
+                    for n, lo, hi in zip(self.joint_names, self.lower, self.upper, strict=True)
+                ],
+            ),
+            accuracy=model_pb2.Accuracy(rmse=0.0, mae=0.0, max_abs_error=0.0, num_samples=1, dataset="exact"),
+        )
+
+
+@dataclass(frozen=True)
+class CallRecord:
+    """One call the fake received: method name and its invocation metadata."""
+
+    method: str
+    metadata: dict[str, str]
+
+
+class _Abort(Exception):
+    def __init__(self, code: grpc.StatusCode, details: str) -> None:
+        super().__init__(details)
+        self.code, self.details = code, details
+
+
+@dataclass
+class _Failure:
+    code: grpc.StatusCode
+    details: str
+    method: str | None  # None: any unary method
+
+
+class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
+    """The rndf.v1 service over a `FakeRobot`, with failure injection and call records.
+
+    Args:
+        robot: the robot; `FakeRobot.make()` by default.
+        model_id, version: the one model served, also the default model.
+        token: if set, every call needs ``authorization: Bearer <token>``.
+        delay_s: seconds every unary call sleeps before answering.
+        stream_window: StreamDistance answers its queries in groups of this
+            many, each group in reverse order (so answers arrive out of order).
+    """
+
+    def __init__(
+        self,
+        robot: FakeRobot | None = None,
+        *,
+        model_id: str = "fake",
+        version: str = "0.0.1",
+        token: str | None = None,
+        delay_s: float = 0.0,
+        stream_window: int = 1,
+    ) -> None:
+        self.robot = FakeRobot.make() if robot is None else robot
+        self.model_id, self.version = model_id, version
+        self.token = token
+        self.delay_s = delay_s
+        self.stream_window = stream_window
+        self.calls: list[CallRecord] = []
+        self._failures: deque[_Failure] = deque()
+        self._lock = threading.Lock()
+
+    # --- test controls ------------------------------------------------------------------------
+
+    def fail(
+        self,
+        code: grpc.StatusCode,
+        details: str = "injected failure",
+        *,
+        times: int = 1,
+        method: str | None = None,
+    ) -> None:
+        """Fail the next ``times`` calls of ``method`` (None: any unary method) with ``code``."""
+        with self._lock:
+            self._failures.extend(_Failure(code, details, method) for _ in range(times))
+
+    def count(self, method: str) -> int:
+        """How many calls of ``method`` arrived (failed ones included)."""
+        with self._lock:
+            return sum(c.method == method for c in self.calls)
+
+    def reset(self) -> None:
+        """Forget calls and pending failures; no delay, answer streams in order."""
+        with self._lock:
+            self.calls.clear()
+            self._failures.clear()
+        self.delay_s = 0.0
+        self.stream_window = 1
+
+    # --- plumbing -----------------------------------------------------------------------------
+
+    def _enter(self, method: str, context: grpc.ServicerContext) -> None:
+        """Record the call, then apply auth, injected failures and delay."""
+        metadata = {k: v for k, v in context.invocation_metadata() if isinstance(v, str)}
+        with self._lock:
+            self.calls.append(CallRecord(method, metadata))
+            failure = next(
+                (
+                    f
+                    for f in self._failures
+                    if f.method == method or (f.method is None and method != "StreamDistance")
+                ),
+                None,
+            )
+            if failure is not None:
+                self._failures.remove(failure)
+        if self.token is not None and metadata.get("authorization") != f"Bearer {self.token}":
+            context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong bearer token")
+        if failure is not None:
+            context.abort(failure.code, failure.details)
+        if self.delay_s and method != "StreamDistance":
+            time.sleep(self.delay_s)
+
+    def _model(self, model_id: str) -> None:
+        if model_id not in ("", self.model_id):
+            raise _Abort(
+                grpc.StatusCode.NOT_FOUND, f"model_id: no model {model_id!r}; have [{self.model_id!r}]"
+            )
+
+    def _decode(
+        self, tensor: tensor_pb2.Tensor, name: str, shape: tuple[int | str | None, ...]
+    ) -> np.ndarray:
+        try:
+            array = decode(tensor, expected_shape=shape, name=name)
+        except ArrayDecodeError as exc:
+            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc)) from exc
+        if not np.isfinite(array).all():
+            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, f"{name}: every value must be finite")
+        return array
+
+    def _q(self, tensor: tensor_pb2.Tensor, strict: bool) -> np.ndarray:
+        q = self._decode(tensor, "q", ("B", self.robot.num_joints))
+        if strict and ((q < self.robot.lower) | (q > self.robot.upper)).any():
+            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "q: configuration outside the joint limits")
+        return q
+
+    def _distance(self, request: rndf_service_pb2.DistanceRequest) -> rndf_service_pb2.DistanceResponse:
+        self._model(request.model_id)
+        q = self._q(request.q, request.strict_joint_limits)
+        if request.point_mode == rndf_service_pb2.POINT_MODE_PAIRED:
+            mode, points = "paired", self._decode(request.points, "points", (q.shape[0], 3))
+        elif request.point_mode == rndf_service_pb2.POINT_MODE_CLOUD:
+            mode, points = "cloud", self._decode(request.points, "points", ("N", 3))
+        else:
+            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "point_mode: must be PAIRED or CLOUD")
+        d, grad_q, grad_p = self.robot.evaluate(q, points, mode)
+        response = rndf_service_pb2.DistanceResponse(model_id=self.model_id, model_version=self.version)
+        if request.min_over_links:
+            closest = d.argmin(axis=-1)  # (*P,)
+            pick = closest[..., None]
+            d = np.take_along_axis(d, pick, axis=-1)[..., 0]
+            grad_q = np.take_along_axis(grad_q, pick[..., None], axis=-2)[..., 0, :]
+            grad_p = np.take_along_axis(grad_p, pick[..., None], axis=-2)[..., 0, :]
+            response.closest_link.CopyFrom(encode(closest, dtype=_I32))
+        response.distance.CopyFrom(encode(d, dtype=_F32))
+        if request.return_jacobian:
+            response.jacobian.CopyFrom(encode(grad_q, dtype=_F32))
+        if request.return_point_gradient:
+            response.point_gradient.CopyFrom(encode(grad_p, dtype=_F32))
+        return response
+
+    def _collision(
+        self, request: rndf_service_pb2.CheckCollisionRequest
+    ) -> rndf_service_pb2.CheckCollisionResponse:
+        self._model(request.model_id)
+        q = self._q(request.q, request.strict_joint_limits)
+        obstacles = self._decode(request.obstacle_points, "obstacle_points", ("N", 3))
+        if request.safety_margin < 0:
+            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "safety_margin: must be >= 0")
+        b, n, num_links = q.shape[0], obstacles.shape[0], len(self.robot.link_names)
+        if n:
+            d = self.robot.evaluate(q, obstacles, "cloud")[0]  # (B, N, L)
+            flat = d.reshape(b, -1).argmin(axis=1)  # (B,) over (N, L)
+            closest_point, closest_link = np.divmod(flat, num_links)
+            min_distance = d.reshape(b, -1).min(axis=1, initial=np.inf)
+            link_collided = d.min(axis=1) < request.safety_margin  # (B, L)
+        else:
+            closest_point = closest_link = np.full(b, -1)
+            min_distance = np.full(b, np.inf)
+            link_collided = np.zeros((b, num_links), dtype=bool)
+        response = rndf_service_pb2.CheckCollisionResponse(
+            model_id=self.model_id,
+            model_version=self.version,
+            collided=encode(min_distance < request.safety_margin, dtype=_BOOL),
+            min_distance=encode(min_distance, dtype=_F32),
+            closest_link=encode(closest_link, dtype=_I32),
+            closest_point=encode(closest_point, dtype=_I32),
+        )
+        if request.return_link_collided:
+            response.link_collided.CopyFrom(encode(link_collided, dtype=_BOOL))
+        return response
+
+    # --- rndf.v1.RndfService ------------------------------------------------------------------
+
+    def ListModels(self, request, context):
+        self._enter("ListModels", context)
+        return rndf_service_pb2.ListModelsResponse(
+            models=[self.robot.model(self.model_id, self.version)], default_model_id=self.model_id
+        )
+
+    def GetModel(self, request, context):
+        self._enter("GetModel", context)
+        try:
+            self._model(request.model_id)
+        except _Abort as exc:
+            context.abort(exc.code, exc.details)
+        return rndf_service_pb2.GetModelResponse(model=self.robot.model(self.model_id, self.version))
+
+    def Distance(self, request, context):
+        self._enter("Distance", context)
+        try:
+            return self._distance(request)
+        except _Abort as exc:
+            context.abort(exc.code, exc.details)
+
+    def CheckCollision(self, request, context):
+        self._enter("CheckCollision", context)
+        try:
+            return self._collision(request)
+        except _Abort as exc:
+            context.abort(exc.code, exc.details)
+
+    def StreamDistance(
+        self, request_iterator: Iterable[rndf_service_pb2.StreamDistanceRequest], context
+    ) -> Iterator[rndf_service_pb2.StreamDistanceResponse]:
+        self._enter("StreamDistance", context)
+        window: list[rndf_service_pb2.StreamDistanceRequest] = []
+        for request in request_iterator:
+            window.append(request)
+            if len(window) >= self.stream_window:
+                yield from reversed([self._answer(r) for r in window])
+                window = []
+        yield from reversed([self._answer(r) for r in window])
+
+    def _answer(
+        self, request: rndf_service_pb2.StreamDistanceRequest
+    ) -> rndf_service_pb2.StreamDistanceResponse:
+        response = rndf_service_pb2.StreamDistanceResponse(request_id=request.request_id)
+        kind = request.WhichOneof("query")
+        try:
+            if kind == "distance":
+                response.distance.CopyFrom(self._distance(request.distance))
+            elif kind == "check_collision":
+                response.check_collision.CopyFrom(self._collision(request.check_collision))
+            else:
+                raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "query: exactly one must be set")
+        except _Abort as exc:
+            response.error.code = exc.code.value[0]
+            response.error.message = exc.details
+        return response
+
+
+@dataclass
+class FakeRndfServer:
+    """Serves a `FakeRndfService` on ``host`` at a free port while in a ``with`` block.
+
+    Attributes:
+        service: the servicer (for `FakeRndfService.fail`, ``calls``, ...).
+        credentials: serve TLS with these (``grpc.ssl_server_credentials``);
+            None for plaintext.
+        address: ``"127.0.0.1:<port>"`` once started.
+    """
+
+    service: FakeRndfService = field(default_factory=FakeRndfService)
+    credentials: grpc.ServerCredentials | None = None
+    host: str = "127.0.0.1"
+    max_workers: int = 8
+    address: str = ""
+    _server: grpc.Server | None = None
+
+    def start(self) -> FakeRndfServer:
+        server = grpc.server(futures.ThreadPoolExecutor(max_workers=self.max_workers))
+        rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(self.service, server)
+        if self.credentials is None:
+            port = server.add_insecure_port(f"{self.host}:0")
+        else:
+            port = server.add_secure_port(f"{self.host}:0", self.credentials)
+        server.start()
+        self._server, self.address = server, f"{self.host}:{port}"
+        return self
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.stop(grace=None).wait()
+            self._server = None
+
+    def __enter__(self) -> FakeRndfServer:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
