@@ -58,6 +58,7 @@ class TrainConfig:
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int = 0  # torch CPU threads; 0 = torch's default
     max_minutes: float = 0.0  # stop (resumably) after this much training time; 0 = no limit
+    compile: bool = False  # torch.compile the training forward (about 1.3x on CPU here)
     model_id: str = ""  # default: {robot}-{arch}[-k{K}]
     model_version: str = "1.0.0"
 
@@ -203,7 +204,7 @@ def fit(
         state = torch.load(state_path, map_location=device, weights_only=False)
         if state["config"] != config.to_dict():
             changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
-            allowed = {"epochs", "max_minutes", "patience", "threads", "device"}
+            allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile"}
             if set(changed) - allowed:
                 raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                                  "may change")
@@ -237,6 +238,8 @@ def fit(
 
     from tqdm import tqdm
 
+    # The compiled module shares parameters with `network`; checkpoints use `network`.
+    train_forward = torch.compile(network) if config.compile else network
     started = time.perf_counter()
     stop_reason = "epochs"
     network.train()
@@ -254,7 +257,7 @@ def fit(
                    disable=not progress, leave=False, unit="step")
         for step in bar:
             q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
-            mse = torch.mean((network(q, p) - d) ** 2)
+            mse = torch.mean((train_forward(q, p) - d) ** 2)
             loss = torch.sqrt(mse)  # RMSE, the paper's loss
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

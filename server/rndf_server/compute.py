@@ -1,0 +1,309 @@
+"""What the server computes, in pure torch: no gRPC, no threads.
+
+Every query is a *work* object over a flat range of samples, one sample being one
+(configuration, point) pair that the network evaluates in one row:
+
+- ``DistanceWork`` paired: q (B, m), points (B, 3) -> B samples, sample b = (q[b], p[b]).
+- ``DistanceWork`` cloud: q (B, m), points (N, 3) -> B * N samples, sample b * N + n =
+  (q[b], p[n]). q is expanded per point only for the samples of one pass, never for the
+  whole (B, N) grid.
+- ``CollisionWork``: like cloud, but each pass is reduced at once to running minima per
+  configuration, so no (B, N, L) array ever exists.
+
+A work object hands out its inputs for any sample range (``inputs``), takes the network's
+outputs for that range back (``accept``) and, once every sample is accepted, gives its
+result as numpy arrays (``result``). The batcher concatenates ranges of several works of
+one ``Kind`` into one forward pass; ``run`` does the same for a single work in-process.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rndf.networks import DistanceNetwork, distance_and_jacobian
+
+__all__ = [
+    "CollisionResult",
+    "CollisionWork",
+    "DistanceResult",
+    "DistanceWork",
+    "Evaluator",
+    "Kind",
+    "Outputs",
+    "run",
+]
+
+
+class Kind(NamedTuple):
+    """Which derivatives a forward pass computes; works of one kind share passes."""
+
+    wrt_q: bool = False  # dd/dq (K, L, m)
+    wrt_p: bool = False  # dd/dp (K, L, 3)
+
+
+class Outputs(NamedTuple):
+    """One pass's outputs for K samples: d (K, L), dd_dq (K, L, m) | None, dd_dp (K, L, 3) | None."""
+
+    d: Tensor
+    dd_dq: Tensor | None
+    dd_dp: Tensor | None
+
+    def rows(self, start: int, stop: int) -> Outputs:
+        """Rows [start, stop) of every output."""
+        return Outputs(*(None if t is None else t[start:stop] for t in self))
+
+
+def _numpy(t: Tensor) -> np.ndarray:
+    return t.detach().to("cpu").numpy()
+
+
+class Evaluator:
+    """A network with its chunk sizes: ``evaluator(kind, q (K, m), p (K, 3)) -> Outputs``.
+
+    Values run under ``torch.inference_mode`` in chunks of ``chunk_samples``; derivatives
+    through ``rndf.networks.distance_and_jacobian`` (one forward, L reverse passes) in
+    chunks of ``jacobian_chunk_samples``, since they hold about L times the activations.
+    0 picks the defaults for the network's device (``default_chunks``).
+    """
+
+    def __init__(
+        self, network: DistanceNetwork, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0
+    ) -> None:
+        self.network = network
+        self.device = next(network.parameters()).device
+        chunk, jacobian_chunk = default_chunks(self.device)
+        self.chunk_samples = chunk_samples or chunk
+        self.jacobian_chunk_samples = jacobian_chunk_samples or jacobian_chunk
+
+    def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
+        if not (kind.wrt_q or kind.wrt_p):
+            with torch.inference_mode():
+                d = [
+                    self.network(q[i : i + self.chunk_samples], p[i : i + self.chunk_samples])
+                    for i in range(0, q.shape[0], self.chunk_samples)
+                ]
+                return Outputs(_cat(d, q, (self.network.n_links,)), None, None)
+        step = self.jacobian_chunk_samples
+        parts = []
+        with torch.no_grad():  # evaluate only: keep no graph to the parameters
+            for i in range(0, q.shape[0], step):
+                parts.append(
+                    distance_and_jacobian(
+                        self.network, q[i : i + step], p[i : i + step], wrt_q=kind.wrt_q, wrt_p=kind.wrt_p
+                    )
+                )
+        n_links, n_joints = self.network.n_links, self.network.n_joints
+        return Outputs(
+            _cat([r.d for r in parts], q, (n_links,)),
+            _cat([r.dd_dq for r in parts], q, (n_links, n_joints)) if kind.wrt_q else None,
+            _cat([r.dd_dp for r in parts], q, (n_links, 3)) if kind.wrt_p else None,
+        )
+
+
+def _cat(parts: list, like: Tensor, tail: tuple[int, ...]) -> Tensor:
+    if not parts:  # K == 0
+        return like.new_zeros((0, *tail))
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+def default_chunks(device: torch.device) -> tuple[int, int]:
+    """(values, Jacobian) samples per network call: small on CPU, where they stay in cache
+    (FACTS.md 6: 4096-sample chunks beat one 100k call), large on CUDA."""
+    return (8192, 2048) if device.type == "cpu" else (1 << 20, 16384)
+
+
+# ---------------------------------------------------------------------------------------
+# Distance
+
+
+@dataclass(frozen=True)
+class DistanceResult:
+    """Distances with leading axes P = (B,) paired or (B, N) cloud, float32 unless noted.
+
+    distance: (*P, L), or (*P) when min_over_links.
+    closest_link: int32 (*P) when min_over_links, else None.
+    jacobian: dd/dq (*P, L, m), or (*P, m) of the closest link; None unless asked.
+    point_gradient: dd/dp (*P, L, 3), or (*P, 3) of the closest link; None unless asked.
+    """
+
+    distance: np.ndarray
+    closest_link: np.ndarray | None
+    jacobian: np.ndarray | None
+    point_gradient: np.ndarray | None
+
+
+class DistanceWork:
+    """A Distance query as samples.
+
+    Args:
+        q: (B, m) float32 on the network's device.
+        points: (B, 3) when not ``cloud``, else (N, 3); float32, same device.
+        n_links: L, the network's outputs.
+        cloud: every point at every configuration (B * N samples) instead of paired (B).
+        jacobian, point_gradient: also compute dd/dq, dd/dp.
+        min_over_links: keep only the minimum over links, its link and its derivatives.
+    """
+
+    def __init__(
+        self,
+        q: Tensor,
+        points: Tensor,
+        *,
+        n_links: int,
+        cloud: bool,
+        jacobian: bool = False,
+        point_gradient: bool = False,
+        min_over_links: bool = False,
+    ) -> None:
+        n_configs, n_joints = q.shape
+        if not cloud and points.shape[0] != n_configs:
+            raise ValueError(f"paired points must be (B={n_configs}, 3), got {tuple(points.shape)}")
+        self.q, self.points, self.cloud = q, points, cloud
+        self.n_points = points.shape[0]
+        self.batch_shape = (n_configs, self.n_points) if cloud else (n_configs,)
+        self.n_samples = math.prod(self.batch_shape)
+        self.kind = Kind(jacobian, point_gradient)
+        self.min_over_links = min_over_links
+        n = self.n_samples
+        per_link = () if min_over_links else (n_links,)
+        self._distance = np.zeros((n, *per_link), np.float32)
+        self._closest = np.zeros(n, np.int32) if min_over_links else None
+        self._jacobian = np.zeros((n, *per_link, n_joints), np.float32) if jacobian else None
+        self._gradient = np.zeros((n, *per_link, 3), np.float32) if point_gradient else None
+
+    def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
+        """q (k, m), p (k, 3) of samples [start, stop)."""
+        if not self.cloud:
+            return self.q[start:stop], self.points[start:stop]
+        index = torch.arange(start, stop, device=self.q.device)
+        return self.q[index // self.n_points], self.points[index % self.n_points]
+
+    def accept(self, start: int, stop: int, out: Outputs) -> None:
+        """Store the outputs of samples [start, stop): d (k, L), dd_dq (k, L, m), dd_dp (k, L, 3)."""
+        if self.min_over_links:
+            d, link = out.d.min(dim=1)  # (k,), (k,): the first link on ties
+            rows = torch.arange(d.shape[0], device=d.device)
+            self._distance[start:stop] = _numpy(d)
+            self._closest[start:stop] = _numpy(link)
+            if self._jacobian is not None:
+                self._jacobian[start:stop] = _numpy(out.dd_dq[rows, link])  # (k, m)
+            if self._gradient is not None:
+                self._gradient[start:stop] = _numpy(out.dd_dp[rows, link])  # (k, 3)
+            return
+        self._distance[start:stop] = _numpy(out.d)
+        if self._jacobian is not None:
+            self._jacobian[start:stop] = _numpy(out.dd_dq)
+        if self._gradient is not None:
+            self._gradient[start:stop] = _numpy(out.dd_dp)
+
+    def result(self) -> DistanceResult:
+        def shaped(a: np.ndarray | None) -> np.ndarray | None:
+            return None if a is None else a.reshape(*self.batch_shape, *a.shape[1:])
+
+        return DistanceResult(
+            shaped(self._distance), shaped(self._closest), shaped(self._jacobian), shaped(self._gradient)
+        )
+
+
+# ---------------------------------------------------------------------------------------
+# Collision
+
+
+@dataclass(frozen=True)
+class CollisionResult:
+    """Per configuration, minima over every link and every obstacle point.
+
+    collided: bool (B,), min_distance < safety_margin.
+    min_distance: float32 (B,), metres; +inf without obstacle points.
+    closest_link, closest_point: int32 (B,); -1 without obstacle points.
+    link_collided: bool (B, L) or None (unless asked).
+    """
+
+    collided: np.ndarray
+    min_distance: np.ndarray
+    closest_link: np.ndarray
+    closest_point: np.ndarray
+    link_collided: np.ndarray | None
+
+
+class CollisionWork:
+    """A CheckCollision query as B * N samples, reduced pass by pass.
+
+    Args:
+        q: (B, m) float32 on the network's device.
+        obstacles: (N, 3) float32, same device; N may be 0.
+        safety_margin: metres, >= 0; collided means min distance < margin.
+        n_links: L.
+        link_collided: also track each link's minimum over the points.
+    """
+
+    kind = Kind(False, False)
+
+    def __init__(
+        self, q: Tensor, obstacles: Tensor, *, safety_margin: float, n_links: int, link_collided: bool = False
+    ) -> None:
+        self.q, self.obstacles, self.safety_margin = q, obstacles, float(safety_margin)
+        n_configs, self.n_points = q.shape[0], obstacles.shape[0]
+        self.n_samples = n_configs * self.n_points
+        self._min = np.full(n_configs, np.inf, np.float32)
+        self._link = np.full(n_configs, -1, np.int32)
+        self._point = np.full(n_configs, -1, np.int32)
+        self._link_min = np.full((n_configs, n_links), np.inf, np.float32) if link_collided else None
+
+    def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
+        index = torch.arange(start, stop, device=self.q.device)
+        return self.q[index // self.n_points], self.obstacles[index % self.n_points]
+
+    def accept(self, start: int, stop: int, out: Outputs) -> None:
+        """Fold d (k, L) of samples [start, stop) into the running minima of their configurations."""
+        n = self.n_points
+        d = out.d
+        first, last = start // n, (stop - 1) // n + 1  # configurations [first, last) are touched
+        span = (last - first) * n
+        d_point, link = d.min(dim=1)  # (k,) over links, first link on ties
+        # Lay the samples out on a (configs, N) grid padded with +inf, so that one min over
+        # the point axis gives each configuration's closest point (the first on ties).
+        grid = d.new_full((span,), math.inf)
+        grid[start - first * n : stop - first * n] = d_point
+        grid_link = link.new_zeros(span)
+        grid_link[start - first * n : stop - first * n] = link
+        best, point = grid.view(-1, n).min(dim=1)  # (c,), (c,)
+        best_link = grid_link.view(-1, n).gather(1, point[:, None])[:, 0]
+        best, point, best_link = _numpy(best), _numpy(point), _numpy(best_link)
+        better = best < self._min[first:last]  # strict: earlier points win ties
+        self._min[first:last] = np.where(better, best, self._min[first:last])
+        self._point[first:last] = np.where(better, point, self._point[first:last])
+        self._link[first:last] = np.where(better, best_link, self._link[first:last])
+        if self._link_min is not None:
+            rows = torch.arange(start, stop, device=d.device) // n - first
+            link_min = d.new_full((last - first, d.shape[1]), math.inf)
+            link_min.scatter_reduce_(0, rows[:, None].expand_as(d), d, reduce="amin")
+            self._link_min[first:last] = np.minimum(self._link_min[first:last], _numpy(link_min))
+
+    def result(self) -> CollisionResult:
+        margin = self.safety_margin
+        return CollisionResult(
+            collided=self._min < margin,
+            min_distance=self._min,
+            closest_link=self._link,
+            closest_point=self._point,
+            link_collided=None if self._link_min is None else self._link_min < margin,
+        )
+
+
+# ---------------------------------------------------------------------------------------
+
+
+def run(work: DistanceWork | CollisionWork, evaluator: Evaluator, max_samples: int = 65536):
+    """Compute ``work`` alone, in passes of at most ``max_samples``; returns its result."""
+    for start in range(0, work.n_samples, max_samples):
+        stop = min(start + max_samples, work.n_samples)
+        q, p = work.inputs(start, stop)
+        work.accept(start, stop, evaluator(work.kind, q, p))
+    return work.result()

@@ -1,0 +1,292 @@
+"""Server settings: one frozen dataclass, filled from CLI flags, then RNDF_* environment
+variables, then the defaults below.
+
+Every field ``some_name`` has the flag ``--some-name`` and the variable
+``RNDF_SOME_NAME``; a flag beats the variable, which beats the default. Bearer tokens
+have no flag (a flag would show in ``ps``): ``RNDF_AUTH_TOKENS`` (comma-separated) or a
+file of one token per line (``--auth-token-file``).
+
+    >>> config = config_from_args(["--address", "0.0.0.0:50051"], environ={})
+    >>> config.max_batch_samples
+    65536
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.resources
+import os
+import re
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rndf_server.errors import StartupError
+
+__all__ = ["ServerConfig", "build_parser", "bundled_model_dir", "config_from_args"]
+
+_ENV_PREFIX = "RNDF_"
+
+
+def _opt(default: Any, help_text: str, **kwargs: Any) -> Any:
+    """A dataclass field with its default and the help its flag shows."""
+    return field(default=default, metadata=_help(help_text), **kwargs)
+
+
+def _help(text: str) -> dict[str, str]:
+    return {"help": text}
+
+
+def bundled_model_dir() -> Path:
+    """The models shipped inside the installed ``rndf`` package (``rndf/models/``)."""
+    return Path(str(importlib.resources.files("rndf") / "models"))
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    """Everything ``run_server`` needs. Sizes count samples: one (q, point) pair is one
+    sample, so a paired request has B samples and a cloud or collision request B * N."""
+
+    # --- network
+    address: str = _opt("127.0.0.1:50051", "host:port to listen on; port 0 picks a free port")
+    grpc_threads: int = _opt(
+        64,
+        "gRPC handler threads; they only decode, wait and encode, and "
+        "each open StreamDistance call holds one",
+    )
+    max_message_bytes: int = _opt(
+        64 * 2**20,
+        "largest request or response message, both ways (gRPC's default of 4 MiB holds only ~130k points)",
+    )
+    max_connection_age_s: float = _opt(
+        300.0, "close connections after this long so that clients re-resolve and rebalance; 0 = never"
+    )
+    # --- models
+    model_dir: Path | None = field(
+        default=None,
+        metadata=_help(
+            "directory of *.safetensors checkpoints; default: the models bundled in the rndf package"
+        ),
+    )
+    default_model: str = _opt(
+        "", "model used when a request leaves model_id empty; default: the first model by id"
+    )
+    require_models: bool = _opt(False, "fail to start unless at least one model loads")
+    device: str = _opt("auto", "auto | cpu | cuda | cuda:N (auto: cuda when available)")
+    torch_threads: int = _opt(
+        0,
+        "torch intra-op threads; 0 = torch's default (all cores). Set it "
+        "when several servers share a machine",
+    )
+    # --- batching and limits (always on)
+    max_batch_samples: int = _opt(65536, "samples per forward pass; a batch closes when full")
+    max_delay_us: int = _opt(
+        500, "how long a batch waits for more requests after its first arrives, microseconds"
+    )
+    chunk_samples: int = _opt(
+        0,
+        "samples per network call inside a pass; 0 = auto (8192 on CPU, "
+        "where small chunks stay in cache; the whole pass on CUDA)",
+    )
+    jacobian_chunk_samples: int = _opt(
+        0,
+        "the same for Jacobian passes, which hold about L times "
+        "the activations; 0 = auto (2048 CPU, 16384 CUDA)",
+    )
+    max_queue_samples: int = _opt(4 * 2**20, "samples waiting per model before RESOURCE_EXHAUSTED")
+    max_queue_requests: int = _opt(4096, "requests waiting per model before RESOURCE_EXHAUSTED")
+    max_request_samples: int = _opt(2**20, "largest request, samples (B or B * N)")
+    strict_joint_limits: bool = _opt(
+        False, "reject every q outside the joint limits, whatever the request's strict_joint_limits says"
+    )
+    # --- lifecycle
+    grace_s: float = _opt(
+        10.0,
+        "on SIGTERM, how long in-flight requests get to finish "
+        "(keep it under Kubernetes' terminationGracePeriodSeconds, 30 s)",
+    )
+    # --- observability
+    metrics_port: int = _opt(
+        0,
+        "Prometheus /metrics port; 0 = off. Off by default: 9090 is "
+        "Prometheus' own port, and several servers per machine would "
+        "collide on any fixed default",
+    )
+    metrics_host: str = _opt("", "metrics bind address; default: the host of --address")
+    log_format: str = _opt("text", "text | json (one JSON object per line)")
+    log_level: str = _opt("INFO", "DEBUG | INFO | WARNING | ERROR")
+    # --- security
+    tls_cert: Path | None = field(
+        default=None, metadata=_help("PEM certificate chain; with --tls-key enables TLS")
+    )
+    tls_key: Path | None = field(default=None, metadata=_help("PEM private key of --tls-cert"))
+    tls_client_ca: Path | None = field(
+        default=None,
+        metadata=_help("PEM CA bundle; when set, clients must present a certificate it signed (mTLS)"),
+    )
+    auth_token_file: Path | None = field(
+        default=None, metadata=_help("file of accepted bearer tokens, one per line")
+    )
+    auth_tokens: tuple[str, ...] = field(
+        default=(),
+        metadata=_help("accepted bearer tokens (RNDF_AUTH_TOKENS, comma-separated; no flag)"),
+        repr=False,
+    )
+
+    def __post_init__(self) -> None:
+        positive = (
+            "grpc_threads",
+            "max_message_bytes",
+            "max_batch_samples",
+            "max_queue_samples",
+            "max_queue_requests",
+            "max_request_samples",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise StartupError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in (
+            "max_delay_us",
+            "torch_threads",
+            "chunk_samples",
+            "jacobian_chunk_samples",
+            "grace_s",
+            "max_connection_age_s",
+        ):
+            if getattr(self, name) < 0:
+                raise StartupError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 <= self.metrics_port <= 65535:
+            raise StartupError(f"metrics_port must be in [0, 65535], got {self.metrics_port}")
+        if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device):
+            raise StartupError(f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+        if self.log_format not in ("text", "json"):
+            raise StartupError(f"log_format must be text or json, got {self.log_format!r}")
+        if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+            raise StartupError(f"log_level must be DEBUG, INFO, WARNING or ERROR, got {self.log_level!r}")
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise StartupError("tls_cert and tls_key must be given together")
+        if self.tls_client_ca is not None and self.tls_cert is None:
+            raise StartupError("tls_client_ca (mTLS) needs tls_cert and tls_key")
+        if any(not t or any(c.isspace() for c in t) for t in self.auth_tokens):
+            raise StartupError("auth tokens must be non-empty and contain no whitespace")
+
+    @property
+    def host(self) -> str:
+        """The host part of ``address`` (brackets of an IPv6 literal kept)."""
+        return self.address.rsplit(":", 1)[0]
+
+    @property
+    def resolved_model_dir(self) -> Path:
+        return self.model_dir if self.model_dir is not None else bundled_model_dir()
+
+    def tokens(self) -> frozenset[str]:
+        """Accepted bearer tokens: ``auth_tokens`` plus the lines of ``auth_token_file``."""
+        tokens = set(self.auth_tokens)
+        if self.auth_token_file is not None:
+            try:
+                text = self.auth_token_file.read_text()
+            except OSError as exc:
+                raise StartupError(f"cannot read auth_token_file {self.auth_token_file}: {exc}") from exc
+            lines = [line.strip() for line in text.splitlines()]
+            tokens.update(line for line in lines if line and not line.startswith("#"))
+            if not tokens:
+                raise StartupError(f"auth_token_file {self.auth_token_file} holds no token")
+        return frozenset(tokens)
+
+    def public_dict(self) -> dict[str, Any]:
+        """Every setting, JSON-safe, tokens left out (for the startup log)."""
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name == "auth_tokens":
+                out[f.name] = f"<{len(self.auth_tokens)} tokens>"
+                continue
+            value = getattr(self, f.name)
+            out[f.name] = str(value) if isinstance(value, Path) else value
+        return out
+
+
+# ---------------------------------------------------------------------------------------
+# Flags and environment variables
+
+
+def _base_type(hint: Any) -> type:
+    """``int`` for ``int``, ``Path`` for ``Path | None``, ``tuple`` for ``tuple[str, ...]``."""
+    if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union:
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        hint = args[0]
+    return typing.get_origin(hint) or hint
+
+
+def _parse_bool(text: str, name: str) -> bool:
+    lowered = text.strip().lower()
+    if lowered in ("1", "true", "yes", "on"):
+        return True
+    if lowered in ("0", "false", "no", "off", ""):
+        return False
+    raise StartupError(f"{name} must be a boolean (1/0, true/false), got {text!r}")
+
+
+def _from_env(name: str, kind: type, text: str) -> Any:
+    env = _ENV_PREFIX + name.upper()
+    if kind is bool:
+        return _parse_bool(text, env)
+    if kind is tuple:
+        return tuple(t.strip() for t in text.split(",") if t.strip())
+    if kind is Path:
+        return Path(text) if text else None
+    try:
+        return kind(text)
+    except ValueError as exc:
+        raise StartupError(f"{env} must be {kind.__name__}, got {text!r}") from exc
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``rndf-server`` argument parser: one flag per ServerConfig field but auth_tokens.
+
+    Flags have no argparse defaults (they are None when not given), so that
+    ``config_from_args`` can tell a flag from an environment variable.
+    """
+    parser = argparse.ArgumentParser(
+        prog="rndf-server",
+        description="Serve robot neural distance functions over gRPC (rndf.v1.RndfService). "
+        f"Every flag --some-name can also be set as {_ENV_PREFIX}SOME_NAME.",
+    )
+    hints = typing.get_type_hints(ServerConfig)
+    for f in dataclasses.fields(ServerConfig):
+        if f.name == "auth_tokens":
+            continue
+        kind = _base_type(hints[f.name])
+        flag = "--" + f.name.replace("_", "-")
+        default = "bundled rndf/models" if f.name == "model_dir" else f.default
+        help_text = f"{f.metadata['help']} (default: {default}; env {_ENV_PREFIX}{f.name.upper()})"
+        if kind is bool:
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=None, help=help_text)
+        else:
+            parser.add_argument(flag, type=kind, default=None, help=help_text, metavar=f.name.upper())
+    return parser
+
+
+def config_from_args(
+    argv: Sequence[str] | None = None, environ: Mapping[str, str] | None = None
+) -> ServerConfig:
+    """Parse ``argv`` (default sys.argv[1:]) over ``environ`` (default os.environ).
+
+    Raises:
+        SystemExit: bad flags (argparse's usage error, exit code 2).
+        StartupError: a bad environment variable or an inconsistent combination.
+    """
+    environ = os.environ if environ is None else environ
+    args = vars(build_parser().parse_args(argv))
+    hints = typing.get_type_hints(ServerConfig)
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(ServerConfig):
+        env_text = environ.get(_ENV_PREFIX + f.name.upper())
+        if args.get(f.name) is not None:
+            values[f.name] = args[f.name]
+        elif env_text is not None:
+            values[f.name] = _from_env(f.name, _base_type(hints[f.name]), env_text)
+    return ServerConfig(**values)

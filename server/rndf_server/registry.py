@@ -1,0 +1,192 @@
+"""The models a server holds: every ``*.safetensors`` checkpoint of one directory.
+
+A checkpoint that fails to load is logged with its error and skipped, so one bad file
+does not take the others down; two files claiming one model id stop the start, since
+either choice could serve the wrong model. Pure: knows nothing of gRPC.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
+from rndf.networks import DistanceNetwork
+from rndf_server.errors import NotFound, StartupError
+
+__all__ = ["ModelRegistry", "ServedModel", "resolve_device"]
+
+logger = logging.getLogger(__name__)
+
+JOINT_TYPES = ("revolute", "continuous", "prismatic")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` -> cuda:N when available, else cpu; ``cuda`` without a GPU is a StartupError."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(name)
+    if device.type != "cuda":
+        return device
+    if not torch.cuda.is_available():
+        raise StartupError(f"device {name!r} asked for, but torch sees no CUDA device")
+    index = torch.cuda.current_device() if device.index is None else device.index
+    if index >= torch.cuda.device_count():
+        count = torch.cuda.device_count()
+        raise StartupError(f"device {name!r} asked for, but torch sees {count} CUDA devices")
+    return torch.device("cuda", index)  # with its index, so that logs and Model.device say "cuda:0"
+
+
+def _joint_types(robot: RobotInfo) -> tuple[str, ...]:
+    """Per joint of ``robot.joint_names``: "revolute", "continuous", "prismatic" or "" when
+    unknown. RobotInfo records no types, so they are read from the URDF text when present."""
+    types: dict[str, str] = {}
+    if robot.urdf_text:
+        try:
+            root = ET.fromstring(robot.urdf_text)
+            types = {j.get("name", ""): j.get("type", "") for j in root.iter("joint")}
+        except ET.ParseError as exc:
+            logger.warning("robot %s: URDF text does not parse (%s); joint types unknown", robot.name, exc)
+    return tuple(t if (t := types.get(name, "")) in JOINT_TYPES else "" for name in robot.joint_names)
+
+
+@dataclass(frozen=True, eq=False)
+class ServedModel:
+    """One loaded checkpoint, ready to evaluate.
+
+    Attributes:
+        id, version: the checkpoint's model_id and model_version.
+        network: the network in eval mode on ``device``, float32.
+        robot: joint names (m,), joint limits (m, 2), link names (L,).
+        joint_types: (m,) "revolute" | "continuous" | "prismatic" | "" (unknown).
+        lower, upper: (m,) float64 limits to check strictly; -inf/+inf where the joint has
+            none (continuous joints, non-finite limits).
+    """
+
+    id: str
+    version: str
+    network: DistanceNetwork
+    robot: RobotInfo
+    joint_types: tuple[str, ...]
+    device: torch.device
+    checkpoint: Checkpoint = field(repr=False)
+    lower: np.ndarray = field(repr=False)
+    upper: np.ndarray = field(repr=False)
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: Checkpoint, device: torch.device) -> ServedModel:
+        robot = checkpoint.robot
+        joint_types = _joint_types(robot)
+        limits = np.array(robot.joint_limits, dtype=np.float64).reshape(-1, 2)
+        unlimited = np.array([t == "continuous" for t in joint_types], dtype=bool)
+        lower = np.where(unlimited | ~np.isfinite(limits[:, 0]), -np.inf, limits[:, 0])
+        upper = np.where(unlimited | ~np.isfinite(limits[:, 1]), np.inf, limits[:, 1])
+        return cls(
+            id=checkpoint.model_id,
+            version=checkpoint.model_version,
+            network=checkpoint.network,
+            robot=robot,
+            joint_types=joint_types,
+            device=device,
+            checkpoint=checkpoint,
+            lower=lower,
+            upper=upper,
+        )
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.robot.joint_names)
+
+    @property
+    def n_links(self) -> int:
+        return len(self.robot.link_names)
+
+    @property
+    def architecture(self) -> str:
+        return self.network.config.arch
+
+    @property
+    def evaluation(self) -> Mapping[str, Any]:
+        return self.checkpoint.evaluation
+
+    def has_limits(self, joint: int) -> bool:
+        return math.isfinite(self.lower[joint]) and math.isfinite(self.upper[joint])
+
+
+class ModelRegistry(Mapping[str, ServedModel]):
+    """Loaded models by id (iterates in id order), and the default model's id."""
+
+    def __init__(self, models: Mapping[str, ServedModel], default_id: str = "") -> None:
+        self._models = dict(sorted(models.items()))
+        if default_id and default_id not in self._models:
+            raise StartupError(
+                f"default model {default_id!r} is not loaded; loaded: {sorted(self._models) or 'none'}"
+            )
+        self.default_id = default_id or next(iter(self._models), "")
+
+    def __getitem__(self, model_id: str) -> ServedModel:
+        return self._models[model_id]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._models)
+
+    def __len__(self) -> int:
+        return len(self._models)
+
+    def resolve(self, model_id: str) -> ServedModel:
+        """The model ``model_id``, or the default one for "". Raises NotFound."""
+        if not self._models:
+            raise NotFound("model_id: this server has no model loaded")
+        key = model_id or self.default_id
+        try:
+            return self._models[key]
+        except KeyError:
+            raise NotFound(
+                f"model_id: unknown model {model_id!r}; loaded: {', '.join(self._models)}"
+            ) from None
+
+    @classmethod
+    def load(cls, directory: Path, *, device: torch.device, default_id: str = "") -> ModelRegistry:
+        """Load every ``directory/*.safetensors``, skipping (and logging) the bad ones."""
+        models: dict[str, ServedModel] = {}
+        if not directory.is_dir():
+            logger.warning("model directory %s does not exist: serving no models", directory)
+            return cls(models, default_id)
+        paths = sorted(directory.glob("*.safetensors"))
+        for path in paths:
+            try:
+                checkpoint = load_checkpoint(path, device=device, dtype=torch.float32)
+            except CheckpointError as exc:
+                logger.error("skipping checkpoint %s: %s", path, exc)
+                continue
+            model = ServedModel.from_checkpoint(checkpoint, device)
+            if model.id in models:
+                other = models[model.id].checkpoint.path
+                raise StartupError(f"model id {model.id!r} is claimed by both {other} and {path}")
+            models[model.id] = model
+            logger.info(
+                "loaded model %s version %s (%s, %d joints, %d links) from %s on %s",
+                model.id,
+                model.version,
+                model.architecture,
+                model.n_joints,
+                model.n_links,
+                path,
+                device,
+            )
+        if not models:
+            logger.warning(
+                "no model loaded from %s (%d checkpoint files): serving no models; ListModels "
+                "is empty and every Distance call answers NOT_FOUND",
+                directory,
+                len(paths),
+            )
+        return cls(models, default_id)

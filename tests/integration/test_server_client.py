@@ -1,0 +1,64 @@
+"""The real client SDK against the real server: the two halves of the contract agree."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+import torch
+
+from rndf.checkpoint import load_checkpoint
+from rndf_client import AsyncDistanceClient, DistanceClient, InvalidArgument, NotFound, Unauthenticated
+from rndf_server.app import run_server
+from rndf_server.config import ServerConfig
+from rndf_server.testing import make_checkpoint
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("sdk-models")
+    path = make_checkpoint(directory / "arm.safetensors", model_id="arm", weight_gain=1.5)
+    config = ServerConfig(address="127.0.0.1:0", model_dir=directory, torch_threads=1, auth_tokens=("t0k",))
+    with run_server(config) as server:
+        yield server, load_checkpoint(path).network
+
+
+def test_sync_client_round_trip(served):
+    server, network = served
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-2, 2, (3, 7)).astype(np.float32)
+    points = rng.uniform(-1, 1, (5, 3)).astype(np.float32)
+    with DistanceClient(server.address, token="t0k", timeout=30) as client:
+        model = client.get_model()
+        assert model.id == "arm" and len(model.joint_names) == 7 and len(model.link_names) == 8
+        result = client.distance(q, points, mode="cloud", jacobian=True)
+        with torch.no_grad():
+            want = network(torch.from_numpy(q).repeat_interleave(5, 0), torch.from_numpy(points).repeat(3, 1))
+        np.testing.assert_allclose(result.d, want.numpy().reshape(3, 5, 8), atol=1e-6, rtol=0)
+        assert result.jacobian.shape == (3, 5, 8, 7)
+        collision = client.check_collision(q, points, safety_margin=0.05, link_collided=True)
+        assert collision.collided.shape == (3,) and collision.link_collided.shape == (3, 8)
+        with client.stream() as stream:
+            futures = [stream.distance(q, points[:3], mode="paired", min_over_links=True) for _ in range(4)]
+            bad = stream.distance(q[:, :6], points[:3], mode="paired")
+            answers = [f.result(timeout=30) for f in futures]
+            with pytest.raises(InvalidArgument, match=r"distance\.q"):
+                bad.result(timeout=30)
+        assert all(a.closest_link.shape == (3,) for a in answers)
+        with pytest.raises(NotFound):
+            client.get_model("ghost")
+    with DistanceClient(server.address, timeout=10) as anonymous, pytest.raises(Unauthenticated):
+        anonymous.list_models()
+
+
+def test_async_client_round_trip(served):
+    server, _ = served
+
+    async def run():
+        async with AsyncDistanceClient(server.address, token="t0k", timeout=30) as client:
+            q = np.zeros((2, 7), np.float32)
+            results = await asyncio.gather(*(client.distance(q, np.full((2, 3), 0.1 * i)) for i in range(8)))
+            return [r.d.shape for r in results]
+
+    assert asyncio.run(run()) == [(2, 8)] * 8

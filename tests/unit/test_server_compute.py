@@ -1,0 +1,131 @@
+"""Server compute against the network called directly: paired, cloud, derivatives,
+min over links, collision minima, at chunk and pass sizes that split every query."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rndf.networks import NetworkConfig, build_network, distance_and_jacobian
+from rndf_server import compute
+
+B, N, M, L = 5, 11, 7, 8
+
+
+@pytest.fixture(scope="module")
+def network():
+    torch.manual_seed(0)
+    net = build_network(NetworkConfig("rndf", M, L, k=32)).eval()
+    with torch.no_grad():  # larger weights: distances that vary, closest links that change
+        for name, parameter in net.named_parameters():
+            if name.endswith("weight"):
+                parameter.mul_(1.5)
+    return net
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    g = torch.Generator().manual_seed(1)
+    q = (torch.rand(B, M, generator=g) * 2 - 1) * 2.5  # (B, m)
+    points = torch.rand(N, 3, generator=g) * 2 - 1  # (N, 3)
+    return q, points
+
+
+def reference(net, q, p):
+    """d (K, L), dd_dq (K, L, m), dd_dp (K, L, 3) for paired rows, as numpy."""
+    with torch.no_grad():
+        r = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
+    return r.d.numpy(), r.dd_dq.numpy(), r.dd_dp.numpy()
+
+
+# chunk 7 and pass 13 do not divide B * N = 55: every boundary case is met
+EVALUATOR_ARGS = {"chunk_samples": 7, "jacobian_chunk_samples": 5}
+
+
+@pytest.mark.parametrize("cloud", [False, True])
+@pytest.mark.parametrize("min_over_links", [False, True])
+def test_distance_work_matches_the_network(network, inputs, cloud, min_over_links):
+    q, points = inputs
+    if not cloud:
+        points = points[:B]
+    evaluator = compute.Evaluator(network, **EVALUATOR_ARGS)
+    work = compute.DistanceWork(
+        q, points, n_links=L, cloud=cloud, jacobian=True, point_gradient=True, min_over_links=min_over_links
+    )
+    result = compute.run(work, evaluator, max_samples=13)
+    qq, pp = (q.repeat_interleave(N, 0), points.repeat(B, 1)) if cloud else (q, points)
+    d, dd_dq, dd_dp = reference(network, qq, pp)
+    lead = (B, N) if cloud else (B,)
+    if min_over_links:
+        link = d.argmin(1)
+        rows = np.arange(len(d))
+        d, dd_dq, dd_dp = d[rows, link], dd_dq[rows, link], dd_dp[rows, link]
+        np.testing.assert_array_equal(result.closest_link, link.reshape(lead))
+        assert result.closest_link.dtype == np.int32
+    else:
+        assert result.closest_link is None
+    np.testing.assert_allclose(result.distance, d.reshape(*lead, *d.shape[1:]), atol=1e-6)
+    np.testing.assert_allclose(result.jacobian, dd_dq.reshape(*lead, *dd_dq.shape[1:]), atol=1e-5)
+    np.testing.assert_allclose(result.point_gradient, dd_dp.reshape(*lead, *dd_dp.shape[1:]), atol=1e-5)
+    assert result.distance.dtype == np.float32
+
+
+def test_values_only_work_skips_derivatives(network, inputs):
+    q, points = inputs
+    result = compute.run(
+        compute.DistanceWork(q, points, n_links=L, cloud=True),
+        compute.Evaluator(network, **EVALUATOR_ARGS),
+        max_samples=13,
+    )
+    assert result.jacobian is None and result.point_gradient is None
+    assert result.distance.shape == (B, N, L)
+
+
+@pytest.mark.parametrize("margin", [0.0, 0.3])
+def test_collision_minima_match_brute_force(network, inputs, margin):
+    q, points = inputs
+    work = compute.CollisionWork(q, points, safety_margin=margin, n_links=L, link_collided=True)
+    result = compute.run(work, compute.Evaluator(network, **EVALUATOR_ARGS), max_samples=13)
+    with torch.no_grad():
+        d = network(q.repeat_interleave(N, 0), points.repeat(B, 1)).reshape(B, N, L).numpy()
+    flat = d.reshape(B, N * L).argmin(1)  # first (point, link) in row-major order
+    np.testing.assert_allclose(result.min_distance, d.min(axis=(1, 2)), atol=1e-6)
+    np.testing.assert_array_equal(result.closest_point, flat // L)
+    np.testing.assert_array_equal(result.closest_link, flat % L)
+    np.testing.assert_array_equal(result.collided, d.min(axis=(1, 2)) < margin)
+    np.testing.assert_array_equal(result.link_collided, d.min(axis=1) < margin)
+    assert len(set(result.closest_link.tolist())) > 1  # the test network is not degenerate
+
+
+def test_collision_without_points_collides_nowhere(network, inputs):
+    q, _ = inputs
+    work = compute.CollisionWork(q, torch.zeros(0, 3), safety_margin=0.1, n_links=L, link_collided=True)
+    assert work.n_samples == 0
+    result = work.result()
+    assert np.isinf(result.min_distance).all() and (result.min_distance > 0).all()
+    assert (result.closest_link == -1).all() and (result.closest_point == -1).all()
+    assert not result.collided.any() and not result.link_collided.any()
+    assert result.link_collided.shape == (B, L)
+
+
+def test_empty_distance_queries_have_their_shapes(network, inputs):
+    q, points = inputs
+    result = compute.DistanceWork(q[:0], points, n_links=L, cloud=True, jacobian=True).result()
+    assert result.distance.shape == (0, N, L) and result.jacobian.shape == (0, N, L, M)
+    result = compute.DistanceWork(q, points[:0], n_links=L, cloud=True, min_over_links=True).result()
+    assert result.distance.shape == (B, 0) and result.closest_link.shape == (B, 0)
+
+
+def test_cloud_inputs_expand_only_the_requested_range(inputs):
+    q, points = inputs
+    work = compute.DistanceWork(q, points, n_links=L, cloud=True)
+    q_rows, p_rows = work.inputs(N - 2, N + 3)  # the last 2 points of config 0, first 3 of config 1
+    torch.testing.assert_close(q_rows, torch.stack([q[0], q[0], q[1], q[1], q[1]]))
+    torch.testing.assert_close(p_rows, points[[N - 2, N - 1, 0, 1, 2]])
+
+
+def test_paired_points_must_match_configurations(inputs):
+    q, points = inputs
+    with pytest.raises(ValueError, match="paired points"):
+        compute.DistanceWork(q, points, n_links=L, cloud=False)
