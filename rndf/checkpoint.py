@@ -38,6 +38,7 @@ __all__ = [
     "CheckpointError",
     "RobotInfo",
     "load_checkpoint",
+    "record_evaluation",
     "save_checkpoint",
 ]
 
@@ -260,3 +261,21 @@ def load_checkpoint(
         created=str(metadata.get("created", "")),
         path=path,
     )
+
+
+def record_evaluation(path: str | os.PathLike, evaluation: dict[str, Any]) -> None:
+    """Replace the ``evaluation`` record in a checkpoint's metadata (atomically).
+
+    The record is what the server reports as the model's accuracy; by convention its
+    figures are in metres (keys ending in ``_m``), plus ``accuracy``, ``num_samples``
+    and ``dataset`` (the evaluation set's manifest sha256).
+    """
+    from safetensors.torch import load_file, save_file
+
+    path = Path(path)
+    metadata = read_metadata(path)
+    load_checkpoint(path)  # refuse to touch a checkpoint that does not validate
+    metadata["evaluation"] = evaluation
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(load_file(str(path)), str(tmp), metadata={_METADATA_KEY: json.dumps(metadata)})
+    os.replace(tmp, path)

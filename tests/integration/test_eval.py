@@ -169,3 +169,28 @@ def test_training_data_is_flagged(tiny_data, model, tmp_path, capsys):
         assert text in capsys.readouterr().out
         report = json.loads((tmp_path / f"t{i}-eval" / "report.json").read_text())
         assert report["dataset"]["held_out"] is held_out
+
+
+def test_record_writes_served_accuracy(tiny_data, model, tmp_path):
+    import shutil
+
+    from rndf_server import ServerConfig, run_server
+    from rndf_client import DistanceClient
+
+    recorded = tmp_path / "models" / "m.safetensors"
+    recorded.parent.mkdir()
+    shutil.copy(model, recorded)
+    assert main(["eval", "--model", str(recorded), "--data", str(tiny_data), "--out",
+                 str(tmp_path / "ev"), "--iso-configs", "0", "--jacobian-samples", "0", "--record",
+                 *FAST]) == 0
+    report = json.loads((tmp_path / "ev" / "report.json").read_text())
+    evaluation = load_checkpoint(recorded).evaluation
+    assert evaluation["rmse_m"] == pytest.approx(report["distance"]["pooled"]["rmse_mm"] * 1e-3)
+    assert evaluation["num_samples"] == 12 * 32
+    config = ServerConfig(address="127.0.0.1:0", model_dir=recorded.parent, torch_threads=1)
+    with run_server(config) as server, DistanceClient(f"127.0.0.1:{server.port}") as client:
+        accuracy = client.get_model().accuracy
+    assert accuracy.rmse == pytest.approx(evaluation["rmse_m"])
+    assert accuracy.num_samples == 12 * 32
+    assert accuracy.extra["lbr_iiwa_link_7_rmse_close_m"] == pytest.approx(
+        evaluation["lbr_iiwa_link_7_rmse_close_m"])

@@ -119,8 +119,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from rndf.checkpoint import record_evaluation
     from rndf_training.evaluate import (
         EvalConfig,
+        checkpoint_record,
         default_out_dir,
         evaluate_checkpoint,
         report_markdown,
@@ -145,6 +147,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         print(report_markdown(evaluation.results))
     for path in paths.values():
         print(f"wrote {path}")
+    if args.record:
+        record_evaluation(args.model, checkpoint_record(evaluation.results))
+        print(f"recorded the figures in {args.model}")
     return 0
 
 
@@ -228,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--robot", default=None,
                     help="robot preset or URDF for meshes and ground truth (default: the model's)")
     ev.add_argument("--json", action="store_true", help="print report.json instead of markdown")
+    ev.add_argument("--record", action="store_true",
+                    help="write the figures (metres) into the checkpoint; the server reports them")
     ev.set_defaults(run=_cmd_eval)
 
     check = sub.add_parser("check-gt", help="check FK and ground truth against PyBullet, "

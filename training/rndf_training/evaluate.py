@@ -925,6 +925,31 @@ def _json_safe(obj: Any) -> Any:
     return obj
 
 
+def checkpoint_record(results: dict[str, Any]) -> dict[str, Any]:
+    """The compact accuracy record (metres) stored in a checkpoint and served by GetModel."""
+    distance = results["distance"]
+    mm = 1e-3
+
+    def metres(x: float | None) -> float | None:
+        return None if x is None else x * mm
+
+    record = {
+        "rmse_m": metres(distance["pooled"]["rmse_mm"]),
+        "rmse_close_m": metres(distance["mean_of_links"]["rmse_close_mm"]),
+        "rmse_far_m": metres(distance["mean_of_links"]["rmse_far_mm"]),
+        "max_abs_error_m": metres(distance["max_abs_error_mm"]),
+        "accuracy": distance["mean_of_links"]["accuracy"],
+        "num_samples": results["dataset"]["n_samples"],
+        "dataset": results["dataset"]["manifest_sha256"],
+        "dataset_seed": results["dataset"]["seed"],
+        "close_threshold_m": distance["close_threshold_mm"] * mm,
+        "evaluated": results["created"],
+    }
+    for row in distance["per_link"]:
+        record[f"{row['link']}_rmse_close_m"] = metres(row["rmse_close_mm"])
+    return record
+
+
 def default_out_dir(model: str | os.PathLike) -> Path:
     """``<model dir>/<model stem>-eval``."""
     model = Path(model)
