@@ -174,8 +174,8 @@ def test_training_data_is_flagged(tiny_data, model, tmp_path, capsys):
 def test_record_writes_served_accuracy(tiny_data, model, tmp_path):
     import shutil
 
-    from rndf_server import ServerConfig, run_server
     from rndf_client import DistanceClient
+    from rndf_server import ServerConfig, run_server
 
     recorded = tmp_path / "models" / "m.safetensors"
     recorded.parent.mkdir()
