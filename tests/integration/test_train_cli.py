@@ -66,3 +66,14 @@ def test_fit_is_deterministic(tiny_data, tmp_path):
 def test_fit_bad_input(tmp_path, capsys):
     assert main(["fit", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "r")]) == 2
     assert "is not a dataset" in capsys.readouterr().err
+
+
+def test_resume_on_another_dataset_is_refused(tiny_data, tmp_path, capsys):
+    other = tmp_path / "other"
+    assert main(["data", "--configs", "40", "--points-per-link", "4", "--shard-size", "20",
+                 "--seed", "12", "--out", str(other), "--workers", "1", "--quiet"]) == 0
+    run = tmp_path / "run"
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "1", *FIT]) == 0
+    assert main(["fit", "--data", str(other), "--out", str(run), "--epochs", "2", "--resume",
+                 *FIT]) == 2
+    assert "not the dataset this run was trained on" in capsys.readouterr().err

@@ -208,6 +208,11 @@ def fit(
             if set(changed) - allowed:
                 raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                                  "may change")
+        trained_on = state.get("dataset_sha256")
+        if trained_on is not None and trained_on != dataset.manifest_sha256:
+            raise ValueError(f"--resume: {data_dir} is not the dataset this run was trained on "
+                             f"(manifest sha256 {dataset.manifest_sha256[:12]}, the run's "
+                             f"{trained_on[:12]}); regenerate it with the same command and seed")
         network.load_state_dict(state["network"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
@@ -324,6 +329,7 @@ def fit(
             "best_epoch": best_epoch,
             "history": history,
             "train_seconds": train_seconds,
+            "dataset_sha256": dataset.manifest_sha256,
         })
         if on_epoch is not None:
             on_epoch(row)
