@@ -62,3 +62,75 @@ def test_async_client_round_trip(served):
             return [r.d.shape for r in results]
 
     assert asyncio.run(run()) == [(2, 8)] * 8
+
+
+def _in_process(network, q, points, cloud):
+    """Eager reference: d (B[, N], L) and dd/dq (B[, N], L, m) in float32."""
+    from rndf.networks import distance_and_jacobian
+
+    qt, pt = torch.from_numpy(q), torch.from_numpy(points)
+    if cloud:
+        B, N = len(q), len(points)
+        qt, pt = qt.repeat_interleave(N, 0), pt.repeat(B, 1)
+    with torch.no_grad():
+        d, dd_dq, _ = distance_and_jacobian(network, qt, pt, wrt_q=True)
+    if cloud:
+        return d.reshape(B, N, -1).numpy(), dd_dq.reshape(B, N, *dd_dq.shape[1:]).numpy()
+    return d.numpy(), dd_dq.numpy()
+
+
+@pytest.mark.parametrize("cloud", [False, True])
+@pytest.mark.parametrize("jacobian", [False, True])
+def test_client_answers_equal_the_model_in_process(served, cloud, jacobian):
+    server, network = served
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-2, 2, (6, 7)).astype(np.float32)
+    points = rng.uniform(-1, 1, (9 if cloud else 6, 3)).astype(np.float32)
+    want_d, want_j = _in_process(network, q, points, cloud)
+    with DistanceClient(server.address, token="t0k", timeout=30) as client:
+        result = client.distance(q, points, mode="cloud" if cloud else "paired", jacobian=jacobian)
+    np.testing.assert_allclose(result.d, want_d, atol=1e-6, rtol=0)
+    if jacobian:
+        scale = np.linalg.norm(want_j, axis=-1, keepdims=True)
+        assert np.all(np.abs(result.jacobian - want_j) <= 1e-5 * np.maximum(scale, 1e-3))
+    else:
+        assert result.jacobian is None
+
+
+def test_32_concurrent_sdk_clients_get_their_own_answers(served):
+    import threading
+
+    server, network = served
+    cases = []
+    for i in range(32):
+        rng = np.random.default_rng(200 + i)
+        cloud = i % 2 == 1
+        q = rng.uniform(-2, 2, (1 + i % 4, 7)).astype(np.float32)
+        points = rng.uniform(-1, 1, ((2 + i % 5) if cloud else len(q), 3)).astype(np.float32)
+        cases.append((q, points, cloud, i % 3 == 0))
+    results: list = [None] * 32
+    errors: list = []
+    barrier = threading.Barrier(32)
+
+    def run(i: int) -> None:
+        q, points, cloud, jacobian = cases[i]
+        try:
+            with DistanceClient(server.address, token="t0k", timeout=60) as client:
+                barrier.wait(timeout=30)
+                results[i] = client.distance(q, points, mode="cloud" if cloud else "paired",
+                                             jacobian=jacobian)
+        except Exception as exc:  # collected and reported below
+            errors.append((i, exc))
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(32)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors, errors
+    for (q, points, cloud, jacobian), result in zip(cases, results):
+        want_d, want_j = _in_process(network, q, points, cloud)
+        np.testing.assert_allclose(result.d, want_d, atol=1e-6, rtol=0)
+        if jacobian:
+            scale = np.linalg.norm(want_j, axis=-1, keepdims=True)
+            assert np.all(np.abs(result.jacobian - want_j) <= 1e-5 * np.maximum(scale, 1e-3))
