@@ -4,20 +4,20 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test lint proto data check-gt
+.PHONY: setup run test lint proto buf data check-gt quickstart-data
 
 setup:
 	scripts/setup.sh
 
-# Main job (until the server lands): generate a small exact ground-truth dataset
-# for the iiwa and print its statistics.
+# Main job: the gRPC server on the bundled pretrained iiwa models, 127.0.0.1:50051
+# (flags and RNDF_* environment variables: rndf-server --help).
 run: setup
-	$(VENV)/bin/rndf-train data --robot iiwa --configs 2000 --seed 0 --out data/iiwa-quickstart
-	$(VENV)/bin/rndf-train stats data/iiwa-quickstart
+	$(VENV)/bin/rndf-server
 
 test: setup
 	$(VENV)/bin/ruff check .
 	$(PY) scripts/generate_proto.py --check
+	scripts/buf.sh
 	$(PY) -m pytest
 
 lint:
@@ -26,6 +26,9 @@ lint:
 proto:
 	$(PY) scripts/generate_proto.py
 
+buf:
+	scripts/buf.sh
+
 # The training and evaluation sets used for the bundled models (see docs/datasets.md).
 data: setup
 	$(VENV)/bin/rndf-train data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
@@ -33,3 +36,8 @@ data: setup
 
 check-gt: setup
 	$(VENV)/bin/rndf-train check-gt --robot iiwa
+
+# A small dataset to look at: 2,000 configurations x 200 points, and its statistics.
+quickstart-data: setup
+	$(VENV)/bin/rndf-train data --robot iiwa --configs 2000 --seed 0 --out data/iiwa-quickstart
+	$(VENV)/bin/rndf-train stats data/iiwa-quickstart
