@@ -89,6 +89,7 @@ def test_matches_trimesh_and_fcl(robot_name, points, request):
     robot = request.getfixturevalue(robot_name)
     report = check_ground_truth(robot, n_configs=2, n_points=points, rng=np.random.default_rng(3))
     for row in report["links"]:
-        assert row["sign_agreement_trimesh"] == 1.0, row
+        assert row["disagreements_where_exact_winding_number_sides_with_trimesh"] == 0, row
+        assert row["sign_agreement_trimesh"] > 0.999, row
         assert row["max_abs_diff_fcl_m"] < 1e-6, row
         assert row["inside"] > 0 and row["outside_points_fcl"] > 0, row

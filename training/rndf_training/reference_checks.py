@@ -126,6 +126,7 @@ def _check_points(robot: RobotDescription, T: np.ndarray, n_points: int,
 def check_ground_truth(robot: RobotDescription, n_configs: int, n_points: int,
                        rng: np.random.Generator) -> dict:
     import fcl
+    import igl
     import trimesh
 
     q = robot.sample_q(n_configs, rng)
@@ -151,6 +152,11 @@ def check_ground_truth(robot: RobotDescription, n_configs: int, n_points: int,
         trimesh_sd = -trimesh.proximity.signed_distance(tm, local)  # trimesh: positive inside
         decided = np.abs(d) > SIGN_MARGIN_M
         sign_agree = np.mean(np.sign(d[decided]) == np.sign(trimesh_sd[decided]))
+        # Arbitrate every disagreement with libigl's exact (not fast) winding number:
+        # trimesh's ray-based containment is unreliable on meshes with holes.
+        disagree = np.flatnonzero(decided & (np.sign(d) != np.sign(trimesh_sd)))
+        exact_inside = igl.winding_number(mesh.vertices, mesh.faces, local[disagree]) > 0.5
+        ours_wrong = int(np.sum(exact_inside != (d[disagree] < 0)))
         radius = 1e-9
         outside = np.flatnonzero(d > 0)
         fcl_error = np.zeros(len(outside))
@@ -165,14 +171,16 @@ def check_ground_truth(robot: RobotDescription, n_configs: int, n_points: int,
             "points": int(near.sum()),
             "inside": int((d < 0).sum()),
             "sign_agreement_trimesh": float(sign_agree),
+            "sign_disagreements_trimesh": len(disagree),
+            "disagreements_where_exact_winding_number_sides_with_trimesh": ours_wrong,
             "max_abs_diff_trimesh_m": float(np.abs(np.abs(d) - np.abs(trimesh_sd)).max()),
             "sign_disagreements_within_1mm": int(
                 ((np.sign(d) != np.sign(trimesh_sd)) & ~decided).sum()),
             "outside_points_fcl": len(outside),
             "max_abs_diff_fcl_m": float(fcl_error.max()) if len(fcl_error) else 0.0,
         })
-    passed = all(r["sign_agreement_trimesh"] == 1.0 and r["max_abs_diff_fcl_m"] < FCL_TOLERANCE_M
-                 for r in rows)
+    passed = all(r["disagreements_where_exact_winding_number_sides_with_trimesh"] == 0
+                 and r["max_abs_diff_fcl_m"] < FCL_TOLERANCE_M for r in rows)
     return {"configs": n_configs, "points_per_config": n_points, "links": rows, "passed": passed}
 
 
@@ -192,13 +200,17 @@ def run_checks(robot_name: str, package_map: dict, geometry: str | None, *, n_co
         f"Ground truth on {gt['configs']} configurations x {gt['points_per_config']} points "
         "(links posed by PyBullet; points within 0.2 m of each link):",
         "",
-        "| link | points | inside | sign = trimesh (abs d > 1 mm) | max diff trimesh (mm) "
-        "| outside pts | max diff fcl (m) |",
-        "|---|---|---|---|---|---|---|",
+        "| link | points | inside | sign = trimesh (abs d > 1 mm) | disagreements: trimesh wrong "
+        "/ ours wrong (exact winding number) | max diff trimesh (mm) | outside pts | max diff fcl (m) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    def wrong(r: dict) -> int:
+        return r["disagreements_where_exact_winding_number_sides_with_trimesh"]
+
     for r in gt["links"]:
         lines.append(
             f"| {r['link']} | {r['points']} | {r['inside']} | {100 * r['sign_agreement_trimesh']:.3f} % "
+            f"| {r['sign_disagreements_trimesh'] - wrong(r)} / {wrong(r)} "
             f"| {1e3 * r['max_abs_diff_trimesh_m']:.3f} | {r['outside_points_fcl']} "
             f"| {r['max_abs_diff_fcl_m']:.1e} |"
         )
