@@ -9,8 +9,8 @@ Starts ``rndf-server`` as a subprocess on a free loopback port, measures with
 - latency: 1 configuration x 1,000 points (cloud), one client, p50 / p99;
 - throughput: requests of 16,384 paired samples, two clients, samples/s;
 
-then stops the server (SIGTERM) and times the same shapes in this process through
-the server's own compute path and the eager network, with the same torch threads.
+and, before starting the server, times the same shapes in this process with the eager
+network and the same torch threads.
 Prints a markdown table and writes JSON with ``--json``.
 """
 
@@ -109,6 +109,8 @@ def main(argv: list[str] | None = None) -> int:
 
         args.model_dir = str(bundled_model_dir())
 
+    # In-process first, while nothing else runs in this process or beside it.
+    local = in_process(args.model_dir, args.model, args.threads, repeats=50)
     address = f"127.0.0.1:{_free_port()}"
     server = subprocess.Popen([str(BIN / "rndf-server"), "--address", address, "--model-dir",
                                args.model_dir, "--torch-threads", str(args.threads)],
@@ -123,7 +125,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         server.send_signal(signal.SIGTERM)
         server.wait(timeout=30)
-    local = in_process(args.model_dir, args.model, args.threads, repeats=50)
     figures = {"loadtest_cloud_1x1000": latency, "loadtest_paired_16384": throughput,
                "in_process": local, "cpu_count": os.cpu_count()}
 
