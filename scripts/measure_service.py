@@ -97,7 +97,8 @@ def in_process(model_dir: str, model_id: str, threads: int, repeats: int) -> dic
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--model-dir", default=None, help="default: the bundled models")
     parser.add_argument("--model", default="", help="model id (default: the server's default)")
     parser.add_argument("--duration", type=float, default=10.0, help="seconds per load test")

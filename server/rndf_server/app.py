@@ -135,6 +135,16 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             model.network,
             chunk_samples=config.chunk_samples,
             jacobian_chunk_samples=config.jacobian_chunk_samples,
+            compute_path=config.compute_path,
+            workers=config.compute_workers,
+        )
+        logger.info(
+            "model %s: %s compute path, %d worker thread(s), chunks of %d (derivatives %d) samples",
+            model_id,
+            evaluators[model_id].compute_path,
+            evaluators[model_id].workers,
+            evaluators[model_id].chunk_samples,
+            evaluators[model_id].jacobian_chunk_samples,
         )
         batchers[model_id] = Batcher(
             model_id,

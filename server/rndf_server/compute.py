@@ -26,9 +26,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from rndf.networks import DistanceNetwork, distance_and_jacobian
+from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
+from rndf.networks import DistanceNetwork
 
 __all__ = [
+    "COMPUTE_PATHS",
     "CollisionResult",
     "CollisionWork",
     "DistanceResult",
@@ -63,58 +65,56 @@ def _numpy(t: Tensor) -> np.ndarray:
     return t.detach().to("cpu").numpy()
 
 
+COMPUTE_PATHS = ("fast", "eager")
+
+
 class Evaluator:
     """A network with its chunk sizes: ``evaluator(kind, q (K, m), p (K, 3)) -> Outputs``.
 
-    Values run under ``torch.inference_mode`` in chunks of ``chunk_samples``; derivatives
-    through ``rndf.networks.distance_and_jacobian`` (one forward, L reverse passes) in
-    chunks of ``jacobian_chunk_samples``, since they hold about L times the activations.
-    0 picks the defaults for the network's device (``default_chunks``).
+    ``compute_path`` "fast" (the default) evaluates RNDF networks with ``rndf.fast.FastRNDF``
+    (stacked heads, hand-written reverse pass for the derivatives; same answers as the
+    eager network within float32 rounding; on CPU its chunks run on ``workers`` threads,
+    0 = as many as torch has intra-op threads when the evaluator is built) and the
+    baselines eagerly; "eager" evaluates every network eagerly: values under
+    ``torch.inference_mode``, derivatives through ``rndf.networks.distance_and_jacobian``
+    (one forward, L reverse passes).
+    Chunk sizes: rows per network call for values (``chunk_samples``) and for derivatives
+    (``jacobian_chunk_samples``); 0 picks the defaults for the path and the device
+    (``rndf.fast.default_fast_chunks`` for the fast path, ``default_chunks`` for eager).
     """
 
     def __init__(
-        self, network: DistanceNetwork, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0
+        self,
+        network: DistanceNetwork,
+        *,
+        chunk_samples: int = 0,
+        jacobian_chunk_samples: int = 0,
+        compute_path: str = "fast",
+        workers: int = 0,
     ) -> None:
+        if compute_path not in COMPUTE_PATHS:
+            raise ValueError(f"compute_path must be one of {COMPUTE_PATHS}, got {compute_path!r}")
         self.network = network
         self.device = next(network.parameters()).device
-        chunk, jacobian_chunk = default_chunks(self.device)
-        self.chunk_samples = chunk_samples or chunk
-        self.jacobian_chunk_samples = jacobian_chunk_samples or jacobian_chunk
+        chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
+        if compute_path == "fast":
+            self.impl: FastRNDF | EagerEvaluator = fast_evaluator(network, **chunks, workers=workers)
+        else:
+            self.impl = EagerEvaluator(network, **chunks)
+        self.compute_path = "fast" if isinstance(self.impl, FastRNDF) else "eager"  # what runs
+        self.workers = getattr(self.impl, "workers", 1)  # threads running chunks side by side
+        self.chunk_samples = self.impl.chunk_samples
+        self.jacobian_chunk_samples = self.impl.jacobian_chunk_samples
 
     def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
         if not (kind.wrt_q or kind.wrt_p):
-            with torch.inference_mode():
-                d = [
-                    self.network(q[i : i + self.chunk_samples], p[i : i + self.chunk_samples])
-                    for i in range(0, q.shape[0], self.chunk_samples)
-                ]
-                return Outputs(_cat(d, q, (self.network.n_links,)), None, None)
-        step = self.jacobian_chunk_samples
-        parts = []
-        with torch.no_grad():  # evaluate only: keep no graph to the parameters
-            for i in range(0, q.shape[0], step):
-                parts.append(
-                    distance_and_jacobian(
-                        self.network, q[i : i + step], p[i : i + step], wrt_q=kind.wrt_q, wrt_p=kind.wrt_p
-                    )
-                )
-        n_links, n_joints = self.network.n_links, self.network.n_joints
-        return Outputs(
-            _cat([r.d for r in parts], q, (n_links,)),
-            _cat([r.dd_dq for r in parts], q, (n_links, n_joints)) if kind.wrt_q else None,
-            _cat([r.dd_dp for r in parts], q, (n_links, 3)) if kind.wrt_p else None,
-        )
-
-
-def _cat(parts: list, like: Tensor, tail: tuple[int, ...]) -> Tensor:
-    if not parts:  # K == 0
-        return like.new_zeros((0, *tail))
-    return parts[0] if len(parts) == 1 else torch.cat(parts)
+            return Outputs(self.impl.distance(q, p), None, None)
+        return Outputs(*self.impl.distance_and_jacobian(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
 
 
 def default_chunks(device: torch.device) -> tuple[int, int]:
-    """(values, Jacobian) samples per network call: small on CPU, where they stay in cache
-    (FACTS.md 6: 4096-sample chunks beat one 100k call), large on CUDA."""
+    """(values, Jacobian) samples per call of the *eager* network: small on CPU, where they
+    stay in cache (FACTS.md 6: 4096-sample chunks beat one 100k call), large on CUDA."""
     return (8192, 2048) if device.type == "cpu" else (1 << 20, 16384)
 
 

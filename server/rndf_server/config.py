@@ -87,15 +87,29 @@ class ServerConfig:
     max_delay_us: int = _opt(
         500, "how long a batch waits for more requests after its first arrives, microseconds"
     )
+    compute_path: str = _opt(
+        "fast",
+        "fast | eager. fast: RNDF models through rndf.fast (stacked heads, derivatives by a "
+        "hand-written reverse pass; the same answers within float32 rounding; on CPU the chunks "
+        "of a pass run side by side on one worker thread per torch thread), the baselines "
+        "eagerly; eager: every model through the plain PyTorch network (the reference)",
+    )
+    compute_workers: int = _opt(
+        0,
+        "fast path on CPU: worker threads that run the chunks of a pass side by side, each with "
+        "one torch thread; 0 = as many as torch threads; 1 = one chunk at a time, each op on "
+        "torch's intra-op (OpenMP) threads",
+    )
     chunk_samples: int = _opt(
         0,
-        "samples per network call inside a pass; 0 = auto (8192 on CPU, "
-        "where small chunks stay in cache; the whole pass on CUDA)",
+        "samples per network call inside a pass; 0 = auto (CPU, where small chunks stay in "
+        "cache: 512 per thread fast, 8192 eager; CUDA: the whole pass)",
     )
     jacobian_chunk_samples: int = _opt(
         0,
-        "the same for Jacobian passes, which hold about L times "
-        "the activations; 0 = auto (2048 CPU, 16384 CUDA)",
+        "the same for derivative passes, which hold several times "
+        "the activations; 0 = auto (CPU: 32768 / K per thread fast, 512 at K=64, and 2048 "
+        "eager; CUDA: 65536 fast, 16384 eager)",
     )
     max_queue_samples: int = _opt(4 * 2**20, "samples waiting per model before RESOURCE_EXHAUSTED")
     max_queue_requests: int = _opt(4096, "requests waiting per model before RESOURCE_EXHAUSTED")
@@ -152,6 +166,7 @@ class ServerConfig:
         for name in (
             "max_delay_us",
             "torch_threads",
+            "compute_workers",
             "chunk_samples",
             "jacobian_chunk_samples",
             "grace_s",
@@ -163,6 +178,8 @@ class ServerConfig:
             raise StartupError(f"metrics_port must be in [0, 65535], got {self.metrics_port}")
         if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device):
             raise StartupError(f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+        if self.compute_path not in ("fast", "eager"):
+            raise StartupError(f"compute_path must be fast or eager, got {self.compute_path!r}")
         if self.log_format not in ("text", "json"):
             raise StartupError(f"log_format must be text or json, got {self.log_format!r}")
         if self.log_level.upper() not in ("DEBUG", "INFO", "WARNING", "ERROR"):

@@ -43,13 +43,15 @@ def reference(net, q, p):
 EVALUATOR_ARGS = {"chunk_samples": 7, "jacobian_chunk_samples": 5}
 
 
+@pytest.mark.parametrize("compute_path", compute.COMPUTE_PATHS)
 @pytest.mark.parametrize("cloud", [False, True])
 @pytest.mark.parametrize("min_over_links", [False, True])
-def test_distance_work_matches_the_network(network, inputs, cloud, min_over_links):
+def test_distance_work_matches_the_network(network, inputs, cloud, min_over_links, compute_path):
     q, points = inputs
     if not cloud:
         points = points[:B]
-    evaluator = compute.Evaluator(network, **EVALUATOR_ARGS)
+    evaluator = compute.Evaluator(network, **EVALUATOR_ARGS, compute_path=compute_path)
+    assert evaluator.compute_path == compute_path
     work = compute.DistanceWork(
         q, points, n_links=L, cloud=cloud, jacobian=True, point_gradient=True, min_over_links=min_over_links
     )
@@ -129,3 +131,21 @@ def test_paired_points_must_match_configurations(inputs):
     q, points = inputs
     with pytest.raises(ValueError, match="paired points"):
         compute.DistanceWork(q, points, n_links=L, cloud=False)
+
+
+def test_fast_path_is_the_default_for_rndf_and_baselines_fall_back_to_eager():
+    torch.manual_seed(0)
+    rndf = build_network(NetworkConfig("rndf", M, L, k=32)).eval()
+    assert compute.Evaluator(rndf).compute_path == "fast"
+    assert compute.Evaluator(rndf).workers == torch.get_num_threads()
+    assert compute.Evaluator(rndf, workers=1).workers == 1
+    baseline = build_network(NetworkConfig("njsdf", M, L)).eval()
+    evaluator = compute.Evaluator(baseline)
+    assert evaluator.compute_path == "eager"
+    q, p = torch.rand(3, M), torch.rand(3, 3)
+    out = evaluator(compute.Kind(True, False), q, p)
+    with torch.no_grad():
+        torch.testing.assert_close(out.d, baseline(q, p))
+    assert out.dd_dq.shape == (3, L, M) and out.dd_dp is None
+    with pytest.raises(ValueError, match="compute_path"):
+        compute.Evaluator(baseline, compute_path="onnx")

@@ -31,6 +31,10 @@ def test_flags_beat_environment_which_beats_defaults(tmp_path):
     assert config.max_batch_samples == 512 and config.strict_joint_limits is False  # flags
     assert config.max_delay_us == 100 and config.grace_s == 2.5 and config.model_dir == tmp_path  # env
     assert config.device == "auto"  # default
+    assert config.compute_path == "fast"
+    assert config_from_args([], environ={"RNDF_COMPUTE_PATH": "eager"}).compute_path == "eager"
+    assert config_from_args(["--compute-path", "eager"], environ={}).compute_path == "eager"
+    assert config.compute_workers == 0 and ServerConfig(compute_workers=1).compute_workers == 1
 
 
 def test_bad_values_name_the_setting():
@@ -40,6 +44,10 @@ def test_bad_values_name_the_setting():
         config_from_args([], environ={"RNDF_REQUIRE_MODELS": "maybe"})
     with pytest.raises(StartupError, match="device must be"):
         ServerConfig(device="tpu")
+    with pytest.raises(StartupError, match="compute_workers must be >= 0"):
+        ServerConfig(compute_workers=-1)
+    with pytest.raises(StartupError, match="compute_path must be fast or eager"):
+        ServerConfig(compute_path="onnx")
     with pytest.raises(StartupError, match="tls_cert and tls_key"):
         ServerConfig(tls_cert=Path("cert.pem"))
     with pytest.raises(StartupError, match="max_request_samples must be >= 1"):

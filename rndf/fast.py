@@ -1,0 +1,497 @@
+"""Fast inference for RNDF: the same answers as ``rndf.networks``, in a fraction of the time.
+
+    fast = fast_evaluator(network)                       # RNDF -> FastRNDF; others -> EagerEvaluator
+    d = fast.distance(q, p)                              # q (B, m), p (B, 3) -> (B, L)
+    d, dd_dq, dd_dp = fast.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+                                                         # (B, L), (B, L, m), (B, L, 3)
+
+``FastRNDF`` is a hand-written forward pass over a snapshot of the network's weights:
+
+- The L heads' weights are stacked into (L, in, out) tensors, so that each head layer is
+  one batched matrix product over all heads (``torch.baddbmm``, bias included) instead of
+  L small ones.
+- Feature passing (a cumulative sum over the head axis) is done in place, head by head
+  (``torch.cumsum`` over the leading axis is slower than the L - 1 additions).
+- Rows are processed in chunks that keep the stacked activations in the L2 cache, and on
+  CPU the chunks of a batch run side by side on a pool of worker threads (one per torch
+  thread), each with a single intra-op thread: OpenMP inside every small op pays a
+  barrier per op, and stalls on every op when other processes share the cores.
+- The Jacobian comes from a hand-written reverse pass over all links at once: GELU
+  derivatives are computed once per layer in the forward pass (``aten.gelu_backward``);
+  head j takes the cotangents of the L - j outputs its feature feeds (feature passing),
+  the shared backbone takes all L as one batch, and the encoding's derivative
+  [1, cos x, -sin x] gives dd/dq and dd/dp together (dd/dp costs nothing extra).
+  Its arithmetic is 4.9x that of the values (K=64: 93k multiply-adds per sample forward,
+  365k backward: 36 (head, output) pairs of 8.2k, the backbone 8 x 6.1k, the head tails
+  8 x 2.7k), so values + Jacobian cannot cost less than about 4.5-5x the values alone
+  with exact derivatives; forward mode (m + 3 tangents) needs 10 x 93k.
+
+Options measured (FastRNDF's numbers are this module's code; us per (q, p) sample, all 8
+links, K=64, float32; one torch thread, CPU time (``time.thread_time``), best of
+interleaved rounds over 8,192 samples, while a one-thread training job ran on the other
+core of the 2-core development machine):
+
+    values                                                      K=64    K=128
+    eager network, whole batch                                  3.54    6.48
+    eager network, chunks of 4,096                              3.65    6.74
+    eager network, chunks of 1,024                              4.03    7.48
+    stacked heads, chunks of 256                                3.82    6.83
+    stacked heads, chunks of 512                   (used)       3.40    6.33
+    stacked heads, chunks of 1,024                              3.36    5.96
+    stacked heads with torch.cumsum, chunks of 512              3.72    6.58
+    wide first matmul (B, K) x (K, L K/2) + transposed bmm      3.77    6.61
+    torch.compile (inductor) of the stacked heads, 1,024        ~2x slower (*)
+    torch.compile of the eager network, freezing on             4.48 vs 3.71 eager (*)
+    ONNX Runtime 1.32 (eager graph, 1 thread, 1,024)            3.08 vs 3.71 torch eager (*)
+    bias folded into the weights by a ones column               3.63 vs 3.14 stacked (*)
+    oneDNN linear + GELU fused (mkldnn._linear_pointwise)       6 % off one layer only (*)
+
+    values + dd/dq (+ dd/dp: the same time within noise)
+    eager: 8 one-hot vjps under vmap, chunks of 2,048           56.1    91.1
+    hand-written forward mode (10 tangents), chunks of 256      50.9    89.9
+    hand-written reverse, gelu_backward per cotangent, 256      21.8    43.8
+    hand-written reverse, all 36 head pairs in one bmm, 256     28.1    51.1
+    hand-written reverse, gelu' once per layer, 128             20.7    36.7
+    hand-written reverse, gelu' once per layer, 256             17.1    33.2
+    hand-written reverse, gelu' once per layer, 512 (used K=64) 15.8    32.4
+    torch.compile of that reverse pass                          no gain (*)
+
+    (*) measured in other runs, so compared with the reference of the same run only.
+
+One thread gains little on the values: both paths are bound by the matrix products
+(about 145 GFLOP/s per core at these shapes: 1.3 us of the 3.4) and by the exact GELU
+(about 0.4-1 ns per element, 1,900 elements per sample). The gains come from threading
+and cache, and for the Jacobian from doing 4.9x instead of about 8 passes' work with
+fewer, larger products.
+
+Two threads (``rndf-bench --threads 2``, K=64, wall time, median; measured while two
+one-thread training jobs kept both cores busy, so every figure is inflated and eager's
+OpenMP teams stall on most ops: re-measure on an idle machine):
+
+    batch                           1        256     16,384    100,000
+    eager values (whole batch)      316,593  913     92.0      19.1
+    fast values (2 workers)         353      7.2     4.7       4.8
+    eager values + dd/dq            3,719    76.7    66.4      110
+    fast values + dd/dq             1,412    35.3    29.0      29.2
+
+A pool of one-thread workers (the default) against OpenMP inside each op (``workers=1``)
+could not be told apart under that load, except that OpenMP teams sometimes stall on
+every op (300 us per sample and more) while the workers never did; on an idle machine the
+workers avoid a barrier per op and the ops too small to be split (the backbone's and the
+heads' tails), so they should scale at least as well. Reduced precision is not used: on a
+trained K=64 model bf16 (autocast) differs from float32 by up to 21 mm and the tanh GELU
+approximation (5e-4 off the exact GELU) by up to 1.3 mm, against the 1e-5 m asked.
+
+Pure torch (no CPU-only ops): runs on CUDA as on CPU (one chunk per 2^20 rows, no worker
+pool). The weights are copied at construction: rebuild the evaluator after changing the
+network's weights. The results carry no autograd graph (evaluation only; use
+``rndf.networks.distance_and_jacobian`` to differentiate with respect to the parameters).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import ClassVar
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from rndf.networks import RNDF, DistanceJacobian, DistanceNetwork, check_inputs, distance_and_jacobian
+
+__all__ = ["EagerEvaluator", "FastRNDF", "default_fast_chunks", "fast_evaluator"]
+
+_gelu_backward = torch.ops.aten.gelu_backward.default
+
+
+def default_fast_chunks(
+    device: torch.device | str, threads: int | None = None, k: int = 64
+) -> tuple[int, int]:
+    """(values, Jacobian) rows per chunk for an RNDF of feature size ``k``.
+
+    CPU: small, so that a chunk's stacked activations (L heads x rows x K floats, and for the
+    Jacobian about ten such arrays) stay in the L2 caches of the ``threads`` cores that share
+    each op (default: ``torch.get_num_threads()``): per thread 512 rows for values and
+    32768 / K for the Jacobian (512 at K=64, 256 at K=128), the best of the sizes measured.
+    CUDA: large, to fill the GPU.
+    """
+    if torch.device(device).type != "cpu":
+        return 1 << 20, 65536
+    threads = max(1, threads or torch.get_num_threads())
+    return 512 * threads, max(64, 32768 // k) * threads
+
+
+class _Evaluator:
+    """What every evaluator here offers (duck-typed; see FastRNDF for the meaning)."""
+
+    n_joints: int
+    n_links: int
+    device: torch.device
+    dtype: torch.dtype
+
+    def distance(self, q: Tensor, p: Tensor) -> Tensor:
+        raise NotImplementedError
+
+    def distance_and_jacobian(
+        self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False
+    ) -> DistanceJacobian:
+        raise NotImplementedError
+
+    def __call__(self, q: Tensor, p: Tensor) -> Tensor:
+        return self.distance(q, p)
+
+    def _check(self, q: Tensor, p: Tensor) -> None:
+        check_inputs(q, p, self.n_joints)
+        if q.dtype != self.dtype or q.device != self.device:
+            raise ValueError(
+                f"q and p are {q.dtype} on {q.device} but the evaluator is {self.dtype} on "
+                f"{self.device}; move them with .to(...)"
+            )
+
+
+class EagerEvaluator(_Evaluator):
+    """The eager network behind the evaluator interface, in chunks (any architecture).
+
+    Values under ``torch.inference_mode``; derivatives through
+    ``rndf.networks.distance_and_jacobian`` (one forward, L reverse passes).
+    """
+
+    def __init__(
+        self, network: DistanceNetwork, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0
+    ) -> None:
+        weight = next(network.parameters())
+        self.network = network
+        self.n_joints, self.n_links = network.n_joints, network.n_links
+        self.device, self.dtype = weight.device, weight.dtype
+        chunk, jacobian_chunk = (8192, 2048) if self.device.type == "cpu" else (1 << 20, 16384)
+        self.chunk_samples = chunk_samples or chunk
+        self.jacobian_chunk_samples = jacobian_chunk_samples or jacobian_chunk
+
+    def distance(self, q: Tensor, p: Tensor) -> Tensor:
+        self._check(q, p)
+        step = self.chunk_samples
+        with torch.inference_mode():
+            parts = [self.network(q[i : i + step], p[i : i + step]) for i in range(0, q.shape[0], step)]
+        return _cat(parts, q, (self.n_links,))
+
+    def distance_and_jacobian(
+        self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False
+    ) -> DistanceJacobian:
+        self._check(q, p)
+        step = self.jacobian_chunk_samples
+        with torch.no_grad():
+            parts = [
+                distance_and_jacobian(
+                    self.network, q[i : i + step], p[i : i + step], wrt_q=wrt_q, wrt_p=wrt_p
+                )
+                for i in range(0, q.shape[0], step)
+            ]
+        m, n_links = self.n_joints, self.n_links
+        return DistanceJacobian(
+            _cat([r.d for r in parts], q, (n_links,)),
+            _cat([r.dd_dq for r in parts], q, (n_links, m)) if wrt_q else None,
+            _cat([r.dd_dp for r in parts], q, (n_links, 3)) if wrt_p else None,
+        )
+
+
+def _cat(parts: list[Tensor], like: Tensor, tail: tuple[int, ...]) -> Tensor:
+    if not parts:  # B == 0
+        return like.new_zeros((0, *tail))
+    return parts[0] if len(parts) == 1 else torch.cat(parts)
+
+
+_MIN_ROWS_PER_WORKER = 128  # a batch is spread over the workers in pieces of at least this
+
+
+class _WorkerPool:
+    """``n`` threads that each run torch with one intra-op thread: data parallelism over
+    chunks instead of OpenMP inside every small op (no barrier per op; robust when other
+    processes share the cores, where OpenMP teams stall on every op). One pool per size is
+    shared by every evaluator of the process (``_WorkerPool.get``).
+
+    ``torch.set_num_threads`` is per thread once a thread has run torch (its OpenMP team
+    size and MKL's local setting) but also sets the default of threads that have not yet:
+    the default is restored once the workers are set.
+    """
+
+    _pools: ClassVar[dict[int, _WorkerPool]] = {}
+    _lock = threading.Lock()
+
+    @classmethod
+    def get(cls, n: int) -> _WorkerPool:
+        with cls._lock:
+            if n not in cls._pools:
+                cls._pools[n] = cls(n)
+            return cls._pools[n]
+
+    @classmethod
+    def _forget_all(cls) -> None:  # in a forked child: the threads did not come along
+        cls._pools = {}
+        cls._lock = threading.Lock()
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.executor = ThreadPoolExecutor(n, thread_name_prefix="rndf-fast")
+        self._threads: set[int] = set()
+        ready = threading.Barrier(n + 1)
+
+        def init() -> None:
+            torch.set_num_threads(1)
+            self._threads.add(threading.get_ident())
+            ready.wait(timeout=60)
+
+        previous = torch.get_num_threads()
+        futures = [self.executor.submit(init) for _ in range(n)]
+        try:
+            ready.wait(timeout=60)  # every worker thread exists and is set
+            for future in futures:
+                future.result()
+        finally:
+            torch.set_num_threads(previous)
+
+    def run(self, fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
+        """``fn(start, stop)`` for every range, on the workers; re-raises the first error.
+        Called from a worker itself, it runs inline (a worker waiting on its own pool
+        could deadlock it)."""
+        if threading.get_ident() in self._threads:
+            for start, stop in ranges:
+                fn(start, stop)
+            return
+        for future in [self.executor.submit(fn, start, stop) for start, stop in ranges]:
+            future.result()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_WorkerPool._forget_all)
+
+
+class FastRNDF(_Evaluator):
+    """A fast evaluator of one RNDF network (a snapshot of its weights).
+
+    Args:
+        network: an ``rndf.networks.RNDF``; its dtype and device are kept (float32 or float64,
+            CPU or CUDA). Dropout is ignored (evaluation).
+        chunk_samples, jacobian_chunk_samples: rows per chunk for values and for
+            values + derivatives; 0 = ``default_fast_chunks`` for the device and the threads
+            that share a chunk (1 with workers, else torch's intra-op threads).
+        workers: CPU only. 1: chunks run one after another in the calling thread, each op
+            using torch's intra-op (OpenMP) threads. n > 1: chunks run on n threads of a
+            private pool, each with one intra-op thread. 0 = ``torch.get_num_threads()``
+            at construction. Ignored (1) on CUDA. Pools are shared by every evaluator of
+            the process with the same number of workers.
+
+    Shapes: q (B, m) rad, p (B, 3) m -> d (B, L) m, dd_dq (B, L, m), dd_dp (B, L, 3).
+    Agrees with the eager network to float32 rounding (about 1e-6 m; tests ask 1e-5 m) and
+    with autograd's Jacobians to about 1e-6 of their norm (tests ask 1e-4).
+    """
+
+    def __init__(
+        self, network: RNDF, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0, workers: int = 0
+    ) -> None:
+        if not isinstance(network, RNDF):
+            raise TypeError(f"FastRNDF needs an RNDF network, got {type(network).__name__}")
+        sd = {k: v.detach().clone() for k, v in network.state_dict().items()}
+        weight = sd["backbone.layers.0.weight"]
+        self.n_joints, self.n_links, self.k = network.n_joints, network.n_links, network.k
+        self.device, self.dtype = weight.device, weight.dtype
+        self._chunks = (chunk_samples, jacobian_chunk_samples)
+        n_links = self.n_links
+
+        def stack(name: str) -> Tensor:  # (L, out, in) -> (L, in, out), contiguous
+            return (
+                torch.stack([sd[f"heads.{i}.{name}.weight"] for i in range(n_links)])
+                .transpose(1, 2)
+                .contiguous()
+            )
+
+        def stack_bias(name: str) -> Tensor:  # (L, 1, out)
+            return torch.stack([sd[f"heads.{i}.{name}.bias"] for i in range(n_links)])[:, None].contiguous()
+
+        n_backbone = len(network.backbone.layers)
+        # backbone: W^T (in, out) and bias (out,); the reverse pass uses W (out, in)
+        self._bb = [
+            (sd[f"backbone.layers.{i}.weight"].T.contiguous(), sd[f"backbone.layers.{i}.bias"])
+            for i in range(n_backbone)
+        ]
+        self._bb_t = [sd[f"backbone.layers.{i}.weight"].contiguous() for i in range(n_backbone)]
+        names = ["res.fc_1", "res.fc_2", "fc_in"] + [f"rest.{i}" for i in range(0, 2 * 4, 2)]
+        self._heads = [(stack(n), stack_bias(n)) for n in names]  # (L, in, out), (L, 1, out)
+        self._heads_t = [w.transpose(1, 2).contiguous() for w, _ in self._heads]  # (L, out, in)
+        # the last layer's weight as a cotangent seed: (L, 1, 8)
+        self._seed = self._heads_t[-1]
+        self._one = torch.ones((), dtype=self.dtype, device=self.device)
+        if workers < 0:
+            raise ValueError(f"workers must be >= 0, got {workers}")
+        self.workers = 1 if self.device.type != "cpu" else (workers or torch.get_num_threads())
+        self._pool = _WorkerPool.get(self.workers) if self.workers > 1 else None
+
+    # ------------------------------------------------------------------ public
+    @property
+    def chunk_samples(self) -> int:
+        """Rows per chunk for values (0 at construction: the default for the device and
+        the threads sharing a chunk at the time of the call)."""
+        return self._chunks[0] or self._default_chunks()[0]
+
+    @property
+    def jacobian_chunk_samples(self) -> int:
+        """Rows per chunk for values + derivatives (likewise)."""
+        return self._chunks[1] or self._default_chunks()[1]
+
+    def _default_chunks(self) -> tuple[int, int]:
+        return default_fast_chunks(self.device, 1 if self._pool is not None else None, self.k)
+
+    def _ranges(self, n: int, step: int) -> list[tuple[int, int]]:
+        """[start, stop) row ranges of at most ``step`` rows; with workers, a batch of
+        fewer than ``workers`` chunks is split evenly so that every worker gets rows."""
+        if self._pool is not None:
+            step = min(step, max(_MIN_ROWS_PER_WORKER, -(-n // self.workers)))
+        return [(i, min(i + step, n)) for i in range(0, n, step)]
+
+    def _map(self, fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
+        def run(start: int, stop: int) -> None:
+            with torch.no_grad():  # grad mode is per thread
+                fn(start, stop)
+
+        if self._pool is None:
+            for start, stop in ranges:
+                run(start, stop)
+        elif ranges:  # even one range: a worker has one intra-op thread and never waits on OpenMP
+            self._pool.run(run, ranges)
+
+    def distance(self, q: Tensor, p: Tensor) -> Tensor:
+        """q (B, m), p (B, 3) -> d (B, L)."""
+        self._check(q, p)
+        n = q.shape[0]
+        out = q.new_empty((n, self.n_links))
+
+        def chunk(i: int, j: int) -> None:
+            out[i:j] = self._values(q[i:j], p[i:j])
+
+        self._map(chunk, self._ranges(n, self.chunk_samples))
+        return out
+
+    def distance_and_jacobian(
+        self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False
+    ) -> DistanceJacobian:
+        """q (B, m), p (B, 3) -> (d (B, L), dd_dq (B, L, m) or None, dd_dp (B, L, 3) or None)."""
+        self._check(q, p)
+        if not (wrt_q or wrt_p):
+            return DistanceJacobian(self.distance(q, p), None, None)
+        n, m, n_links = q.shape[0], self.n_joints, self.n_links
+        d = q.new_empty((n, n_links))
+        dd_dq = q.new_empty((n, n_links, m)) if wrt_q else None
+        dd_dp = q.new_empty((n, n_links, 3)) if wrt_p else None
+
+        def chunk(i: int, j: int) -> None:
+            d_i, dx = self._jacobian(q[i:j], p[i:j])  # (b, L), (L, b, m + 3)
+            d[i:j] = d_i
+            if dd_dq is not None:
+                dd_dq[i:j] = dx[..., :m].transpose(0, 1)
+            if dd_dp is not None:
+                dd_dp[i:j] = dx[..., m:].transpose(0, 1)
+
+        self._map(chunk, self._ranges(n, self.jacobian_chunk_samples))
+        return DistanceJacobian(d, dd_dq, dd_dp)
+
+    # ------------------------------------------------------------------ one chunk
+    def _encode(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+        x = torch.cat([q, p], 1)  # (b, n), n = m + 3
+        return x, torch.cat([x, torch.sin(x), torch.cos(x)], 1)  # (b, 3n)
+
+    def _values(self, q: Tensor, p: Tensor) -> Tensor:
+        """One chunk: q (b, m), p (b, 3) -> d (b, L) (a transposed view)."""
+        _, enc = self._encode(q, p)
+        a = enc
+        for w, bias in self._bb:
+            a = F.gelu(torch.addmm(bias, a, w))
+        f = torch.cat([a, enc], 1)  # (b, K)
+        b, n_links = f.shape[0], self.n_links
+        (w1, b1), (w2, b2), (w_in, b_in), *rest = self._heads
+        a1 = F.gelu(torch.baddbmm(b1, f.expand(n_links, b, -1), w1))  # (L, b, K/2)
+        r = F.gelu(torch.baddbmm(f + b2, a1, w2))  # (L, b, K): residual block
+        h = F.gelu(torch.baddbmm(b_in, r, w_in))  # (L, b, 64)
+        for i in range(1, n_links):  # feature passing: cumulative sum over the heads
+            h[i] += h[i - 1]
+        a = h
+        for i, (w, bias) in enumerate(rest):
+            a = torch.baddbmm(bias, a, w)
+            if i < len(rest) - 1:
+                a = F.gelu(a)
+        return a[..., 0].T  # (L, b, 1) -> (b, L)
+
+    def _jacobian(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+        """One chunk: q (b, m), p (b, 3) -> d (b, L), dd/dx (L, b, m + 3)."""
+        x, enc = self._encode(q, p)
+        one = self._one
+        # ---- forward, keeping every GELU's derivative gelu'(z), computed once per layer
+        a, dg_bb = enc, []
+        for w, bias in self._bb:
+            z = torch.addmm(bias, a, w)
+            dg_bb.append(_gelu_backward(one.expand_as(z), z))
+            a = F.gelu(z)
+        f = torch.cat([a, enc], 1)
+        b, n_links, k = f.shape[0], self.n_links, self.k
+        (w1, b1), (w2, b2), (w_in, b_in), *rest = self._heads
+        z = torch.baddbmm(b1, f.expand(n_links, b, -1), w1)  # (L, b, K/2)
+        dg1 = _gelu_backward(one.expand_as(z), z)
+        z = torch.baddbmm(f + b2, F.gelu(z), w2)  # (L, b, K)
+        dg2 = _gelu_backward(one.expand_as(z), z)
+        z = torch.baddbmm(b_in, F.gelu(z), w_in)  # (L, b, 64)
+        dg_in = _gelu_backward(one.expand_as(z), z)
+        h = F.gelu(z)
+        for i in range(1, n_links):
+            h[i] += h[i - 1]
+        a, dg_rest = h, []
+        for i, (w, bias) in enumerate(rest):
+            a = torch.baddbmm(bias, a, w)
+            if i < len(rest) - 1:
+                dg_rest.append(_gelu_backward(one.expand_as(a), a))
+                a = F.gelu(a)
+        d = a[..., 0].T  # (b, L)
+
+        # ---- reverse: the head MLPs after the feature sum, every link at once
+        w1_t, w2_t, w_in_t, *rest_t = self._heads_t
+        c = self._seed * dg_rest[-1]  # (L, b, 8)
+        for w_t, dg in zip(reversed(rest_t[1:-1]), reversed(dg_rest[:-1]), strict=True):
+            c = torch.bmm(c, w_t).mul_(dg)
+        g_h = torch.bmm(c, rest_t[0])  # (L, b, 64): dd_l / dH_l, H_l the summed feature
+        # head j feeds outputs j..L-1 through the feature sum: push those L - j cotangents
+        # back through its fc_in and residual block to the global feature f
+        g_f = torch.zeros((n_links, b, k), dtype=f.dtype, device=f.device)  # dd_l / df
+        for j in range(n_links):
+            n = n_links - j
+            c = g_h[j:] * dg_in[j]  # (n, b, 64)
+            c = torch.matmul(c, w_in_t[j]).mul_(dg2[j])  # (n, b, K): at the residual sum
+            u = torch.matmul(c, w2_t[j]).mul_(dg1[j])  # (n, b, K/2)
+            g = g_f[j:]
+            g += c  # the residual's identity path
+            g.view(n * b, k).addmm_(u.view(n * b, -1), w1_t[j])
+        # ---- reverse: the backbone, all L cotangents as one batch
+        n_x = x.shape[1]
+        n_enc = 3 * n_x
+        g = g_f[..., : k - n_enc]
+        for w_t, dg in zip(reversed(self._bb_t), reversed(dg_bb), strict=True):
+            g = torch.matmul(g * dg, w_t)
+        g_enc = g_f[..., k - n_enc :] + g  # (L, b, 3n): the skip connection and the backbone
+        # ---- the encoding [x, sin x, cos x]: d/dx = [1, cos x, -sin x]
+        dx = torch.addcmul(g_enc[..., :n_x], g_enc[..., n_x : 2 * n_x], torch.cos(x))
+        dx = torch.addcmul(dx, g_enc[..., 2 * n_x :], torch.sin(x), value=-1.0)
+        return d, dx  # (b, L), (L, b, n)
+
+
+def fast_evaluator(
+    network: DistanceNetwork, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0, workers: int = 0
+) -> FastRNDF | EagerEvaluator:
+    """The fastest evaluator for ``network``: ``FastRNDF`` for RNDF (``workers`` as there),
+    the eager network (``EagerEvaluator``) for the baselines."""
+    if isinstance(network, RNDF):
+        return FastRNDF(
+            network,
+            chunk_samples=chunk_samples,
+            jacobian_chunk_samples=jacobian_chunk_samples,
+            workers=workers,
+        )
+    return EagerEvaluator(network, chunk_samples=chunk_samples, jacobian_chunk_samples=jacobian_chunk_samples)
