@@ -198,10 +198,6 @@ class RobotDescription:
         ]
 
     # --------------------------------------------------------------- kinematics
-    @cached_property
-    def _chain(self):
-        return _build_chain(self.urdf_text)
-
     def chain(self, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"):
         """The pytorch-kinematics chain on ``device`` in ``dtype`` (cached per pair)."""
         key = (dtype, str(torch.device(device)))

@@ -35,7 +35,6 @@ import json
 import logging
 import math
 import os
-import platform
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
@@ -675,12 +674,6 @@ def load_robot_for(checkpoint: Checkpoint, dataset: Dataset | None = None,
     return description
 
 
-def _hardware(device: torch.device) -> str:
-    if device.type == "cuda":
-        return torch.cuda.get_device_name(device)
-    return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
-
-
 # ------------------------------------------------------------------------ top level
 class Evaluation(NamedTuple):
     """results: the JSON-safe report; iso_panels: :func:`isosurface_panel` dicts."""
@@ -696,7 +689,7 @@ def evaluate_checkpoint(model: str | os.PathLike, data: str | os.PathLike, *,
     docstring). Raises CheckpointError / DatasetError / ValueError with a clear message
     for a missing or bad model, dataset, or a robot mismatch."""
     from rndf_training.ground_truth import RobotDistanceField
-    from rndf_training.train import select_device
+    from rndf_training.train import describe_hardware, select_device
 
     config = config or EvalConfig()
     started = time.perf_counter()
@@ -781,7 +774,7 @@ def evaluate_checkpoint(model: str | os.PathLike, data: str | os.PathLike, *,
             "link_names": list(dataset.link_names),
         },
         "device": str(torch_device),
-        "hardware": _hardware(torch_device),
+        "hardware": describe_hardware(torch_device),
         "dtype": str(_param_dtype(network)).replace("torch.", ""),
         "torch": torch.__version__,
         "settings": config.to_dict(),

@@ -106,6 +106,8 @@ def check_fk(robot: RobotDescription, n_configs: int, rng: np.random.Generator) 
 def _check_points(robot: RobotDescription, T: np.ndarray, n_points: int,
                   rng: np.random.Generator) -> np.ndarray:
     """(C, n_points, 3) base-frame points: near each link's surface, in and around its box."""
+    import trimesh
+
     C = T.shape[0]
     out = np.empty((C, n_points, 3))
     per_link = np.array_split(np.arange(n_points), robot.n_links)
@@ -113,8 +115,6 @@ def _check_points(robot: RobotDescription, T: np.ndarray, n_points: int,
         mesh = robot.meshes[link].to_trimesh()
         n = len(cols)
         lo, hi = robot.meshes[link].bounds
-        import trimesh
-
         surface, faces = trimesh.sample.sample_surface(mesh, C * n, seed=int(rng.integers(2**31)))
         surface += rng.uniform(-0.03, 0.03, (C * n, 1)) * mesh.face_normals[faces]
         boxed = rng.uniform(lo - 0.1, hi + 0.1, (C * n, 3))

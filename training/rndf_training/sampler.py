@@ -192,6 +192,7 @@ class Sampler:
         points = np.empty((n_configs, P, 3), dtype=np.float64)
         kind = np.empty((n_configs, P), dtype=np.uint8)
         source = np.empty((n_configs, P), dtype=np.uint8)
+        draw = {"surface": self._surface, "inside": self._inside, "near": self._near}
         column = 0
         for link in range(robot.n_links):
             for name, count in self.counts.items():
@@ -202,7 +203,6 @@ class Sampler:
                 if name == "far":
                     points[:, cols] = rng.uniform(*self.workspace, size=(n_configs, count, 3))
                 else:
-                    draw = {"surface": self._surface, "inside": self._inside, "near": self._near}
                     local = draw[name](link, n, rng).reshape(n_configs, count, 3)
                     R, t = T[:, link, :3, :3], T[:, link, :3, 3]  # (C, 3, 3), (C, 3)
                     points[:, cols] = np.einsum("cij,cnj->cni", R, local) + t[:, None, :]

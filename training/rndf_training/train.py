@@ -31,7 +31,7 @@ from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
 from rndf_training.dataset import Dataset
 
-__all__ = ["TrainConfig", "TrainingData", "fit", "select_device"]
+__all__ = ["TrainConfig", "TrainingData", "describe_hardware", "fit", "select_device"]
 
 logger = logging.getLogger(__name__)
 
@@ -146,7 +146,8 @@ def _lr_factor(step: int, total: int, config: TrainConfig) -> float:
     return r + (1 - r) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
-def _hardware(device: torch.device) -> str:
+def describe_hardware(device: torch.device) -> str:
+    """Processor or GPU name and the torch thread count, for reports."""
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
@@ -306,7 +307,7 @@ def fit(
             "best_epoch": best_epoch,
             "best_val_rmse_mm": best_rmse,
             "train_seconds": train_seconds,
-            "hardware": _hardware(device),
+            "hardware": describe_hardware(device),
             "device": str(device),
             "torch": torch.__version__,
             "parameters": count_parameters(network),
@@ -344,7 +345,7 @@ def fit(
         "best_val_rmse_mm": best_rmse,
         "train_seconds": train_seconds,
         "wall_seconds_this_run": time.perf_counter() - started,
-        "hardware": _hardware(device),
+        "hardware": describe_hardware(device),
         "parameters": count_parameters(network),
         "config": config.to_dict(),
         "dataset": dataset_record,
