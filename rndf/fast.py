@@ -90,6 +90,7 @@ network's weights. The results carry no autograd graph (evaluation only; use
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 from collections.abc import Callable
@@ -100,9 +101,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from rndf.native import NativeForward, NativeUnavailable
 from rndf.networks import RNDF, DistanceJacobian, DistanceNetwork, check_inputs, distance_and_jacobian
 
 __all__ = ["EagerEvaluator", "FastRNDF", "default_fast_chunks", "fast_evaluator"]
+
+logger = logging.getLogger(__name__)
 
 _gelu_backward = torch.ops.aten.gelu_backward.default
 
@@ -204,6 +208,7 @@ def _cat(parts: list[Tensor], like: Tensor, tail: tuple[int, ...]) -> Tensor:
 
 
 _MIN_ROWS_PER_WORKER = 128  # a batch is spread over the workers in pieces of at least this
+_NATIVE_MIN_ROWS = 64  # the native kernel's block: fewer rows per worker are not worth a thread
 
 
 class _WorkerPool:
@@ -282,6 +287,9 @@ class FastRNDF(_Evaluator):
             private pool, each with one intra-op thread. 0 = ``torch.get_num_threads()``
             at construction. Ignored (1) on CUDA. Pools are shared by every evaluator of
             the process with the same number of workers.
+        native: values by the compiled C kernel (``rndf.native``; float32 on CPU): None =
+            where it can be built (else the torch path below, silently), True = required
+            (NativeUnavailable if not), False = never. The Jacobian is always the torch path.
 
     Shapes: q (B, m) rad, p (B, 3) m -> d (B, L) m, dd_dq (B, L, m), dd_dp (B, L, 3).
     Agrees with the eager network to float32 rounding (about 1e-6 m; tests ask 1e-5 m) and
@@ -289,7 +297,13 @@ class FastRNDF(_Evaluator):
     """
 
     def __init__(
-        self, network: RNDF, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0, workers: int = 0
+        self,
+        network: RNDF,
+        *,
+        chunk_samples: int = 0,
+        jacobian_chunk_samples: int = 0,
+        workers: int = 0,
+        native: bool | None = None,
     ) -> None:
         if not isinstance(network, RNDF):
             raise TypeError(f"FastRNDF needs an RNDF network, got {type(network).__name__}")
@@ -327,6 +341,26 @@ class FastRNDF(_Evaluator):
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.workers = 1 if self.device.type != "cpu" else (workers or torch.get_num_threads())
         self._pool = _WorkerPool.get(self.workers) if self.workers > 1 else None
+        self._native = self._native_kernel(network, native)
+
+    def _native_kernel(self, network: RNDF, native: bool | None) -> NativeForward | None:
+        if native is False:
+            return None
+        try:
+            if self.device.type != "cpu" or self.dtype != torch.float32:
+                raise NativeUnavailable(f"the native kernel is for float32 on the CPU, not "
+                                        f"{self.dtype} on {self.device}")
+            return NativeForward(network)
+        except NativeUnavailable as e:
+            if native:
+                raise
+            logger.debug("values on the torch path: %s", e)
+            return None
+
+    @property
+    def values_kernel(self) -> str:
+        """What computes the values: "native" (the C kernel, rndf.native) or "torch"."""
+        return "native" if self._native is not None else "torch"
 
     # ------------------------------------------------------------------ public
     @property
@@ -351,8 +385,12 @@ class FastRNDF(_Evaluator):
         return [(i, min(i + step, n)) for i in range(0, n, step)]
 
     def _map(self, fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
+        # grad and inference modes are per thread: the workers take the caller's, so that
+        # they may write into outputs the caller made (under torch.inference_mode, say)
+        inference = torch.is_inference_mode_enabled()
+
         def run(start: int, stop: int) -> None:
-            with torch.no_grad():  # grad mode is per thread
+            with torch.inference_mode(inference), torch.no_grad():
                 fn(start, stop)
 
         if self._pool is None:
@@ -366,6 +404,15 @@ class FastRNDF(_Evaluator):
         self._check(q, p)
         n = q.shape[0]
         out = q.new_empty((n, self.n_links))
+        if self._native is not None:
+            native, q, p = self._native, q.contiguous(), p.contiguous()
+
+            def native_chunk(i: int, j: int) -> None:  # the C call releases the GIL
+                native(q[i:j], p[i:j], out[i:j])
+
+            # the kernel keeps its own blocks in cache: one range per worker is enough
+            self._map(native_chunk, self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers))))
+            return out
 
         def chunk(i: int, j: int) -> None:
             out[i:j] = self._values(q[i:j], p[i:j])
@@ -483,15 +530,21 @@ class FastRNDF(_Evaluator):
 
 
 def fast_evaluator(
-    network: DistanceNetwork, *, chunk_samples: int = 0, jacobian_chunk_samples: int = 0, workers: int = 0
+    network: DistanceNetwork,
+    *,
+    chunk_samples: int = 0,
+    jacobian_chunk_samples: int = 0,
+    workers: int = 0,
+    native: bool | None = None,
 ) -> FastRNDF | EagerEvaluator:
-    """The fastest evaluator for ``network``: ``FastRNDF`` for RNDF (``workers`` as there),
-    the eager network (``EagerEvaluator``) for the baselines."""
+    """The fastest evaluator for ``network``: ``FastRNDF`` for RNDF (``workers`` and
+    ``native`` as there), the eager network (``EagerEvaluator``) for the baselines."""
     if isinstance(network, RNDF):
         return FastRNDF(
             network,
             chunk_samples=chunk_samples,
             jacobian_chunk_samples=jacobian_chunk_samples,
             workers=workers,
+            native=native,
         )
     return EagerEvaluator(network, chunk_samples=chunk_samples, jacobian_chunk_samples=jacobian_chunk_samples)

@@ -139,9 +139,11 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             workers=config.compute_workers,
         )
         logger.info(
-            "model %s: %s compute path, %d worker thread(s), chunks of %d (derivatives %d) samples",
+            "model %s: %s compute path (values: %s), %d worker thread(s), chunks of %d "
+            "(derivatives %d) samples",
             model_id,
             evaluators[model_id].compute_path,
+            evaluators[model_id].values_kernel,
             evaluators[model_id].workers,
             evaluators[model_id].chunk_samples,
             evaluators[model_id].jacobian_chunk_samples,

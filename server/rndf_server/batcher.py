@@ -8,7 +8,9 @@ Policy (per model):
    ``concurrent.futures.Future``, so a gRPC thread only waits.
 2. The worker takes the oldest item, then keeps taking until the batch holds
    ``max_batch_samples`` samples or ``max_delay_s`` has passed since that first item was
-   queued.
+   queued. With ``max_delay_s`` 0 (the server's default) batching is greedy: a pass takes
+   what is queued at that moment, so a lone request starts at once and the requests that
+   arrive while a pass runs share the next one.
 3. Items whose deadline has passed, or whose future was cancelled, are dropped before any
    compute (``DeadlineExceeded`` on the future).
 4. Items of one ``kind`` (which derivatives they need) share passes: their sample ranges are
@@ -113,7 +115,7 @@ class Batcher:
         evaluate: _Evaluate,
         *,
         max_batch_samples: int = 65536,
-        max_delay_s: float = 0.0005,
+        max_delay_s: float = 0.0,
         max_queue_samples: int = 4 * 2**20,
         max_queue_requests: int = 4096,
         observer: BatchObserver | None = None,

@@ -72,7 +72,8 @@ class Evaluator:
     """A network with its chunk sizes: ``evaluator(kind, q (K, m), p (K, 3)) -> Outputs``.
 
     ``compute_path`` "fast" (the default) evaluates RNDF networks with ``rndf.fast.FastRNDF``
-    (stacked heads, hand-written reverse pass for the derivatives; same answers as the
+    (values by the compiled C kernel of ``rndf.native`` where it builds, float32 on CPU,
+    else stacked heads in torch; hand-written reverse pass for the derivatives; same answers as the
     eager network within float32 rounding; on CPU its chunks run on ``workers`` threads,
     0 = as many as torch has intra-op threads when the evaluator is built) and the
     baselines eagerly; "eager" evaluates every network eagerly: values under
@@ -102,6 +103,8 @@ class Evaluator:
         else:
             self.impl = EagerEvaluator(network, **chunks)
         self.compute_path = "fast" if isinstance(self.impl, FastRNDF) else "eager"  # what runs
+        # what computes values on the fast path: "native" (rndf.native's C kernel) or "torch"
+        self.values_kernel = getattr(self.impl, "values_kernel", "torch")
         self.workers = getattr(self.impl, "workers", 1)  # threads running chunks side by side
         self.chunk_samples = self.impl.chunk_samples
         self.jacobian_chunk_samples = self.impl.jacobian_chunk_samples

@@ -85,12 +85,16 @@ class ServerConfig:
     # --- batching and limits (always on)
     max_batch_samples: int = _opt(65536, "samples per forward pass; a batch closes when full")
     max_delay_us: int = _opt(
-        500, "how long a batch waits for more requests after its first arrives, microseconds"
+        0,
+        "how long a batch waits for more requests after its first arrives, microseconds; "
+        "0 (greedy): a pass takes whatever is queued when the model's worker is free, so a "
+        "lone request never waits and requests that arrive during a pass share the next",
     )
     compute_path: str = _opt(
         "fast",
         "fast | eager. fast: RNDF models through rndf.fast (stacked heads, derivatives by a "
-        "hand-written reverse pass; the same answers within float32 rounding; on CPU the chunks "
+        "hand-written reverse pass; values by the C kernel of rndf.native where a C compiler is "
+        "found (RNDF_NATIVE=0 turns it off); the same answers within float32 rounding; on CPU the chunks "
         "of a pass run side by side on one worker thread per torch thread), the baselines "
         "eagerly; eager: every model through the plain PyTorch network (the reference)",
     )

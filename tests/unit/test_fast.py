@@ -54,10 +54,15 @@ def relative(got: torch.Tensor, want: torch.Tensor) -> float:
     return (diff / want.flatten(1).norm(dim=1).clamp_min(1e-12)).max().item()
 
 
+# native=None: values by the C kernel where it builds (rndf.native); False: the torch path
+both_value_paths = pytest.mark.parametrize("native", [None, False], ids=["native", "torch"])
+
+
+@both_value_paths
 @pytest.mark.parametrize("k, gain", [(32, 1.0), (64, 2.0), (128, 1.5)])
-def test_values_and_jacobians_match_the_eager_model(k, gain):
+def test_values_and_jacobians_match_the_eager_model(k, gain, native):
     net = rndf(k, gain)
-    fast = FastRNDF(net)
+    fast = FastRNDF(net, native=native)
     q, p = inputs(300)
     want = reference(net, q, p)
     assert want.d.std() > (0.05 if gain > 1 else 0.0)  # the trained-like weights give varied outputs
@@ -81,10 +86,11 @@ def test_float64_is_tight():
     assert relative(got.dd_dp, want.dd_dp) < 1e-11
 
 
+@both_value_paths
 @pytest.mark.parametrize("n", [0, 1, 2, 15, 16, 17, 48, 53])
-def test_every_batch_size_and_chunk_boundary(n):
+def test_every_batch_size_and_chunk_boundary(n, native):
     net = rndf(32, 2.0)
-    fast = FastRNDF(net, chunk_samples=16, jacobian_chunk_samples=8)
+    fast = FastRNDF(net, chunk_samples=16, jacobian_chunk_samples=8, native=native)
     q, p = inputs(n)
     d = fast.distance(q, p)
     assert d.shape == (n, L) and d.dtype == torch.float32
@@ -182,15 +188,16 @@ def test_default_chunks():
         FastRNDF(rndf(32), workers=-1)
 
 
+@both_value_paths
 @pytest.mark.parametrize("workers", [1, 2, 3])
 @pytest.mark.parametrize("n", [0, 1, 100, 129, 300, 1000])
-def test_workers_give_the_same_answers(workers, n):
+def test_workers_give_the_same_answers(workers, n, native):
     threads = torch.get_num_threads()
     net = rndf(32, 2.0)
-    fast = FastRNDF(net, workers=workers, chunk_samples=200, jacobian_chunk_samples=150)
+    fast = FastRNDF(net, workers=workers, chunk_samples=200, jacobian_chunk_samples=150, native=native)
     assert torch.get_num_threads() == threads  # the pool leaves the caller's setting alone
     q, p = inputs(n)
-    inline = FastRNDF(net, workers=1, chunk_samples=n + 1, jacobian_chunk_samples=n + 1)
+    inline = FastRNDF(net, workers=1, chunk_samples=n + 1, jacobian_chunk_samples=n + 1, native=native)
     torch.testing.assert_close(fast.distance(q, p), inline.distance(q, p), atol=1e-6, rtol=0)
     got, want = (e.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True) for e in (fast, inline))
     for a, b in zip(got, want, strict=True):
@@ -200,7 +207,7 @@ def test_workers_give_the_same_answers(workers, n):
 
 
 def test_worker_errors_reach_the_caller(monkeypatch):
-    fast = FastRNDF(rndf(32), workers=2)
+    fast = FastRNDF(rndf(32), workers=2, native=False)
 
     def broken(q, p):
         raise RuntimeError("boom")

@@ -285,6 +285,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                     "model": name,
                     "device": device_name,
                     "fast_path": type(fast).__name__,
+                    "values_kernel": getattr(fast, "values_kernel", "torch"),
                     "workers": getattr(fast, "workers", 1),
                     "values_max_abs_diff_m": float(np.abs(d_fast - d_eager).max()),
                     # max over samples of |J_fast - J_autograd| / |J_autograd|, norms over all
@@ -853,7 +854,8 @@ def write_markdown(results: dict, path: Path) -> None:
         ]
         for a in agreement:
             lines.append(
-                f"| {a['model']} | {a['device']} | {a['fast_path']} ({a.get('workers', 1)} workers) | "
+                f"| {a['model']} | {a['device']} | {a['fast_path']} "
+                f"(values: {a.get('values_kernel', 'torch')}, {a.get('workers', 1)} workers) | "
                 f"{a['values_max_abs_diff_m']:.2e} | {a['dd_dq_max_rel_diff']:.2e} | "
                 f"{a['dd_dp_max_rel_diff']:.2e} | {a['dd_dq_max_rel_diff_per_link']:.2e} | "
                 f"{a['autograd_fp32_vs_fp64_dd_dq_max_rel_diff_per_link']:.2e} |"

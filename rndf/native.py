@@ -1,0 +1,230 @@
+"""RNDF values by a compiled C kernel (``rndf/csrc/rndf_forward.c``): CPU, float32.
+
+    kernel = NativeForward(network)          # an rndf.networks.RNDF; raises NativeUnavailable
+    d = kernel(q, p)                         # q (B, m), p (B, 3) float32 CPU -> d (B, L)
+
+Why C: the RNDF layers are narrow (K/2 .. 8 columns), so eager PyTorch spends most of its
+time outside the matrix products: one pass over memory per bias, GELU, residual add and
+feature sum, and per-op dispatch. The kernel takes blocks of 64 rows through every layer
+while they stay in the L1/L2 caches, with bias, residual, GELU and the feature sum done on
+each register tile. It gives the eager network's values to float32 rounding (GELU from an
+erf approximation with absolute error below 1.5e-7; tests hold the result to 1e-5 m).
+
+The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``)
+for the machine's own vector units (``-march=native``), into a cache directory keyed by
+the source, the compiler and the CPU (``$RNDF_NATIVE_CACHE``, default
+``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. Without a compiler,
+``NativeUnavailable`` says why and callers (``rndf.fast``) fall back to the torch path.
+
+The C call releases the GIL (ctypes), so worker threads run chunks side by side.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from rndf.networks import RNDF
+
+__all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled"]
+
+logger = logging.getLogger(__name__)
+
+_SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
+_ABI_VERSION = 1
+_MAX_LAYERS = 8
+_MAX_WIDTH = 1024
+_VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
+_FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared"]
+
+
+class NativeUnavailable(RuntimeError):
+    """The C kernel cannot be used here (no compiler, turned off, or a network it does not
+    take); the message says which."""
+
+
+class _Dense(ctypes.Structure):
+    _fields_ = [
+        ("n_in", ctypes.c_int),
+        ("n_out", ctypes.c_int),
+        ("n_pad", ctypes.c_int),
+        ("w", ctypes.c_void_p),
+        ("b", ctypes.c_void_p),
+    ]
+
+
+class _Net(ctypes.Structure):
+    _fields_ = [
+        ("n_joints", ctypes.c_int),
+        ("k", ctypes.c_int),
+        ("n_links", ctypes.c_int),
+        ("n_backbone", ctypes.c_int),
+        ("backbone", _Dense * _MAX_LAYERS),
+        ("res1", _Dense),
+        ("res2", _Dense),
+        ("fc_in", _Dense),
+        ("n_tail", ctypes.c_int),
+        ("tail", _Dense * _MAX_LAYERS),
+    ]
+
+
+def native_enabled() -> bool:
+    """False when ``RNDF_NATIVE`` is 0, false, no or off."""
+    return os.environ.get("RNDF_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def _cpu_id() -> str:
+    """The CPU's model and feature flags (what -march=native compiles for)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    keep = [line for line in text.splitlines() if line.startswith(("model name", "flags", "Features"))]
+    return "\n".join(sorted(set(keep)))
+
+
+def _compiler() -> str:
+    cc = os.environ.get("CC") or "cc"
+    path = shutil.which(cc)
+    if path is None:
+        raise NativeUnavailable(f"no C compiler ({cc!r} is not on PATH; set CC) for the native RNDF kernel")
+    return path
+
+
+_lock = threading.Lock()
+_library: ctypes.CDLL | None = None
+
+
+def load_library() -> ctypes.CDLL:
+    """Compile (once per source, compiler and CPU) and load the kernel; thread-safe."""
+    global _library
+    with _lock:
+        if _library is not None:
+            return _library
+        if not native_enabled():
+            raise NativeUnavailable("the native RNDF kernel is turned off (RNDF_NATIVE=0)")
+        if platform.system() == "Windows":
+            raise NativeUnavailable("the native RNDF kernel is built on Linux and macOS only")
+        cc = _compiler()
+        try:
+            version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+        except (OSError, subprocess.SubprocessError) as e:
+            raise NativeUnavailable(f"the C compiler {cc} does not run: {e}") from e
+        source = _SOURCE.read_bytes()
+        key = hashlib.sha256(b"\0".join([source, version.encode(), _cpu_id().encode(),
+                                         " ".join(_FLAGS).encode()])).hexdigest()[:16]
+        cache = Path(os.environ.get("RNDF_NATIVE_CACHE") or Path.home() / ".cache" / "rndf" / "native")
+        target = cache / f"rndf_forward-{key}.so"
+        if not target.exists():
+            _build(cc, target)
+        lib = ctypes.CDLL(str(target))
+        lib.rndf_abi_version.restype = ctypes.c_int
+        if lib.rndf_abi_version() != _ABI_VERSION:
+            raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
+        lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
+                                     ctypes.c_long, ctypes.c_void_p]
+        lib.rndf_forward.restype = ctypes.c_int
+        _library = lib
+        return lib
+
+
+def _build(cc: str, target: Path) -> None:
+    """Compile into a temporary file and rename it into place (atomic: processes that
+    build at the same time do not see each other's half-written files)."""
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
+        os.close(fd)
+    except OSError as e:
+        raise NativeUnavailable(f"cannot write the native kernel's cache {target.parent}: {e}") from e
+    cmd = [cc, *_FLAGS, "-o", tmp, str(_SOURCE), "-lm"]
+    try:
+        result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        if result.returncode != 0:
+            raise NativeUnavailable(f"compiling the native RNDF kernel failed ({' '.join(cmd)}):\n"
+                                    f"{result.stderr[-2000:]}")
+        os.replace(tmp, target)
+        logger.info("compiled the native RNDF kernel into %s", target)
+    except (OSError, subprocess.SubprocessError) as e:
+        raise NativeUnavailable(f"compiling the native RNDF kernel failed: {e}") from e
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _pad(n: int) -> int:
+    return -(-n // _VW) * _VW
+
+
+class NativeForward:
+    """The C kernel bound to a snapshot of one RNDF network's weights (float32, CPU).
+
+    Raises NativeUnavailable if the kernel cannot be built here or does not take this
+    network (more than 8 backbone or tail layers, or wider than 1,024).
+    """
+
+    def __init__(self, network: RNDF) -> None:
+        if not isinstance(network, RNDF):
+            raise NativeUnavailable(f"the native kernel takes RNDF networks, not {type(network).__name__}")
+        sd = {k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()}
+        n_links, k = network.n_links, network.k
+        n_backbone = len(network.backbone.layers)
+        n_tail = sum(1 for name in sd if name.startswith("heads.0.rest.") and name.endswith(".weight"))
+        widest = max(w.shape[0] for w in sd.values() if w.ndim == 2)
+        if n_backbone > _MAX_LAYERS or n_tail > _MAX_LAYERS or max(k, widest) > _MAX_WIDTH:
+            raise NativeUnavailable(f"the native kernel takes at most {_MAX_LAYERS} layers per part and "
+                                    f"widths up to {_MAX_WIDTH}")
+        self._lib = load_library()
+        self.n_joints, self.n_links, self.k = network.n_joints, n_links, k
+        self._keep: list[Tensor] = []  # the padded weights the struct points into
+
+        def dense(weights: list[Tensor], biases: list[Tensor]) -> _Dense:
+            # weights: one (out, in) per head (or one for the backbone) -> (heads, in, n_pad)
+            n_out, n_in = weights[0].shape
+            n_pad = _pad(n_out)
+            w = torch.zeros((len(weights), n_in, n_pad))
+            b = torch.zeros((len(weights), n_pad))
+            for i, (wi, bi) in enumerate(zip(weights, biases, strict=True)):
+                w[i, :, :n_out] = wi.T
+                b[i, :n_out] = bi
+            self._keep += [w, b]
+            return _Dense(n_in, n_out, n_pad, w.data_ptr(), b.data_ptr())
+
+        def head(name: str) -> _Dense:
+            return dense([sd[f"heads.{i}.{name}.weight"] for i in range(n_links)],
+                         [sd[f"heads.{i}.{name}.bias"] for i in range(n_links)])
+
+        net = _Net()
+        net.n_joints, net.k, net.n_links = self.n_joints, k, n_links
+        net.n_backbone = n_backbone
+        for i in range(n_backbone):
+            net.backbone[i] = dense([sd[f"backbone.layers.{i}.weight"]], [sd[f"backbone.layers.{i}.bias"]])
+        net.res1, net.res2, net.fc_in = head("res.fc_1"), head("res.fc_2"), head("fc_in")
+        net.n_tail = n_tail
+        for i in range(n_tail):
+            net.tail[i] = head(f"rest.{2 * i}")
+        self._net = net
+
+    def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None) -> Tensor:
+        """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
+        float32 (B, L) tensor to write into."""
+        q = q.contiguous()
+        p = p.contiguous()
+        if out is None:
+            out = torch.empty((q.shape[0], self.n_links), dtype=torch.float32)
+        status = self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
+                                        q.shape[0], out.data_ptr())
+        if status != 0:
+            raise RuntimeError(f"the native RNDF kernel failed (status {status})")
+        return out

@@ -1,0 +1,174 @@
+"""rndf.native (the C kernel for RNDF values) against the eager network: within 1e-5 m for
+every block boundary, K, joint count and input layout; the build's failure modes; and
+FastRNDF's use of it."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+import rndf.native as native
+from rndf.fast import FastRNDF
+from rndf.native import NativeForward, NativeUnavailable
+from rndf.networks import RNDF, MultiHeadMLP
+
+M, L = 7, 8
+
+try:
+    native.load_library()
+    HAVE_NATIVE = True
+except NativeUnavailable as e:  # no C compiler here: the torch path is what runs
+    HAVE_NATIVE, WHY = False, str(e)
+needs_native = pytest.mark.skipif(not HAVE_NATIVE, reason="the native kernel cannot be built here")
+
+
+def rndf(k: int = 64, gain: float = 2.0, *, n_joints: int = M, n_links: int = L, seed: int = 0) -> RNDF:
+    """A random RNDF whose weights are scaled up so that outputs vary like a trained one's."""
+    torch.manual_seed(seed)
+    net = RNDF(n_joints, n_links, k).eval()
+    with torch.no_grad():
+        for name, parameter in net.named_parameters():
+            if name.endswith("weight"):
+                parameter.mul_(gain)
+    return net
+
+
+def inputs(n: int, n_joints: int = M, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    return (torch.rand(n, n_joints, generator=g) * 2 - 1) * 3.0, torch.rand(n, 3, generator=g) * 2 - 1
+
+
+def eager(net, q, p):
+    with torch.no_grad():
+        return net(q, p)
+
+
+def error(got: torch.Tensor, want: torch.Tensor) -> float:
+    """max |got - want| in m, relative where |want| > 1 m: random networks reach tens of
+    metres, where float32 itself rounds at 1e-6 .. 1e-5 (trained ones: below 2 m)."""
+    return ((got - want).abs() / want.abs().clamp_min(1.0)).max().item() if got.numel() else 0.0
+
+
+@needs_native
+@pytest.mark.parametrize("k, gain", [(64, 2.0), (128, 1.5), (96, 2.0)])
+@pytest.mark.parametrize("n", [1, 7, 63, 64, 65, 200, 1000])
+def test_values_match_the_eager_network(k, gain, n):
+    net = rndf(k, gain)
+    q, p = inputs(n)
+    want = eager(net, q, p)
+    got = NativeForward(net)(q, p)
+    assert got.shape == (n, L)
+    assert want.abs().max() > 0.05  # the network is not near-constant: the check can fail
+    assert error(got, want) <= 1e-5
+
+
+@needs_native
+@pytest.mark.parametrize("model", ["iiwa-rndf-k64", "iiwa-rndf-k128"])
+def test_bundled_models_within_1e_5_m(model):
+    import importlib.resources
+
+    from rndf.checkpoint import load_checkpoint
+
+    net = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors")).network
+    q, p = inputs(4000)
+    assert (NativeForward(net)(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
+
+
+@needs_native
+def test_gelu_is_as_exact_as_torchs():
+    import ctypes
+
+    x = torch.cat([torch.linspace(-30, 30, 160_000),
+                   torch.tensor([-1e30, -1e10, -0.0, 0.0, 1e-30, -1e-30, 1e10, 1e30] * 2)])
+    y = torch.empty_like(x)
+    native.load_library().rndf_gelu(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(y.data_ptr()),
+                                    ctypes.c_long(x.numel()))
+    exact = torch.nn.functional.gelu(x.double())
+    ours = (y.double() - exact).abs().max().item()
+    torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()
+    assert ours <= 5e-7 and ours <= torchs  # absolute error: what the next layer sees
+    assert y[-16:].tolist() == pytest.approx(exact[-16:].tolist(), rel=1e-6, abs=1e-30)
+
+
+@needs_native
+def test_other_robots_and_layouts():
+    net = rndf(64, 2.0, n_joints=16, n_links=21)  # an Allegro-sized network
+    q, p = inputs(150, 16)
+    assert error(NativeForward(net)(q, p), eager(net, q, p)) <= 1e-5
+    # non-contiguous inputs and a preallocated output
+    q2, p2 = inputs(100)
+    net8 = rndf()
+    q_strided = torch.cat([q2, q2], 1)[:, ::2]
+    assert not q_strided.is_contiguous()
+    out = torch.full((100, L), float("nan"))
+    NativeForward(net8)(q_strided, p2, out)
+    assert error(out, eager(net8, q_strided, p2)) <= 1e-5
+
+
+@needs_native
+def test_empty_batch():
+    assert NativeForward(rndf())(*inputs(0)).shape == (0, L)
+
+
+@needs_native
+def test_fast_rndf_uses_the_kernel_for_values_and_torch_for_jacobians():
+    net = rndf()
+    q, p = inputs(777)
+    fast = FastRNDF(net, workers=2)
+    assert fast.values_kernel == "native"
+    assert error(fast.distance(q, p), eager(net, q, p)) <= 1e-5
+    torch_path = FastRNDF(net, workers=2, native=False)
+    assert torch_path.values_kernel == "torch"
+    assert error(fast.distance(q, p), torch_path.distance(q, p)) <= 1e-5
+    jac = fast.distance_and_jacobian(q, p)
+    assert error(jac.d, eager(net, q, p)) <= 1e-5
+    with torch.inference_mode():  # the workers take the caller's inference mode
+        assert fast.distance(q, p).shape == (777, L)
+
+
+def test_float64_and_other_networks_stay_on_torch():
+    net = rndf().double()
+    assert FastRNDF(net).values_kernel == "torch"
+    with pytest.raises(NativeUnavailable, match="float32"):
+        FastRNDF(net, native=True)
+    with pytest.raises(NativeUnavailable, match="RNDF"):
+        NativeForward(MultiHeadMLP(M, L))
+
+
+def test_turned_off_and_missing_compiler_say_why(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setenv("RNDF_NATIVE", "0")
+    with pytest.raises(NativeUnavailable, match="RNDF_NATIVE=0"):
+        native.load_library()
+    assert FastRNDF(rndf()).values_kernel == "torch"  # falls back without a word
+    monkeypatch.delenv("RNDF_NATIVE")
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    with pytest.raises(NativeUnavailable, match="no C compiler"):
+        native.load_library()
+
+
+@needs_native
+def test_a_failing_compiler_leaves_no_half_built_file(monkeypatch, tmp_path):
+    fake_cc = tmp_path / "cc"
+    fake_cc.write_text('#!/bin/sh\n[ "$1" = --version ] && echo fake 1.0 && exit 0\n'
+                       "echo broken >&2\nexit 1\n")
+    fake_cc.chmod(0o755)
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setenv("CC", str(fake_cc))
+    monkeypatch.setenv("RNDF_NATIVE_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(NativeUnavailable, match="broken"):
+        native.load_library()
+    assert list((tmp_path / "cache").iterdir()) == []
+
+
+@needs_native
+def test_builds_once_into_the_cache(monkeypatch, tmp_path):
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setenv("RNDF_NATIVE_CACHE", str(tmp_path))
+    native.load_library()
+    built = list(tmp_path.glob("rndf_forward-*.so"))
+    assert len(built) == 1
+    mtime = built[0].stat().st_mtime_ns
+    monkeypatch.setattr(native, "_library", None)
+    native.load_library()
+    assert built[0].stat().st_mtime_ns == mtime
