@@ -5,7 +5,14 @@
     d, dd_dq, dd_dp = fast.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
                                                          # (B, L), (B, L, m), (B, L, 3)
 
-``FastRNDF`` is a hand-written forward pass over a snapshot of the network's weights:
+``FastRNDF`` evaluates a snapshot of the network's weights. On the CPU in float32 it calls
+the compiled C kernel of ``rndf.native`` (values and derivatives; blocks of rows through
+every layer in cache, bias, residual, GELU and feature sum on each register tile), where a
+C compiler is found; elsewhere (CUDA, float64, no compiler, ``RNDF_NATIVE=0``) it runs the
+torch path described below. Both give the eager network's answers to float32 rounding.
+``rndf-bench`` measures every path side by side.
+
+The torch path is a hand-written forward pass:
 
 - The L heads' weights are stacked into (L, in, out) tensors, so that each head layer is
   one batched matrix product over all heads (``torch.baddbmm``, bias included) instead of
@@ -26,7 +33,7 @@
   8 x 2.7k), so values + Jacobian cannot cost less than about 4.5-5x the values alone
   with exact derivatives; forward mode (m + 3 tangents) needs 10 x 93k.
 
-Options measured (FastRNDF's numbers are this module's code; us per (q, p) sample, all 8
+Options measured for the torch path (before the C kernel; us per (q, p) sample, all 8
 links, K=64, float32; one torch thread, CPU time (``time.thread_time``), best of
 interleaved rounds over 8,192 samples, while a one-thread training job ran on the other
 core of the 2-core development machine):
@@ -287,9 +294,9 @@ class FastRNDF(_Evaluator):
             private pool, each with one intra-op thread. 0 = ``torch.get_num_threads()``
             at construction. Ignored (1) on CUDA. Pools are shared by every evaluator of
             the process with the same number of workers.
-        native: values by the compiled C kernel (``rndf.native``; float32 on CPU): None =
-            where it can be built (else the torch path below, silently), True = required
-            (NativeUnavailable if not), False = never. The Jacobian is always the torch path.
+        native: values and derivatives by the compiled C kernel (``rndf.native``; float32
+            on CPU): None = where it can be built (else the torch path below, silently),
+            True = required (NativeUnavailable if not), False = never.
 
     Shapes: q (B, m) rad, p (B, 3) m -> d (B, L) m, dd_dq (B, L, m), dd_dp (B, L, 3).
     Agrees with the eager network to float32 rounding (about 1e-6 m; tests ask 1e-5 m) and
@@ -359,7 +366,8 @@ class FastRNDF(_Evaluator):
 
     @property
     def values_kernel(self) -> str:
-        """What computes the values: "native" (the C kernel, rndf.native) or "torch"."""
+        """What computes values and derivatives: "native" (the C kernel, rndf.native) or
+        "torch"."""
         return "native" if self._native is not None else "torch"
 
     # ------------------------------------------------------------------ public
@@ -431,6 +439,15 @@ class FastRNDF(_Evaluator):
         d = q.new_empty((n, n_links))
         dd_dq = q.new_empty((n, n_links, m)) if wrt_q else None
         dd_dp = q.new_empty((n, n_links, 3)) if wrt_p else None
+        if self._native is not None:
+            native, q, p = self._native, q.contiguous(), p.contiguous()
+
+            def native_chunk(i: int, j: int) -> None:  # the C call releases the GIL
+                native.jacobian(q[i:j], p[i:j], d[i:j], None if dd_dq is None else dd_dq[i:j],
+                                None if dd_dp is None else dd_dp[i:j])
+
+            self._map(native_chunk, self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers))))
+            return DistanceJacobian(d, dd_dq, dd_dp)
 
         def chunk(i: int, j: int) -> None:
             d_i, dx = self._jacobian(q[i:j], p[i:j])  # (b, L), (L, b, m + 3)

@@ -1,14 +1,23 @@
-"""RNDF values by a compiled C kernel (``rndf/csrc/rndf_forward.c``): CPU, float32.
+"""RNDF values and Jacobians by a compiled C kernel (``rndf/csrc/rndf_forward.c``): CPU, float32.
 
     kernel = NativeForward(network)          # an rndf.networks.RNDF; raises NativeUnavailable
     d = kernel(q, p)                         # q (B, m), p (B, 3) float32 CPU -> d (B, L)
+    kernel.jacobian(q, p, d, dd_dq, dd_dp)   # fills d (B, L), dd_dq (B, L, m), dd_dp (B, L, 3)
 
 Why C: the RNDF layers are narrow (K/2 .. 8 columns), so eager PyTorch spends most of its
 time outside the matrix products: one pass over memory per bias, GELU, residual add and
-feature sum, and per-op dispatch. The kernel takes blocks of 64 rows through every layer
-while they stay in the L1/L2 caches, with bias, residual, GELU and the feature sum done on
-each register tile. It gives the eager network's values to float32 rounding (GELU from an
-erf approximation with absolute error below 1.5e-7; tests hold the result to 1e-5 m).
+feature sum, and per-op dispatch. The kernel takes blocks of 64 rows (32 with derivatives)
+through every layer while they stay in the L1/L2 caches, with bias, residual, GELU and the
+feature sum done on each register tile (8 rows x 32 columns of accumulators). It gives the
+eager network's values to float32 rounding (GELU from an erf approximation with absolute
+error below 1.5e-7, like torch's own float32 GELU; tests hold the values to 1e-5 m and the
+Jacobians to 1e-4 of their norm against autograd). Every product is an explicit FMA, so a
+row's answer does not depend on the other rows of its batch.
+
+Derivatives: one forward pass keeping each GELU's derivative, then one reverse pass for
+all L links (the arithmetic of exact derivatives is about 4.9x that of the values, see
+``rndf.fast``), with transposed weight copies so that every reverse product uses the same
+kernel.
 
 The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``)
 for the machine's own vector units (``-march=native``), into a cache directory keyed by
@@ -42,7 +51,7 @@ __all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
-_ABI_VERSION = 1
+_ABI_VERSION = 2
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
@@ -59,8 +68,10 @@ class _Dense(ctypes.Structure):
         ("n_in", ctypes.c_int),
         ("n_out", ctypes.c_int),
         ("n_pad", ctypes.c_int),
+        ("n_in_pad", ctypes.c_int),
         ("w", ctypes.c_void_p),
         ("b", ctypes.c_void_p),
+        ("wt", ctypes.c_void_p),
     ]
 
 
@@ -135,6 +146,9 @@ def load_library() -> ctypes.CDLL:
         lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
                                      ctypes.c_long, ctypes.c_void_p]
         lib.rndf_forward.restype = ctypes.c_int
+        lib.rndf_jacobian.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
+                                      ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+        lib.rndf_jacobian.restype = ctypes.c_int
         _library = lib
         return lib
 
@@ -190,16 +204,19 @@ class NativeForward:
         self._keep: list[Tensor] = []  # the padded weights the struct points into
 
         def dense(weights: list[Tensor], biases: list[Tensor]) -> _Dense:
-            # weights: one (out, in) per head (or one for the backbone) -> (heads, in, n_pad)
+            # weights: one (out, in) per head (or one for the backbone) -> W^T (heads, in, n_pad)
+            # for the forward and W (heads, out, n_in_pad) for the reverse pass
             n_out, n_in = weights[0].shape
-            n_pad = _pad(n_out)
+            n_pad, n_in_pad = _pad(n_out), _pad(n_in)
             w = torch.zeros((len(weights), n_in, n_pad))
+            wt = torch.zeros((len(weights), n_out, n_in_pad))
             b = torch.zeros((len(weights), n_pad))
             for i, (wi, bi) in enumerate(zip(weights, biases, strict=True)):
                 w[i, :, :n_out] = wi.T
+                wt[i, :, :n_in] = wi
                 b[i, :n_out] = bi
-            self._keep += [w, b]
-            return _Dense(n_in, n_out, n_pad, w.data_ptr(), b.data_ptr())
+            self._keep += [w, wt, b]
+            return _Dense(n_in, n_out, n_pad, n_in_pad, w.data_ptr(), b.data_ptr(), wt.data_ptr())
 
         def head(name: str) -> _Dense:
             return dense([sd[f"heads.{i}.{name}.weight"] for i in range(n_links)],
@@ -225,6 +242,25 @@ class NativeForward:
             out = torch.empty((q.shape[0], self.n_links), dtype=torch.float32)
         status = self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
                                         q.shape[0], out.data_ptr())
-        if status != 0:
-            raise RuntimeError(f"the native RNDF kernel failed (status {status})")
+        _raise_for(status)
         return out
+
+    def jacobian(
+        self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None
+    ) -> None:
+        """Fill d (B, L), dd_dq (B, L, m) and dd_dp (B, L, 3) (contiguous float32; either
+        derivative may be None) for q (B, m), p (B, 3): one forward pass keeping the GELU
+        derivatives and one reverse pass over all links, per block of 32 rows."""
+        q = q.contiguous()
+        p = p.contiguous()
+        status = self._lib.rndf_jacobian(
+            ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), q.shape[0], d.data_ptr(),
+            None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr())
+        _raise_for(status)
+
+
+def _raise_for(status: int) -> None:
+    if status == -2:
+        raise MemoryError("the native RNDF kernel could not allocate its work area")
+    if status != 0:
+        raise RuntimeError(f"the native RNDF kernel failed (status {status})")

@@ -1,4 +1,4 @@
-/* RNDF values on the CPU in one pass: float32, every layer of a block of rows in cache.
+/* RNDF values and derivatives on the CPU: float32, every layer of a block of rows in cache.
  *
  * Built and loaded by rndf/native.py (plain C99, no Python or torch headers; compiled
  * with the machine's C compiler for the machine's own vector units). The Python side
@@ -14,6 +14,13 @@
  * the weights and biases of the padding are zero), so that the inner loop is whole
  * vector registers; GELU(0) = 0 keeps padded columns at zero. Rows go through the whole
  * network in blocks of BLOCK_ROWS, so that activations never leave the L1/L2 caches.
+ *
+ * Derivatives (rndf_jacobian): the forward pass keeps every GELU's derivative, then one
+ * reverse pass per block gives dd_l/dq and dd_l/dp for all L links: each head's tail
+ * takes its own output's cotangent; head j's residual block and first layer take the
+ * cotangents of the outputs j..L-1 its feature feeds (feature passing); the backbone and
+ * the encoding [x, sin x, cos x] take all L. Transposed copies of the weights (wt) make
+ * every reverse product the same row-times-matrix kernel as the forward's.
  */
 #include <math.h>
 #include <stddef.h>
@@ -26,19 +33,21 @@
 
 #define VW 16          /* floats per vector tile (one AVX-512 register, two AVX2) */
 #define TILE_ROWS 8    /* rows that share one load of a weight row */
-#define BLOCK_ROWS 64  /* rows that go through the whole network together */
+#define BLOCK_ROWS 64  /* rows that go through the whole network together (values) */
+#define JAC_BLOCK_ROWS 32 /* the same with derivatives: about 80 saved arrays per block */
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
-#define N_BUFFERS 6
 
-#define RNDF_ABI_VERSION 1
+#define RNDF_ABI_VERSION 2
 
 struct rndf_dense {
     int n_in;           /* true input width */
     int n_out;          /* true output width */
     int n_pad;          /* n_out rounded up to a multiple of VW */
+    int n_in_pad;       /* n_in rounded up to a multiple of VW */
     const float *w;     /* (n_in, n_pad) row-major; for heads: L such matrices back to back */
     const float *b;     /* (n_pad); for heads: (L, n_pad) */
+    const float *wt;    /* W transposed, (n_out, n_in_pad); for heads: L back to back */
 };
 
 struct rndf_net {
@@ -118,7 +127,9 @@ static inline vf reciprocal(vf x) { /* 1 / x for x >= 1 */
 #endif
 }
 
-static inline vf gelu(vf x) {
+/* gelu(x), and gelu'(x) = Phi(x) + x phi(x) into *deriv when deriv is not NULL: the
+   exp(-x^2 / 2) of erf's approximation is phi's too */
+static inline vf gelu_d(vf x, vf *deriv) {
     const vi sign_bit = (vi){0} + (int32_t)0x80000000;
     vi xi = (vi)x;
     vf z = (vf)(xi & ~sign_bit) * 0.70710678118654752f; /* |x| / sqrt 2 */
@@ -128,18 +139,30 @@ static inline vf gelu(vf x) {
     poly = fmadd(poly, t, splat(-0.284496736f));
     poly = fmadd(poly, t, splat(0.254829592f));
     poly = poly * t;
-    vf erf_abs = fmadd(-poly, exp_neg(-z * z), splat(1.0f));
+    vf e = exp_neg(-z * z);
+    vf erf_abs = fmadd(-poly, e, splat(1.0f));
     vf erf_x = (vf)((vi)erf_abs | (xi & sign_bit)); /* erf is odd */
+    if (deriv) *deriv = fmadd(x * e, splat(0.39894228040143268f), fmadd(erf_x, splat(0.5f), splat(0.5f)));
     return fmadd(x, erf_x, x) * 0.5f; /* x/2 (1 + erf) */
 }
 
+static inline vf gelu(vf x) { return gelu_d(x, NULL); }
+
 static int pad(int n) { return (n + VW - 1) / VW * VW; }
 
+static const float zeros[MAX_WIDTH]; /* the bias of the reverse products */
+
 /* ---------------------------------------------------------------- dense layers
- * out[r, :n_pad] = in[r, :n_in] W + b (+ add[r, :n_pad]) for r < rows, then GELU if asked.
- * in, add, out: row strides ld_in, ld_add, ld_out (floats). A tile is TILE_ROWS rows x
- * two vectors of columns (16 accumulators), or one vector where n_pad is odd in vectors.
+ * y[r, :n_pad] = in[r, :n_in] W + b (+ add[r, :n_pad]) for r < rows, then the epilogue:
+ *   EP_LINEAR  out = y
+ *   EP_GELU    out = gelu(y)
+ *   EP_SAVE    out = gelu(y), dg = gelu'(y)      (forward, keeping derivatives)
+ *   EP_MUL     out = y * dg                      (reverse: the cotangent at a GELU's input)
+ * in, add, out, dg: row strides ld (floats). A tile is TILE_ROWS rows x two vectors of
+ * columns (16 accumulators), or one vector where n_pad is odd in vectors.
  */
+enum { EP_LINEAR, EP_GELU, EP_SAVE, EP_MUL };
+
 #define DENSE_TILE(NV)                                                                        \
     do {                                                                                      \
         vf acc[TILE_ROWS][NV];                                                                \
@@ -150,25 +173,30 @@ static int pad(int n) { return (n + VW - 1) / VW * VW; }
             vf wv[NV];                                                                        \
             _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++) wv[v] = load(wr + v * VW);   \
             _Pragma("GCC unroll 8") for (int r = 0; r < TILE_ROWS; r++) {                     \
-                float a = in[(size_t)(r0 + (r < tr ? r : 0)) * ld_in + i];                    \
-                _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++) acc[r][v] = fmadd_scalar(wv[v], a, acc[r][v]); \
+                float a = in[(size_t)(r0 + (r < tr ? r : 0)) * ld + i];                       \
+                _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++)                          \
+                    acc[r][v] = fmadd_scalar(wv[v], a, acc[r][v]);                            \
             }                                                                                 \
         }                                                                                     \
         _Pragma("GCC unroll 8") for (int r = 0; r < TILE_ROWS; r++) {                         \
             if (r >= tr) break;                                                               \
-            float *o = out + (size_t)(r0 + r) * ld_out + c0;                                  \
-            const float *ad = add ? add + (size_t)(r0 + r) * ld_add + c0 : NULL;              \
+            size_t at = (size_t)(r0 + r) * ld + c0;                                           \
             _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++) {                            \
                 vf y = acc[r][v] + load(b + c0 + v * VW);                                     \
-                if (ad) y += load(ad + v * VW);                                               \
-                store(o + v * VW, apply_gelu ? gelu(y) : y);                                  \
+                if (add) y += load(add + at + v * VW);                                        \
+                if (ep == EP_GELU) y = gelu(y);                                               \
+                else if (ep == EP_SAVE) {                                                     \
+                    vf d;                                                                     \
+                    y = gelu_d(y, &d);                                                        \
+                    store(dg + at + v * VW, d);                                               \
+                } else if (ep == EP_MUL) y *= load(dg + at + v * VW);                         \
+                store(out + at + v * VW, y);                                                  \
             }                                                                                 \
         }                                                                                     \
     } while (0)
 
-static void dense(const float *in, int ld_in, int rows, const float *w, const float *b,
-                  int n_in, int n_pad, const float *add, int ld_add, float *out, int ld_out,
-                  int apply_gelu) {
+static void dense(const float *in, int rows, int ld, const float *w, const float *b, int n_in,
+                  int n_pad, const float *add, float *out, int ep, float *dg) {
     for (int r0 = 0; r0 < rows; r0 += TILE_ROWS) {
         int tr = rows - r0 < TILE_ROWS ? rows - r0 : TILE_ROWS;
         int c0 = 0;
@@ -177,26 +205,84 @@ static void dense(const float *in, int ld_in, int rows, const float *w, const fl
     }
 }
 
+/* forward: one layer (head l's copy for head layers; l = 0 for the backbone) */
+static void layer_fwd(const struct rndf_dense *d, int l, const float *in, int rows, int ld,
+                      const float *add, float *out, int ep, float *dg) {
+    dense(in, rows, ld, d->w + (size_t)l * d->n_in * d->n_pad, d->b + (size_t)l * d->n_pad,
+          d->n_in, d->n_pad, add, out, ep, dg);
+}
+
+/* reverse: the cotangent at the layer's input from the one at its output (g_out, n_out
+   columns read): in_grad = g_out W^T, then EP_MUL by dg (the previous GELU's derivative)
+   or EP_LINEAR; add: accumulate onto it */
+static void layer_rev(const struct rndf_dense *d, int l, const float *g_out, int rows, int ld,
+                      const float *add, float *in_grad, int ep, float *dg) {
+    dense(g_out, rows, ld, d->wt + (size_t)l * d->n_out * d->n_in_pad, zeros, d->n_out,
+          d->n_in_pad, add, in_grad, ep, dg);
+}
+
+/* out[r, :n] = a[r, :n] * b[r, :n] (n a multiple of VW); a_row: b's row 0 for every row */
+static void mul_rows(const float *a, int a_row, const float *b, int rows, int ld, int n, float *out) {
+    for (int r = 0; r < rows; r++)
+        for (int c = 0; c < n; c += VW) {
+            size_t at = (size_t)r * ld + c;
+            store(out + at, load(a + (a_row ? (size_t)c : at)) * load(b + at));
+        }
+}
+
+static void add_rows(float *acc, const float *x, int rows, int ld, int n) { /* acc += x */
+    for (int r = 0; r < rows; r++)
+        for (int c = 0; c < n; c += VW) {
+            size_t at = (size_t)r * ld + c;
+            store(acc + at, load(acc + at) + load(x + at));
+        }
+}
+
 /* Row stride of the activation buffers: the widest padded activation plus one vector, so
    that successive rows do not fall on the same cache sets (a power-of-two stride would). */
 static int row_stride(const struct rndf_net *net) {
-    int widest = net->k;
-    for (int i = 0; i < net->n_backbone; i++) widest = widest > net->backbone[i].n_pad ? widest : net->backbone[i].n_pad;
+    int widest = pad(net->k);
     const struct rndf_dense *heads[3] = {&net->res1, &net->res2, &net->fc_in};
     for (int i = 0; i < 3; i++) widest = widest > heads[i]->n_pad ? widest : heads[i]->n_pad;
-    for (int i = 0; i < net->n_tail; i++) widest = widest > net->tail[i].n_pad ? widest : net->tail[i].n_pad;
-    return pad(widest) + VW;
+    for (int i = 0; i < net->n_backbone; i++)
+        widest = widest > net->backbone[i].n_pad ? widest : net->backbone[i].n_pad;
+    for (int i = 0; i < net->n_tail; i++)
+        widest = widest > net->tail[i].n_pad ? widest : net->tail[i].n_pad;
+    return widest + VW;
 }
 
-/* One block of rows (rows <= BLOCK_ROWS) through the whole network; work holds
-   N_BUFFERS buffers of BLOCK_ROWS x ld floats. */
+/* ---------------------------------------------------------------- buffers of a block
+ * The work area holds buffers of block x ld floats, by index: */
+enum { B_FEAT, B_TMP_A, B_TMP_B, B_HSUM, B_RES_A, B_RES_R, B_HEAD, B_TAIL_A, B_TAIL_B,
+       B_REV_A, B_REV_B, B_REV_C, B_SAVED };
+/* then, only with derivatives: the backbone's GELU derivatives (n_backbone), each head's
+   (2 + n_tail: res1, res2, fc_in, the tail's GELU layers), dd_l/dH_l (L), dd_l/df (L) */
+struct layout {
+    size_t size; /* floats per buffer */
+    int bb_dg, head_dg, per_head, g_h, g_f, count;
+};
+
+static struct layout make_layout(const struct rndf_net *net, int block, int ld, int derivatives) {
+    struct layout o;
+    o.size = (size_t)block * ld;
+    o.bb_dg = B_SAVED;
+    o.head_dg = o.bb_dg + net->n_backbone;
+    o.per_head = 2 + net->n_tail;
+    o.g_h = o.head_dg + net->n_links * o.per_head;
+    o.g_f = o.g_h + net->n_links;
+    o.count = derivatives ? o.g_f + net->n_links : B_SAVED;
+    return o;
+}
+
+#define BUF(i) (work + (size_t)(i) * lay->size)
+
+/* One block of rows through the whole network: d (rows, L); with derivatives (save),
+   every GELU's derivative is kept in the saved buffers. */
 static void forward_block(const struct rndf_net *net, const float *q, const float *p, int rows,
-                          float *out, float *work, int ld) {
-    const size_t size = (size_t)BLOCK_ROWS * ld;
-    float *buf_a = work, *buf_b = work + size, *feat = work + 2 * size, *h_sum = work + 3 * size;
-    float *res_a = work + 4 * size, *res_r = work + 5 * size;
+                          float *d_out, float *work, int ld, const struct layout *lay, int save) {
     const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
     const int n_enc = 3 * n, k_bb = k - n_enc;
+    float *feat = BUF(B_FEAT);
 
     /* f = [backbone(enc), enc]; the encoding goes in at column k_bb and is read there */
     float *enc = feat + k_bb;
@@ -210,61 +296,151 @@ static void forward_block(const struct rndf_net *net, const float *q, const floa
         }
     }
     const float *src = enc;
-    float *dst = buf_a;
-    for (int layer = 0; layer < net->n_backbone; layer++) {
-        const struct rndf_dense *d = &net->backbone[layer];
-        dense(src, ld, rows, d->w, d->b, d->n_in, d->n_pad, NULL, 0, dst, ld, 1);
+    for (int i = 0; i < net->n_backbone; i++) {
+        float *dst = BUF(i % 2 ? B_TMP_B : B_TMP_A);
+        layer_fwd(&net->backbone[i], 0, src, rows, ld, NULL, dst, save ? EP_SAVE : EP_GELU,
+                  save ? BUF(lay->bb_dg + i) : NULL);
         src = dst;
-        dst = dst == buf_a ? buf_b : buf_a;
     }
     for (int r = 0; r < rows; r++) memcpy(feat + (size_t)r * ld, src + (size_t)r * ld, k_bb * sizeof(float));
 
-    const int h = net->fc_in.n_out;
+    const int h = net->fc_in.n_pad;
     for (int l = 0; l < n_links; l++) {
-        const struct rndf_dense *d1 = &net->res1, *d2 = &net->res2, *di = &net->fc_in;
-        dense(feat, ld, rows, d1->w + (size_t)l * d1->n_in * d1->n_pad, d1->b + (size_t)l * d1->n_pad,
-              d1->n_in, d1->n_pad, NULL, 0, res_a, ld, 1);
-        dense(res_a, ld, rows, d2->w + (size_t)l * d2->n_in * d2->n_pad, d2->b + (size_t)l * d2->n_pad,
-              d2->n_in, d2->n_pad, feat, ld, res_r, ld, 1);
-        float *hl = l == 0 ? h_sum : buf_a;
-        dense(res_r, ld, rows, di->w + (size_t)l * di->n_in * di->n_pad, di->b + (size_t)l * di->n_pad,
-              di->n_in, di->n_pad, NULL, 0, hl, ld, 1);
-        if (l > 0)
-            for (int r = 0; r < rows; r++) {
-                float *s = h_sum + (size_t)r * ld;
-                const float *x = buf_a + (size_t)r * ld;
-#pragma omp simd
-                for (int c = 0; c < h; c++) s[c] += x[c];
-            }
-        src = h_sum;
-        dst = buf_b;
-        for (int layer = 0; layer < net->n_tail; layer++) {
-            const struct rndf_dense *d = &net->tail[layer];
-            int last = layer == net->n_tail - 1;
-            dense(src, ld, rows, d->w + (size_t)l * d->n_in * d->n_pad, d->b + (size_t)l * d->n_pad,
-                  d->n_in, d->n_pad, NULL, 0, dst, ld, !last);
+        int saved = lay->head_dg + l * lay->per_head;
+        int ep = save ? EP_SAVE : EP_GELU;
+        layer_fwd(&net->res1, l, feat, rows, ld, NULL, BUF(B_RES_A), ep, save ? BUF(saved) : NULL);
+        layer_fwd(&net->res2, l, BUF(B_RES_A), rows, ld, feat, BUF(B_RES_R), ep, save ? BUF(saved + 1) : NULL);
+        float *h_l = BUF(l == 0 ? B_HSUM : B_HEAD);
+        layer_fwd(&net->fc_in, l, BUF(B_RES_R), rows, ld, NULL, h_l, ep, save ? BUF(saved + 2) : NULL);
+        if (l > 0) add_rows(BUF(B_HSUM), h_l, rows, ld, h);
+        src = BUF(B_HSUM);
+        for (int t = 0; t < net->n_tail; t++) {
+            int last = t == net->n_tail - 1;
+            float *dst = BUF(t % 2 ? B_TAIL_B : B_TAIL_A);
+            layer_fwd(&net->tail[t], l, src, rows, ld, NULL, dst, last ? EP_LINEAR : ep,
+                      save && !last ? BUF(saved + 3 + t) : NULL);
             src = dst;
-            dst = dst == buf_b ? res_a : buf_b;
         }
-        for (int r = 0; r < rows; r++) out[(size_t)r * n_links + l] = src[(size_t)r * ld];
+        for (int r = 0; r < rows; r++) d_out[(size_t)r * n_links + l] = src[(size_t)r * ld];
     }
 }
 
-/* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major. Returns 0, or -1
-   if the network does not fit the fixed buffers (checked on the Python side too). */
-/* gelu over n floats (n a multiple of VW); for the tests */
-void rndf_gelu(const float *x, float *y, long n) {
-    for (long i = 0; i + VW <= n; i += VW) store(y + i, gelu(load(x + i)));
+/* The reverse pass of a block after forward_block(save = 1): dq (rows, L, m) and dp
+   (rows, L, 3), either may be NULL. */
+static void reverse_block(const struct rndf_net *net, int rows, float *dq, float *dp, float *work,
+                          int ld, const struct layout *lay) {
+    const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
+    const int n_enc = 3 * n, k_bb = k - n_enc, nt = net->n_tail, nb = net->n_backbone;
+    float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
+
+    /* each head's tail: dd_l / dH_l (H_l the summed feature) */
+    for (int l = 0; l < n_links; l++) {
+        int saved = lay->head_dg + l * lay->per_head;
+        const struct rndf_dense *last = &net->tail[nt - 1];
+        const float *w_last = last->wt + (size_t)l * last->n_out * last->n_in_pad; /* (1, n_in_pad) */
+        float *g_h = BUF(lay->g_h + l);
+        if (nt == 1) {
+            for (int r = 0; r < rows; r++) memcpy(g_h + (size_t)r * ld, w_last, last->n_in_pad * sizeof(float));
+            continue;
+        }
+        /* the cotangent at the input of the last GELU */
+        mul_rows(w_last, 1, BUF(saved + 3 + nt - 2), rows, ld, last->n_in_pad, rev[0]);
+        int cur = 0;
+        for (int t = nt - 2; t >= 1; t--, cur ^= 1)
+            layer_rev(&net->tail[t], l, rev[cur], rows, ld, NULL, rev[cur ^ 1], EP_MUL, BUF(saved + 3 + t - 1));
+        layer_rev(&net->tail[0], l, rev[cur], rows, ld, NULL, g_h, EP_LINEAR, NULL);
+    }
+
+    /* heads' residual blocks and first layers: head j takes outputs j..L-1 to dd_l / df */
+    const int kp = pad(k);
+    for (int l = 0; l < n_links; l++) memset(BUF(lay->g_f + l), 0, lay->size * sizeof(float));
+    for (int j = 0; j < n_links; j++) {
+        int saved = lay->head_dg + j * lay->per_head;
+        for (int l = j; l < n_links; l++) {
+            float *g_f = BUF(lay->g_f + l);
+            mul_rows(BUF(lay->g_h + l), 0, BUF(saved + 2), rows, ld, net->fc_in.n_pad, rev[0]);
+            layer_rev(&net->fc_in, j, rev[0], rows, ld, NULL, rev[1], EP_MUL, BUF(saved + 1)); /* at z2 */
+            add_rows(g_f, rev[1], rows, ld, kp); /* the residual's identity path */
+            layer_rev(&net->res2, j, rev[1], rows, ld, NULL, BUF(B_REV_C), EP_MUL, BUF(saved)); /* at z1 */
+            layer_rev(&net->res1, j, BUF(B_REV_C), rows, ld, g_f, g_f, EP_LINEAR, NULL);
+        }
+    }
+
+    /* the backbone, then the encoding: dd_l/dx = g[x] + g[sin x] cos x - g[cos x] sin x */
+    const float *feat = BUF(B_FEAT);
+    for (int l = 0; l < n_links; l++) {
+        const float *g_f = BUF(lay->g_f + l);
+        /* columns k_bb.. of this product are not read: the next layer takes n_out = k_bb */
+        mul_rows(g_f, 0, BUF(lay->bb_dg + nb - 1), rows, ld, net->backbone[nb - 1].n_pad, rev[0]);
+        int cur = 0;
+        for (int i = nb - 1; i >= 1; i--, cur ^= 1)
+            layer_rev(&net->backbone[i], 0, rev[cur], rows, ld, NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
+        float *g_enc = BUF(B_REV_C);
+        layer_rev(&net->backbone[0], 0, rev[cur], rows, ld, NULL, g_enc, EP_LINEAR, NULL);
+        for (int r = 0; r < rows; r++) {
+            const float *ge = g_enc + (size_t)r * ld, *skip = g_f + (size_t)r * ld + k_bb;
+            const float *e = feat + (size_t)r * ld + k_bb; /* [x, sin x, cos x] */
+            for (int j = 0; j < n; j++) {
+                float dx = (ge[j] + skip[j]) + (ge[n + j] + skip[n + j]) * e[2 * n + j]
+                           - (ge[2 * n + j] + skip[2 * n + j]) * e[n + j];
+                if (j < m) {
+                    if (dq) dq[((size_t)r * n_links + l) * m + j] = dx;
+                } else if (dp) {
+                    dp[((size_t)r * n_links + l) * 3 + (j - m)] = dx;
+                }
+            }
+        }
+    }
 }
 
-int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *out) {
-    if (net->n_backbone > MAX_LAYERS || net->n_tail > MAX_LAYERS || net->k > MAX_WIDTH) return -1;
+static int check(const struct rndf_net *net) {
+    if (net->n_backbone < 1 || net->n_backbone > MAX_LAYERS || net->n_tail < 1 || net->n_tail > MAX_LAYERS)
+        return -1;
+    if (row_stride(net) > MAX_WIDTH + VW) return -1;
+    return 0;
+}
+
+/* gelu and gelu' over n floats (n a multiple of VW); for the tests */
+void rndf_gelu(const float *x, float *y, float *dy, long n) {
+    for (long i = 0; i + VW <= n; i += VW) {
+        vf d;
+        store(y + i, gelu_d(load(x + i), &d));
+        store(dy + i, d);
+    }
+}
+
+/* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major. Returns 0; -1 if the
+   network does not fit the fixed limits, -2 if out of memory. */
+int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *d) {
+    if (check(net)) return -1;
     const int ld = row_stride(net);
-    float *work = aligned_alloc(64, (size_t)N_BUFFERS * BLOCK_ROWS * ld * sizeof(float));
+    struct layout layout = make_layout(net, BLOCK_ROWS, ld, 0);
+    float *work = aligned_alloc(64, (size_t)layout.count * layout.size * sizeof(float));
     if (!work) return -2;
     for (long r0 = 0; r0 < rows; r0 += BLOCK_ROWS) {
         int br = rows - r0 < BLOCK_ROWS ? (int)(rows - r0) : BLOCK_ROWS;
-        forward_block(net, q + r0 * net->n_joints, p + r0 * 3, br, out + r0 * net->n_links, work, ld);
+        forward_block(net, q + r0 * net->n_joints, p + r0 * 3, br, d + r0 * net->n_links, work, ld, &layout, 0);
+    }
+    free(work);
+    return 0;
+}
+
+/* d (rows, L), dd/dq (rows, L, m) and dd/dp (rows, L, 3); dq or dp may be NULL. Returns as
+   rndf_forward. */
+int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
+                  float *dq, float *dp) {
+    if (check(net)) return -1;
+    const int ld = row_stride(net);
+    struct layout layout = make_layout(net, JAC_BLOCK_ROWS, ld, 1);
+    float *work = aligned_alloc(64, (size_t)layout.count * layout.size * sizeof(float));
+    if (!work) return -2;
+    memset(work, 0, (size_t)layout.count * layout.size * sizeof(float));
+    const int m = net->n_joints, n_links = net->n_links;
+    for (long r0 = 0; r0 < rows; r0 += JAC_BLOCK_ROWS) {
+        int br = rows - r0 < JAC_BLOCK_ROWS ? (int)(rows - r0) : JAC_BLOCK_ROWS;
+        forward_block(net, q + r0 * m, p + r0 * 3, br, d + r0 * n_links, work, ld, &layout, 1);
+        reverse_block(net, br, dq ? dq + r0 * n_links * m : NULL, dp ? dp + r0 * n_links * 3 : NULL, work,
+                      ld, &layout);
     }
     free(work);
     return 0;

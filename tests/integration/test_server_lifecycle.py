@@ -289,7 +289,11 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
             return_jacobian=True,
             min_over_links=True,
         )
-        futures = [stub.Distance.future(request, timeout=60) for _ in range(4)]
+        started = time.monotonic()
+        stub.Distance(request, timeout=60)
+        one = time.monotonic() - started
+        # enough requests to keep the server busy for about 3 s, however fast it computes
+        futures = [stub.Distance.future(request, timeout=60) for _ in range(max(4, min(400, int(3.0 / one))))]
         time.sleep(0.3)  # the requests reach the server and queue behind each other
         assert not all(f.done() for f in futures), "the load finished before SIGTERM: make it larger"
         signalled = time.monotonic()

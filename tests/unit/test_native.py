@@ -80,13 +80,17 @@ def test_gelu_is_as_exact_as_torchs():
 
     x = torch.cat([torch.linspace(-30, 30, 160_000),
                    torch.tensor([-1e30, -1e10, -0.0, 0.0, 1e-30, -1e-30, 1e10, 1e30] * 2)])
-    y = torch.empty_like(x)
+    y, dy = torch.empty_like(x), torch.empty_like(x)
     native.load_library().rndf_gelu(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(y.data_ptr()),
-                                    ctypes.c_long(x.numel()))
-    exact = torch.nn.functional.gelu(x.double())
+                                    ctypes.c_void_p(dy.data_ptr()), ctypes.c_long(x.numel()))
+    x64 = x.double().requires_grad_()
+    exact = torch.nn.functional.gelu(x64)
+    (exact_d,) = torch.autograd.grad(exact.sum(), x64)
+    exact = exact.detach()
     ours = (y.double() - exact).abs().max().item()
     torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()
     assert ours <= 5e-7 and ours <= torchs  # absolute error: what the next layer sees
+    assert (dy.double() - exact_d).abs().max().item() <= 1e-6
     assert y[-16:].tolist() == pytest.approx(exact[-16:].tolist(), rel=1e-6, abs=1e-30)
 
 
@@ -108,10 +112,58 @@ def test_other_robots_and_layouts():
 @needs_native
 def test_empty_batch():
     assert NativeForward(rndf())(*inputs(0)).shape == (0, L)
+    jac = FastRNDF(rndf()).distance_and_jacobian(*inputs(0), wrt_q=True, wrt_p=True)
+    assert jac.d.shape == (0, L) and jac.dd_dq.shape == (0, L, M) and jac.dd_dp.shape == (0, L, 3)
+
+
+def relative(got: torch.Tensor, want: torch.Tensor) -> float:
+    """max over samples of |got - want| / |want|, norms over all links and inputs of a sample."""
+    if got.shape[0] == 0:
+        return 0.0
+    diff = (got - want).flatten(1).norm(dim=1)
+    return (diff / want.flatten(1).norm(dim=1).clamp_min(1e-12)).max().item()
 
 
 @needs_native
-def test_fast_rndf_uses_the_kernel_for_values_and_torch_for_jacobians():
+@pytest.mark.parametrize("k, gain, n_joints, n_links", [(64, 2.0, M, L), (128, 1.5, M, L), (96, 2.0, M, L),
+                                                       (64, 2.0, 16, 21), (24, 2.0, 4, 3)])
+@pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
+def test_jacobians_match_autograd(k, gain, n_joints, n_links, n):
+    from rndf.networks import distance_and_jacobian
+
+    net = rndf(k, gain, n_joints=n_joints, n_links=n_links)
+    q, p = inputs(n, n_joints)
+    with torch.no_grad():
+        want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
+    kernel = NativeForward(net)
+    d, dq, dp = torch.empty(n, n_links), torch.empty(n, n_links, n_joints), torch.empty(n, n_links, 3)
+    kernel.jacobian(q, p, d, dq, dp)
+    assert error(d, want.d) <= 1e-5
+    assert relative(dq, want.dd_dq) <= 1e-4 and relative(dp, want.dd_dp) <= 1e-4
+    only_q = torch.full_like(dq, float("nan"))
+    kernel.jacobian(q, p, d, only_q, None)  # either derivative may be left out
+    assert torch.equal(only_q, dq)
+
+
+@needs_native
+def test_bundled_model_jacobian():
+    import importlib.resources
+
+    from rndf.checkpoint import load_checkpoint
+    from rndf.networks import distance_and_jacobian
+
+    path = importlib.resources.files("rndf") / "models" / "iiwa-rndf-k64.safetensors"
+    net = load_checkpoint(str(path)).network
+    q, p = inputs(2000)
+    with torch.no_grad():
+        want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
+    got = FastRNDF(net, native=True).distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    assert (got.d - want.d).abs().max().item() <= 1e-5
+    assert relative(got.dd_dq, want.dd_dq) <= 1e-4 and relative(got.dd_dp, want.dd_dp) <= 1e-4
+
+
+@needs_native
+def test_fast_rndf_uses_the_kernel_for_values_and_jacobians():
     net = rndf()
     q, p = inputs(777)
     fast = FastRNDF(net, workers=2)
@@ -120,8 +172,10 @@ def test_fast_rndf_uses_the_kernel_for_values_and_torch_for_jacobians():
     torch_path = FastRNDF(net, workers=2, native=False)
     assert torch_path.values_kernel == "torch"
     assert error(fast.distance(q, p), torch_path.distance(q, p)) <= 1e-5
-    jac = fast.distance_and_jacobian(q, p)
+    jac = fast.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    want = torch_path.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
     assert error(jac.d, eager(net, q, p)) <= 1e-5
+    assert relative(jac.dd_dq, want.dd_dq) <= 1e-4 and relative(jac.dd_dp, want.dd_dp) <= 1e-4
     with torch.inference_mode():  # the workers take the caller's inference mode
         assert fast.distance(q, p).shape == (777, L)
 
