@@ -13,6 +13,7 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 __all__ = ["main"]
 
@@ -153,6 +154,20 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from rndf_training.compare import comparison_markdown, load_rows
+
+    rows = load_rows(args.reports)
+    text = comparison_markdown(rows, title=args.title)
+    print(text, end="")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(text)
+        Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=2) + "\n")
+        print(f"wrote {args.out} and {Path(args.out).with_suffix('.json')}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rndf-train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -236,6 +251,13 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--record", action="store_true",
                     help="write the figures (metres) into the checkpoint; the server reports them")
     ev.set_defaults(run=_cmd_eval)
+
+    compare = sub.add_parser("compare", help="the paper's Table I for several evaluated models "
+                                             "side by side, with their training budgets")
+    compare.add_argument("reports", nargs="+", help="report.json files written by rndf-train eval")
+    compare.add_argument("--out", default=None, help="also write this markdown file (and .json)")
+    compare.add_argument("--title", default="Architecture comparison")
+    compare.set_defaults(run=_cmd_compare)
 
     check = sub.add_parser("check-gt", help="check FK and ground truth against PyBullet, "
                                             "trimesh and python-fcl")
