@@ -44,7 +44,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from rndf.networks import RNDF
+from rndf.networks import RNDF, check_inputs
 
 __all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled"]
 
@@ -236,10 +236,10 @@ class NativeForward:
     def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
         float32 (B, L) tensor to write into."""
-        q = q.contiguous()
-        p = p.contiguous()
+        q, p = self._inputs(q, p)
         if out is None:
             out = torch.empty((q.shape[0], self.n_links), dtype=torch.float32)
+        _check_output("out", out, (q.shape[0], self.n_links))
         status = self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
                                         q.shape[0], out.data_ptr())
         _raise_for(status)
@@ -251,12 +251,34 @@ class NativeForward:
         """Fill d (B, L), dd_dq (B, L, m) and dd_dp (B, L, 3) (contiguous float32; either
         derivative may be None) for q (B, m), p (B, 3): one forward pass keeping the GELU
         derivatives and one reverse pass over all links, per block of 32 rows."""
-        q = q.contiguous()
-        p = p.contiguous()
+        q, p = self._inputs(q, p)
+        n, n_links = q.shape[0], self.n_links
+        _check_output("d", d, (n, n_links))
+        if dd_dq is not None:
+            _check_output("dd_dq", dd_dq, (n, n_links, self.n_joints))
+        if dd_dp is not None:
+            _check_output("dd_dp", dd_dp, (n, n_links, 3))
         status = self._lib.rndf_jacobian(
             ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), q.shape[0], d.data_ptr(),
             None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr())
         _raise_for(status)
+
+
+    def _inputs(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
+        """The C code reads raw pointers: anything but contiguous float32 CPU tensors of the
+        right shapes would be read wrongly (or crash), so it is refused here."""
+        check_inputs(q, p, self.n_joints)
+        for name, t in (("q", q), ("p", p)):
+            if t.dtype != torch.float32 or t.device.type != "cpu":
+                raise ValueError(f"{name} must be float32 on the CPU for the native kernel, got "
+                                 f"{t.dtype} on {t.device}")
+        return q.contiguous(), p.contiguous()
+
+
+def _check_output(name: str, t: Tensor, shape: tuple[int, ...]) -> None:
+    if tuple(t.shape) != shape or t.dtype != torch.float32 or t.device.type != "cpu" or not t.is_contiguous():
+        raise ValueError(f"{name} must be a contiguous float32 CPU tensor of shape {shape}, got "
+                         f"{t.dtype} {tuple(t.shape)} on {t.device}")
 
 
 def _raise_for(status: int) -> None:

@@ -110,6 +110,20 @@ def test_other_robots_and_layouts():
 
 
 @needs_native
+def test_wrong_inputs_and_outputs_are_refused_not_read():
+    kernel = NativeForward(rndf())
+    q, p = inputs(10)
+    with pytest.raises(ValueError, match="float32"):
+        kernel(q.double(), p.double())
+    with pytest.raises(ValueError, match="q must have shape"):
+        kernel(q[:, :6], p)
+    with pytest.raises(ValueError, match="out must be"):
+        kernel(q, p, torch.empty(10, L + 1))
+    with pytest.raises(ValueError, match="dd_dq must be"):
+        kernel.jacobian(q, p, torch.empty(10, L), torch.empty(10, L, M)[:, :, ::2], None)
+
+
+@needs_native
 def test_empty_batch():
     assert NativeForward(rndf())(*inputs(0)).shape == (0, L)
     jac = FastRNDF(rndf()).distance_and_jacobian(*inputs(0), wrt_q=True, wrt_p=True)
