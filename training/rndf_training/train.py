@@ -205,7 +205,7 @@ def fit(
         state = torch.load(state_path, map_location=device, weights_only=False)
         if state["config"] != config.to_dict():
             changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
-            allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile"}
+            allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "model_version"}
             if set(changed) - allowed:
                 raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                                  "may change")
