@@ -5,6 +5,8 @@
 #
 #   scripts/train_comparison.sh                 # EPOCHS=10 x 4 M samples each, CPU, 1 thread
 #   DEVICE=cuda EPOCHS=70 scripts/train_comparison.sh
+#   ARCHS="rndf njsdf" EPOCHS=20 scripts/train_comparison.sh &    # two cores: split the archs,
+#   ARCHS=multihead EPOCHS=20 scripts/train_comparison.sh         # then run it once more for the table
 #
 # Runs go to runs/compare-e$EPOCHS-<arch>; re-running resumes unfinished ones. The table is
 # written to docs/models/comparison-e$EPOCHS.md (rndf-train compare).
@@ -27,7 +29,7 @@ for arch in $ARCHS; do
   if [ ! -f "$out/summary.json" ]; then  # written when a run ends
     "$BIN/rndf-train" fit --data data/iiwa-train --arch "$arch" --k 64 --out "$out" \
       --epochs "$EPOCHS" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 \
-      --device "$DEVICE" --threads "$THREADS" --quiet "${resume[@]}"
+      --device "$DEVICE" --threads "$THREADS" --model-id "compare-e$EPOCHS-$arch" --quiet "${resume[@]}"
   fi
   "$BIN/rndf-train" eval --model "$out/best.safetensors" --data data/iiwa-test \
     --out "$out/eval" --threads "$THREADS" > /dev/null
