@@ -407,6 +407,15 @@ class FastRNDF(_Evaluator):
         elif ranges:  # even one range: a worker has one intra-op thread and never waits on OpenMP
             self._pool.run(run, ranges)
 
+    def _map_native(self, fn: Callable[[int, int], None], n: int) -> None:
+        """The native kernel over n rows: one range per worker; a batch of one range runs in
+        the calling thread (no hand-off to a worker: the latency of small requests)."""
+        ranges = self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers)))
+        if len(ranges) == 1:
+            fn(*ranges[0])
+        else:
+            self._map(fn, ranges)
+
     def distance(self, q: Tensor, p: Tensor) -> Tensor:
         """q (B, m), p (B, 3) -> d (B, L)."""
         self._check(q, p)
@@ -419,7 +428,7 @@ class FastRNDF(_Evaluator):
                 native(q[i:j], p[i:j], out[i:j])
 
             # the kernel keeps its own blocks in cache: one range per worker is enough
-            self._map(native_chunk, self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers))))
+            self._map_native(native_chunk, n)
             return out
 
         def chunk(i: int, j: int) -> None:
@@ -446,7 +455,7 @@ class FastRNDF(_Evaluator):
                 native.jacobian(q[i:j], p[i:j], d[i:j], None if dd_dq is None else dd_dq[i:j],
                                 None if dd_dp is None else dd_dp[i:j])
 
-            self._map(native_chunk, self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers))))
+            self._map_native(native_chunk, n)
             return DistanceJacobian(d, dd_dq, dd_dp)
 
         def chunk(i: int, j: int) -> None:
