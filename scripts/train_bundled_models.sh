@@ -15,16 +15,27 @@ THREADS=${THREADS:-1}
 "$BIN/rndf-train" data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
 "$BIN/rndf-train" data --robot iiwa --configs 1000 --seed 1 --out data/iiwa-test
 
-train() {  # train K EPOCHS
-  local k=$1 epochs=$2 out=runs/iiwa-rndf-k$1
-  local resume=()
-  [ -f "$out/state.pt" ] && resume=(--resume)
-  "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
-    --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 \
-    --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" "${resume[@]}"
+train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each stage resumed
+  #          from the last with --epochs re-stretched (a warm restart), as the bundled runs were
+  local k=$1 minutes=$2 out=runs/iiwa-rndf-k$1
+  shift 2
+  local version=1.0.0 stage=0
+  for epochs in "$@"; do
+    local resume=()
+    [ -f "$out/state.pt" ] && resume=(--resume)
+    stage=$((stage + 1))
+    [ $stage = $# ] && version=1.1.0  # the last stage is the bundled 1.1.0
+    "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
+      --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 \
+      --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" --model-version "$version" \
+      --max-minutes "$minutes" "${resume[@]}"
+    minutes=0
+  done
   cp "$out/best.safetensors" "rndf/models/iiwa-rndf-k$k.safetensors"
   "$BIN/rndf-train" eval --model "rndf/models/iiwa-rndf-k$k.safetensors" --data data/iiwa-test \
     --out "docs/models/iiwa-rndf-k$k" --threads "$THREADS" --record
 }
-train 64 "${EPOCHS_K64:-50}"
-train 128 "${EPOCHS_K128:-36}"
+# K=64: 50 epochs, re-stretched to 70, then to 110 (version 1.1.0)
+train 64 0 50 70 110
+# K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to 56
+train 128 85 36 56
