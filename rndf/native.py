@@ -9,9 +9,11 @@ time outside the matrix products: one pass over memory per bias, GELU, residual 
 feature sum, and per-op dispatch. The kernel takes blocks of 64 rows (32 with derivatives)
 through every layer while they stay in the L1/L2 caches, with bias, residual, GELU and the
 feature sum done on each register tile (8 rows x 32 columns of accumulators). It gives the
-eager network's values to float32 rounding (GELU from an erf approximation with absolute
-error below 1.5e-7, like torch's own float32 GELU; tests hold the values to 1e-5 m and the
-Jacobians to 1e-4 of their norm against autograd). Every product is an explicit FMA, so a
+eager network's values to float32 rounding (GELU from a rational erf on the values path and
+from Abramowitz & Stegun's erf, whose exp also gives GELU's derivative, on the derivatives'
+path; both as exact as torch's own float32 GELU, so values from the two paths agree to
+about 1e-6 m; tests hold the values to 1e-5 m and the Jacobians to 1e-4 of their norm
+against autograd). Every product is an explicit FMA, so a
 row's answer does not depend on the other rows of its batch.
 
 Derivatives: one forward pass keeping each GELU's derivative, then one reverse pass for
@@ -51,7 +53,7 @@ __all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
-_ABI_VERSION = 2
+_ABI_VERSION = 3
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this

@@ -38,7 +38,7 @@
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 2
+#define RNDF_ABI_VERSION 3
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -146,7 +146,32 @@ static inline vf gelu_d(vf x, vf *deriv) {
     return fmadd(x, erf_x, x) * 0.5f; /* x/2 (1 + erf) */
 }
 
-static inline vf gelu(vf x) { return gelu_d(x, NULL); }
+static inline vf min_vf(vf x, vf y) { return -max_vf(-x, -y); }
+
+/* erf(z) = z P(z^2) / Q(z^2) for |z| <= 3.925 (a rational fit: absolute error 2e-8 before
+   float32 rounding, 4e-7 after), +-1 beyond (1 - erf(3.925) = 2.8e-8). About 20 vector
+   operations against A&S's 30: the values path uses it, the derivatives' the A&S form,
+   whose exp(-z^2) is also phi's. The two agree within 1e-6 per GELU. */
+static inline vf erf_rational(vf z) {
+    z = max_vf(min_vf(z, splat(3.925f)), splat(-3.925f));
+    vf t = z * z;
+    vf p = fmadd(t, splat(2.028983933e-06f), splat(2.876662543e-04f));
+    p = fmadd(p, t, splat(3.885067842e-03f));
+    p = fmadd(p, t, splat(5.311120705e-02f));
+    p = fmadd(p, t, splat(1.931794520e-01f));
+    p = fmadd(p, t, splat(1.128379014e+00f));
+    vf q = fmadd(t, splat(3.802101492e-05f), splat(1.191828536e-03f));
+    q = fmadd(q, t, splat(1.520585760e-02f));
+    q = fmadd(q, t, splat(1.152525442e-01f));
+    q = fmadd(q, t, splat(5.045324121e-01f));
+    q = fmadd(q, t, splat(1.0f));
+    return z * p * reciprocal(q);
+}
+
+static inline vf gelu(vf x) { /* the values path */
+    vf erf_x = erf_rational(x * 0.70710678118654752f);
+    return fmadd(x, erf_x, x) * 0.5f; /* x/2 (1 + erf) */
+}
 
 static int pad(int n) { return (n + VW - 1) / VW * VW; }
 
@@ -400,11 +425,13 @@ static int check(const struct rndf_net *net) {
     return 0;
 }
 
-/* gelu and gelu' over n floats (n a multiple of VW); for the tests */
-void rndf_gelu(const float *x, float *y, float *dy, long n) {
+/* over n floats (n a multiple of VW), for the tests: y = gelu(x) as the values path computes
+   it; y_d and dy: gelu(x) and gelu'(x) as the derivatives' path does */
+void rndf_gelu(const float *x, float *y, float *y_d, float *dy, long n) {
     for (long i = 0; i + VW <= n; i += VW) {
         vf d;
-        store(y + i, gelu_d(load(x + i), &d));
+        store(y + i, gelu(load(x + i)));
+        store(y_d + i, gelu_d(load(x + i), &d));
         store(dy + i, d);
     }
 }

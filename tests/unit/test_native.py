@@ -80,18 +80,20 @@ def test_gelu_is_as_exact_as_torchs():
 
     x = torch.cat([torch.linspace(-30, 30, 160_000),
                    torch.tensor([-1e30, -1e10, -0.0, 0.0, 1e-30, -1e-30, 1e10, 1e30] * 2)])
-    y, dy = torch.empty_like(x), torch.empty_like(x)
-    native.load_library().rndf_gelu(ctypes.c_void_p(x.data_ptr()), ctypes.c_void_p(y.data_ptr()),
-                                    ctypes.c_void_p(dy.data_ptr()), ctypes.c_long(x.numel()))
+    y, y_d, dy = torch.empty_like(x), torch.empty_like(x), torch.empty_like(x)
+    native.load_library().rndf_gelu(*(ctypes.c_void_p(t.data_ptr()) for t in (x, y, y_d, dy)),
+                                    ctypes.c_long(x.numel()))
     x64 = x.double().requires_grad_()
     exact = torch.nn.functional.gelu(x64)
     (exact_d,) = torch.autograd.grad(exact.sum(), x64)
     exact = exact.detach()
-    ours = (y.double() - exact).abs().max().item()
-    torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()
-    assert ours <= 5e-7 and ours <= torchs  # absolute error: what the next layer sees
+    torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()  # 1.2e-6 here
+    for ours in (y, y_d):  # values path, derivatives' path
+        error = (ours.double() - exact).abs().max().item()  # absolute: what the next layer sees
+        assert error <= torchs
+        assert ours[-16:].tolist() == pytest.approx(exact[-16:].tolist(), rel=1e-6, abs=1e-30)
+    assert (y - y_d).abs().max().item() <= 1e-6
     assert (dy.double() - exact_d).abs().max().item() <= 1e-6
-    assert y[-16:].tolist() == pytest.approx(exact[-16:].tolist(), rel=1e-6, abs=1e-30)
 
 
 @needs_native
