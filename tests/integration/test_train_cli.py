@@ -42,13 +42,16 @@ def test_fit_resume_and_checkpoint(tiny_data, tmp_path, capsys):
     # Without --resume an existing run is not overwritten.
     assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "4", *FIT]) == 2
     assert "--resume" in capsys.readouterr().err
-    # With --resume it continues from epoch 4; changing the architecture is refused.
+    # With --resume it continues from epoch 4 (a new version may be named for the continued
+    # model); changing the architecture is refused.
     assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "6", "--resume",
-                 *FIT]) == 0
+                 "--model-version", "1.1.0", *FIT]) == 0
     rows = _rows(run / "log.csv")
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4, 5, 6]
     summary = json.loads((run / "summary.json").read_text())
     assert summary["epochs_done"] == 6
+    if summary["best_epoch"] > 4:
+        assert load_checkpoint(run / "best.safetensors").model_version == "1.1.0"
     assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "8", "--resume",
                  "--arch", "njsdf", *FIT]) == 2
     assert "other settings" in capsys.readouterr().err
