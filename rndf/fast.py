@@ -101,7 +101,7 @@ import logging
 import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 from typing import ClassVar
 
 import torch
@@ -275,6 +275,21 @@ class _WorkerPool:
         for future in [self.executor.submit(fn, start, stop) for start, stop in ranges]:
             future.result()
 
+    def run_with_caller(self, fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
+        """As ``run``, with the first range in the calling thread: one hand-off fewer, for
+        work that needs no torch intra-op setting (the native kernel's C calls)."""
+        if threading.get_ident() in self._threads or len(ranges) < 2:
+            for start, stop in ranges:
+                fn(start, stop)
+            return
+        futures = [self.executor.submit(fn, start, stop) for start, stop in ranges[1:]]
+        try:
+            fn(*ranges[0])
+        finally:
+            wait(futures)  # never return (or raise) while workers still write the outputs
+        for future in futures:
+            future.result()
+
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_WorkerPool._forget_all)
@@ -408,13 +423,14 @@ class FastRNDF(_Evaluator):
             self._pool.run(run, ranges)
 
     def _map_native(self, fn: Callable[[int, int], None], n: int) -> None:
-        """The native kernel over n rows: one range per worker; a batch of one range runs in
-        the calling thread (no hand-off to a worker: the latency of small requests)."""
+        """The native kernel over n rows: one range per worker, the first in the calling
+        thread (one hand-off fewer: the latency of small requests)."""
         ranges = self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers)))
-        if len(ranges) == 1:
-            fn(*ranges[0])
+        if self._pool is None or len(ranges) == 1:
+            for start, stop in ranges:
+                fn(start, stop)
         else:
-            self._map(fn, ranges)
+            self._pool.run_with_caller(fn, ranges)
 
     def distance(self, q: Tensor, p: Tensor) -> Tensor:
         """q (B, m), p (B, 3) -> d (B, L)."""
