@@ -242,3 +242,24 @@ def test_builds_once_into_the_cache(monkeypatch, tmp_path):
     monkeypatch.setattr(native, "_library", None)
     native.load_library()
     assert built[0].stat().st_mtime_ns == mtime
+
+
+@needs_native
+def test_kernel_errors_reach_the_caller_after_every_range_is_done():
+    import threading
+    import time
+
+    fast = FastRNDF(rndf(), workers=2)
+    finished = []
+
+    class Broken:
+        def __call__(self, q, p, out):
+            if threading.current_thread() is threading.main_thread():
+                raise RuntimeError("boom in the caller")
+            time.sleep(0.05)
+            finished.append(q.shape[0])
+
+    fast._native = Broken()
+    with pytest.raises(RuntimeError, match="boom in the caller"):
+        fast.distance(*inputs(1000))
+    assert finished == [500]  # the worker's range completed before the error was raised
