@@ -23,6 +23,7 @@
  * every reverse product the same row-times-matrix kernel as the forward's.
  */
 #include <math.h>
+#include <pthread.h>
 #include <stddef.h>
 #include <stdlib.h>
 #include <stdint.h>
@@ -436,19 +437,53 @@ void rndf_gelu(const float *x, float *y, float *y_d, float *dy, long n) {
     }
 }
 
+/* The calling thread's work area, kept between calls (an allocation this size would be a
+   fresh mmap and hundreds of page faults per call), grown when a network needs more and
+   freed when the thread exits. */
+struct work { float *data; size_t floats; };
+static pthread_key_t work_key;
+static pthread_once_t work_key_once = PTHREAD_ONCE_INIT;
+
+static void free_work(void *p) {
+    struct work *w = p;
+    free(w->data);
+    free(w);
+}
+
+static void make_work_key(void) { pthread_key_create(&work_key, free_work); }
+
+static float *work_area(size_t floats) {
+    pthread_once(&work_key_once, make_work_key);
+    struct work *w = pthread_getspecific(work_key);
+    if (!w) {
+        w = calloc(1, sizeof *w);
+        if (!w || pthread_setspecific(work_key, w) != 0) {
+            free(w);
+            return NULL;
+        }
+    }
+    if (floats > w->floats) {
+        free(w->data);
+        size_t bytes = (floats * sizeof(float) + 63) / 64 * 64;
+        w->data = aligned_alloc(64, bytes);
+        w->floats = w->data ? floats : 0;
+        if (w->data) memset(w->data, 0, bytes);
+    }
+    return w->data;
+}
+
 /* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major. Returns 0; -1 if the
    network does not fit the fixed limits, -2 if out of memory. */
 int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *d) {
     if (check(net)) return -1;
     const int ld = row_stride(net);
     struct layout layout = make_layout(net, BLOCK_ROWS, ld, 0);
-    float *work = aligned_alloc(64, (size_t)layout.count * layout.size * sizeof(float));
+    float *work = work_area((size_t)layout.count * layout.size);
     if (!work) return -2;
     for (long r0 = 0; r0 < rows; r0 += BLOCK_ROWS) {
         int br = rows - r0 < BLOCK_ROWS ? (int)(rows - r0) : BLOCK_ROWS;
         forward_block(net, q + r0 * net->n_joints, p + r0 * 3, br, d + r0 * net->n_links, work, ld, &layout, 0);
     }
-    free(work);
     return 0;
 }
 
@@ -459,9 +494,8 @@ int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, lo
     if (check(net)) return -1;
     const int ld = row_stride(net);
     struct layout layout = make_layout(net, JAC_BLOCK_ROWS, ld, 1);
-    float *work = aligned_alloc(64, (size_t)layout.count * layout.size * sizeof(float));
+    float *work = work_area((size_t)layout.count * layout.size);
     if (!work) return -2;
-    memset(work, 0, (size_t)layout.count * layout.size * sizeof(float));
     const int m = net->n_joints, n_links = net->n_links;
     for (long r0 = 0; r0 < rows; r0 += JAC_BLOCK_ROWS) {
         int br = rows - r0 < JAC_BLOCK_ROWS ? (int)(rows - r0) : JAC_BLOCK_ROWS;
@@ -469,6 +503,5 @@ int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, lo
         reverse_block(net, br, dq ? dq + r0 * n_links * m : NULL, dp ? dp + r0 * n_links * 3 : NULL, work,
                       ld, &layout);
     }
-    free(work);
     return 0;
 }
