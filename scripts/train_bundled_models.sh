@@ -37,5 +37,5 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
 }
 # K=64: 50 epochs, re-stretched to 70, then to 110 (version 1.1.0)
 train 64 0 50 70 110
-# K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to 56
-train 128 85 36 56
+# K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to 50
+train 128 85 36 50
