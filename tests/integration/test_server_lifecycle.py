@@ -280,20 +280,21 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
         stub = pb_grpc.RndfServiceStub(channel)
         distance(stub, timeout=30)  # connected and warm
         rng = np.random.default_rng(0)
-        q = rng.uniform(-2, 2, (20, 7)).astype(np.float32)
-        p = rng.uniform(-1, 1, (300, 3)).astype(np.float32)  # 6,000 samples with Jacobians each
-        request = pb.DistanceRequest(
-            q=encode(q),
-            points=encode(p),
-            point_mode=pb.POINT_MODE_CLOUD,
-            return_jacobian=True,
-            min_over_links=True,
-        )
+        p = rng.uniform(-1, 1, (300, 3)).astype(np.float32)
+
+        def request(n_configs: int) -> pb.DistanceRequest:  # n_configs x 300 samples with Jacobians
+            q = rng.uniform(-2, 2, (n_configs, 7)).astype(np.float32)
+            return pb.DistanceRequest(q=encode(q), points=encode(p), point_mode=pb.POINT_MODE_CLOUD,
+                                      return_jacobian=True, min_over_links=True)
+
         started = time.monotonic()
-        stub.Distance(request, timeout=60)
+        stub.Distance(request(20), timeout=60)
         one = time.monotonic() - started
-        # enough requests to keep the server busy for about 3 s, however fast it computes
-        futures = [stub.Distance.future(request, timeout=60) for _ in range(max(4, min(400, int(3.0 / one))))]
+        # 8 requests (all of them reach a handler thread and the queue) large enough to keep
+        # the server busy for about 3 s, however fast it computes; at most 300 x 300 samples
+        # (2.9 MB of answer each, under gRPC's 4 MiB)
+        n_configs = max(20, min(300, int(20 * 0.375 / one)))
+        futures = [stub.Distance.future(request(n_configs), timeout=60) for _ in range(8)]
         time.sleep(0.3)  # the requests reach the server and queue behind each other
         assert not all(f.done() for f in futures), "the load finished before SIGTERM: make it larger"
         signalled = time.monotonic()
@@ -304,7 +305,7 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
         assert info.value.code() == grpc.StatusCode.UNAVAILABLE
         for future in futures:  # every call in flight at SIGTERM completes
             response = future.result(timeout=60)
-            assert decode(response.jacobian).shape == (20, 300, 7)
+            assert decode(response.jacobian).shape == (n_configs, 300, 7)
         assert process.wait(timeout=grace + 5) == 0
         assert time.monotonic() - signalled < grace
         channel.close()
