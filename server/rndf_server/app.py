@@ -139,7 +139,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             workers=config.compute_workers,
         )
         logger.info(
-            "model %s: %s compute path (values: %s), %d worker thread(s), chunks of %d "
+            "model %s: %s compute path (kernel: %s), %d worker thread(s), chunks of %d "
             "(derivatives %d) samples",
             model_id,
             evaluators[model_id].compute_path,

@@ -855,7 +855,7 @@ def write_markdown(results: dict, path: Path) -> None:
         for a in agreement:
             lines.append(
                 f"| {a['model']} | {a['device']} | {a['fast_path']} "
-                f"(values: {a.get('values_kernel', 'torch')}, {a.get('workers', 1)} workers) | "
+                f"(kernel: {a.get('values_kernel', 'torch')}, {a.get('workers', 1)} workers) | "
                 f"{a['values_max_abs_diff_m']:.2e} | {a['dd_dq_max_rel_diff']:.2e} | "
                 f"{a['dd_dp_max_rel_diff']:.2e} | {a['dd_dq_max_rel_diff_per_link']:.2e} | "
                 f"{a['autograd_fp32_vs_fp64_dd_dq_max_rel_diff_per_link']:.2e} |"
