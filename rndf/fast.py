@@ -438,10 +438,11 @@ class FastRNDF(_Evaluator):
         n = q.shape[0]
         out = q.new_empty((n, self.n_links))
         if self._native is not None:
+            # checked above (_check) and contiguous: the kernel's own checks are not repeated
             native, q, p = self._native, q.contiguous(), p.contiguous()
 
             def native_chunk(i: int, j: int) -> None:  # the C call releases the GIL
-                native(q[i:j], p[i:j], out[i:j])
+                native.forward_unchecked(q[i:j], p[i:j], out[i:j])
 
             # the kernel keeps its own blocks in cache: one range per worker is enough
             self._map_native(native_chunk, n)
@@ -468,8 +469,9 @@ class FastRNDF(_Evaluator):
             native, q, p = self._native, q.contiguous(), p.contiguous()
 
             def native_chunk(i: int, j: int) -> None:  # the C call releases the GIL
-                native.jacobian(q[i:j], p[i:j], d[i:j], None if dd_dq is None else dd_dq[i:j],
-                                None if dd_dp is None else dd_dp[i:j])
+                native.jacobian_unchecked(q[i:j], p[i:j], d[i:j],
+                                          None if dd_dq is None else dd_dq[i:j],
+                                          None if dd_dp is None else dd_dp[i:j])
 
             self._map_native(native_chunk, n)
             return DistanceJacobian(d, dd_dq, dd_dp)

@@ -243,9 +243,7 @@ class NativeForward:
         if out is None:
             out = torch.empty((q.shape[0], self.n_links), dtype=torch.float32)
         _check_output("out", out, (q.shape[0], self.n_links))
-        status = self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
-                                        q.shape[0], out.data_ptr())
-        _raise_for(status)
+        self.forward_unchecked(q, p, out)
         return out
 
     def jacobian(
@@ -261,10 +259,20 @@ class NativeForward:
             _check_output("dd_dq", dd_dq, (n, n_links, self.n_joints))
         if dd_dp is not None:
             _check_output("dd_dp", dd_dp, (n, n_links, 3))
-        status = self._lib.rndf_jacobian(
+        self.jacobian_unchecked(q, p, d, dd_dq, dd_dp)
+
+    # The C calls themselves, for callers that have checked every tensor already (as above:
+    # contiguous float32 on the CPU, of these shapes); rndf.fast calls them once per chunk.
+    def forward_unchecked(self, q: Tensor, p: Tensor, out: Tensor) -> None:
+        _raise_for(self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
+                                          q.shape[0], out.data_ptr()))
+
+    def jacobian_unchecked(
+        self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None
+    ) -> None:
+        _raise_for(self._lib.rndf_jacobian(
             ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), q.shape[0], d.data_ptr(),
-            None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr())
-        _raise_for(status)
+            None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr()))
 
 
     def _inputs(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:

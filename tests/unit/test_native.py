@@ -253,7 +253,7 @@ def test_kernel_errors_reach_the_caller_after_every_range_is_done():
     finished = []
 
     class Broken:
-        def __call__(self, q, p, out):
+        def forward_unchecked(self, q, p, out):
             if threading.current_thread() is threading.main_thread():
                 raise RuntimeError("boom in the caller")
             time.sleep(0.05)
