@@ -1,6 +1,6 @@
 /* RNDF values and derivatives on the CPU: float32, every layer of a block of rows in cache.
  *
- * Built and loaded by rndf/native.py (plain C99, no Python or torch headers; compiled
+ * Built and loaded by rndf/native.py (C11 with GCC/Clang vector extensions, no Python or torch headers; compiled
  * with the machine's C compiler for the machine's own vector units). The Python side
  * lays the weights out as described at struct rndf_net and checks every shape.
  *
@@ -128,8 +128,8 @@ static inline vf reciprocal(vf x) { /* 1 / x for x >= 1 */
 #endif
 }
 
-/* gelu(x), and gelu'(x) = Phi(x) + x phi(x) into *deriv when deriv is not NULL: the
-   exp(-x^2 / 2) of erf's approximation is phi's too */
+/* gelu(x) (A&S erf), and gelu'(x) = Phi(x) + x phi(x) into *deriv: the exp(-x^2 / 2) of
+   erf's approximation is phi's too */
 static inline vf gelu_d(vf x, vf *deriv) {
     const vi sign_bit = (vi){0} + (int32_t)0x80000000;
     vi xi = (vi)x;
@@ -143,7 +143,7 @@ static inline vf gelu_d(vf x, vf *deriv) {
     vf e = exp_neg(-z * z);
     vf erf_abs = fmadd(-poly, e, splat(1.0f));
     vf erf_x = (vf)((vi)erf_abs | (xi & sign_bit)); /* erf is odd */
-    if (deriv) *deriv = fmadd(x * e, splat(0.39894228040143268f), fmadd(erf_x, splat(0.5f), splat(0.5f)));
+    *deriv = fmadd(x * e, splat(0.39894228040143268f), fmadd(erf_x, splat(0.5f), splat(0.5f)));
     return fmadd(x, erf_x, x) * 0.5f; /* x/2 (1 + erf) */
 }
 
