@@ -6,52 +6,17 @@ from __future__ import annotations
 
 import pytest
 import torch
+from random_rndf import L, M, inputs, relative, rndf
 
 from rndf.fast import EagerEvaluator, FastRNDF, default_fast_chunks, fast_evaluator
 from rndf.networks import RNDF, NetworkConfig, build_network, distance_and_jacobian
 
-M, L = 7, 8
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
-
-
-def rndf(
-    k: int = 32,
-    gain: float = 1.0,
-    *,
-    n_joints: int = M,
-    n_links: int = L,
-    seed: int = 0,
-    dtype: torch.dtype = torch.float32,
-) -> RNDF:
-    """A random RNDF; gain > 1 scales every weight, so that distances vary with q and p as a
-    trained network's do (a fresh one is nearly constant)."""
-    torch.manual_seed(seed)
-    net = RNDF(n_joints, n_links, k).eval()
-    with torch.no_grad():
-        for name, parameter in net.named_parameters():
-            if name.endswith("weight"):
-                parameter.mul_(gain)
-    return net.to(dtype)
-
-
-def inputs(n: int, n_joints: int = M, *, seed: int = 1, dtype: torch.dtype = torch.float32):
-    g = torch.Generator().manual_seed(seed)
-    q = (torch.rand(n, n_joints, generator=g, dtype=torch.float64) * 2 - 1) * 3.0  # rad
-    p = torch.rand(n, 3, generator=g, dtype=torch.float64) * 2 - 1  # m
-    return q.to(dtype), p.to(dtype)
 
 
 def reference(net: RNDF, q: torch.Tensor, p: torch.Tensor):
     with torch.no_grad():
         return distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
-
-
-def relative(got: torch.Tensor, want: torch.Tensor) -> float:
-    """max over samples of |got - want| / |want|, norms over all links and inputs of a sample."""
-    if got.shape[0] == 0:
-        return 0.0
-    diff = (got - want).flatten(1).norm(dim=1)
-    return (diff / want.flatten(1).norm(dim=1).clamp_min(1e-12)).max().item()
 
 
 # native=None: values by the C kernel where it builds (rndf.native); False: the torch path

@@ -6,36 +6,19 @@ from __future__ import annotations
 
 import pytest
 import torch
+from random_rndf import L, M, inputs, relative, rndf
 
 import rndf.native as native
 from rndf.fast import FastRNDF
 from rndf.native import NativeForward, NativeUnavailable
-from rndf.networks import RNDF, MultiHeadMLP
-
-M, L = 7, 8
+from rndf.networks import MultiHeadMLP
 
 try:
     native.load_library()
     HAVE_NATIVE = True
-except NativeUnavailable as e:  # no C compiler here: the torch path is what runs
-    HAVE_NATIVE, WHY = False, str(e)
+except NativeUnavailable:  # no C compiler here: the torch path is what runs
+    HAVE_NATIVE = False
 needs_native = pytest.mark.skipif(not HAVE_NATIVE, reason="the native kernel cannot be built here")
-
-
-def rndf(k: int = 64, gain: float = 2.0, *, n_joints: int = M, n_links: int = L, seed: int = 0) -> RNDF:
-    """A random RNDF whose weights are scaled up so that outputs vary like a trained one's."""
-    torch.manual_seed(seed)
-    net = RNDF(n_joints, n_links, k).eval()
-    with torch.no_grad():
-        for name, parameter in net.named_parameters():
-            if name.endswith("weight"):
-                parameter.mul_(gain)
-    return net
-
-
-def inputs(n: int, n_joints: int = M, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
-    g = torch.Generator().manual_seed(seed)
-    return (torch.rand(n, n_joints, generator=g) * 2 - 1) * 3.0, torch.rand(n, 3, generator=g) * 2 - 1
 
 
 def eager(net, q, p):
@@ -103,7 +86,7 @@ def test_other_robots_and_layouts():
     assert error(NativeForward(net)(q, p), eager(net, q, p)) <= 1e-5
     # non-contiguous inputs and a preallocated output
     q2, p2 = inputs(100)
-    net8 = rndf()
+    net8 = rndf(64, 2.0)
     q_strided = torch.cat([q2, q2], 1)[:, ::2]
     assert not q_strided.is_contiguous()
     out = torch.full((100, L), float("nan"))
@@ -113,7 +96,7 @@ def test_other_robots_and_layouts():
 
 @needs_native
 def test_wrong_inputs_and_outputs_are_refused_not_read():
-    kernel = NativeForward(rndf())
+    kernel = NativeForward(rndf(64, 2.0))
     q, p = inputs(10)
     with pytest.raises(ValueError, match="float32"):
         kernel(q.double(), p.double())
@@ -127,17 +110,9 @@ def test_wrong_inputs_and_outputs_are_refused_not_read():
 
 @needs_native
 def test_empty_batch():
-    assert NativeForward(rndf())(*inputs(0)).shape == (0, L)
-    jac = FastRNDF(rndf()).distance_and_jacobian(*inputs(0), wrt_q=True, wrt_p=True)
+    assert NativeForward(rndf(64, 2.0))(*inputs(0)).shape == (0, L)
+    jac = FastRNDF(rndf(64, 2.0)).distance_and_jacobian(*inputs(0), wrt_q=True, wrt_p=True)
     assert jac.d.shape == (0, L) and jac.dd_dq.shape == (0, L, M) and jac.dd_dp.shape == (0, L, 3)
-
-
-def relative(got: torch.Tensor, want: torch.Tensor) -> float:
-    """max over samples of |got - want| / |want|, norms over all links and inputs of a sample."""
-    if got.shape[0] == 0:
-        return 0.0
-    diff = (got - want).flatten(1).norm(dim=1)
-    return (diff / want.flatten(1).norm(dim=1).clamp_min(1e-12)).max().item()
 
 
 @needs_native
@@ -180,7 +155,7 @@ def test_bundled_model_jacobian():
 
 @needs_native
 def test_fast_rndf_uses_the_kernel_for_values_and_jacobians():
-    net = rndf()
+    net = rndf(64, 2.0)
     q, p = inputs(777)
     fast = FastRNDF(net, workers=2)
     assert fast.values_kernel == "native"
@@ -197,7 +172,7 @@ def test_fast_rndf_uses_the_kernel_for_values_and_jacobians():
 
 
 def test_float64_and_other_networks_stay_on_torch():
-    net = rndf().double()
+    net = rndf(64, 2.0).double()
     assert FastRNDF(net).values_kernel == "torch"
     with pytest.raises(NativeUnavailable, match="float32"):
         FastRNDF(net, native=True)
@@ -210,7 +185,7 @@ def test_turned_off_and_missing_compiler_say_why(monkeypatch, tmp_path):
     monkeypatch.setenv("RNDF_NATIVE", "0")
     with pytest.raises(NativeUnavailable, match="RNDF_NATIVE=0"):
         native.load_library()
-    assert FastRNDF(rndf()).values_kernel == "torch"  # falls back without a word
+    assert FastRNDF(rndf(64, 2.0)).values_kernel == "torch"  # falls back without a word
     monkeypatch.delenv("RNDF_NATIVE")
     monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
     with pytest.raises(NativeUnavailable, match="no C compiler"):
@@ -249,7 +224,7 @@ def test_kernel_errors_reach_the_caller_after_every_range_is_done():
     import threading
     import time
 
-    fast = FastRNDF(rndf(), workers=2)
+    fast = FastRNDF(rndf(64, 2.0), workers=2)
     finished = []
 
     class Broken:
