@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from rndf.checkpoint import read_metadata
+from rndf.checkpoint import CheckpointError, read_metadata
 
 __all__ = ["comparison_markdown", "load_rows"]
 
@@ -35,10 +35,10 @@ def load_rows(report_paths: list[str | Path]) -> list[dict[str, Any]]:
         model = report["model"]
         try:
             training = read_metadata(model["path"]).get("training") or {}
-        except Exception:  # the checkpoint moved: the table still has the figures
+        except CheckpointError:  # the checkpoint moved: the table still has the figures
             training = {}
         config = training.get("config", {})
-        steps_samples = (config.get("epoch_samples") or 0) * (training.get("epochs_done") or 0)
+        samples_seen = (config.get("epoch_samples") or 0) * (training.get("epochs_done") or 0)
         network = model["network"]
         distance = report["distance"]
         per_link = distance["per_link"]
@@ -49,7 +49,7 @@ def load_rows(report_paths: list[str | Path]) -> list[dict[str, Any]]:
             "k": network.get("k") if network["arch"] == "rndf" else None,
             "parameters": model["parameters"],
             "epochs": training.get("epochs_done"),
-            "samples_seen": steps_samples or None,
+            "samples_seen": samples_seen or None,
             "train_minutes": (training["train_seconds"] / 60) if "train_seconds" in training else None,
             "hardware": training.get("hardware"),
             "batch_size": config.get("batch_size"),
