@@ -101,7 +101,7 @@ import logging
 import os
 import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor, wait
+from concurrent.futures import ThreadPoolExecutor
 from typing import ClassVar
 
 import torch
@@ -215,7 +215,6 @@ def _cat(parts: list[Tensor], like: Tensor, tail: tuple[int, ...]) -> Tensor:
 
 
 _MIN_ROWS_PER_WORKER = 128  # a batch is spread over the workers in pieces of at least this
-_NATIVE_MIN_ROWS = 64  # the native kernel's block: fewer rows per worker are not worth a thread
 
 
 class _WorkerPool:
@@ -275,21 +274,6 @@ class _WorkerPool:
         for future in [self.executor.submit(fn, start, stop) for start, stop in ranges]:
             future.result()
 
-    def run_with_caller(self, fn: Callable[[int, int], None], ranges: list[tuple[int, int]]) -> None:
-        """As ``run``, with the first range in the calling thread: one hand-off fewer, for
-        work that needs no torch intra-op setting (the native kernel's C calls)."""
-        if threading.get_ident() in self._threads or len(ranges) < 2:
-            for start, stop in ranges:
-                fn(start, stop)
-            return
-        futures = [self.executor.submit(fn, start, stop) for start, stop in ranges[1:]]
-        try:
-            fn(*ranges[0])
-        finally:
-            wait(futures)  # never return (or raise) while workers still write the outputs
-        for future in futures:
-            future.result()
-
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_WorkerPool._forget_all)
@@ -308,7 +292,9 @@ class FastRNDF(_Evaluator):
             using torch's intra-op (OpenMP) threads. n > 1: chunks run on n threads of a
             private pool, each with one intra-op thread. 0 = ``torch.get_num_threads()``
             at construction. Ignored (1) on CUDA. Pools are shared by every evaluator of
-            the process with the same number of workers.
+            the process with the same number of workers. The native kernel instead shares
+            each call's blocks between the calling thread and workers - 1 threads of its
+            own.
         native: values and derivatives by the compiled C kernel (``rndf.native``; float32
             on CPU): None = where it can be built (else the torch path below, silently),
             True = required (NativeUnavailable if not), False = never.
@@ -362,8 +348,9 @@ class FastRNDF(_Evaluator):
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.workers = 1 if self.device.type != "cpu" else (workers or torch.get_num_threads())
-        self._pool = _WorkerPool.get(self.workers) if self.workers > 1 else None
         self._native = self._native_kernel(network, native)
+        # the torch path's threads (the native kernel has its own)
+        self._pool = _WorkerPool.get(self.workers) if self.workers > 1 and self._native is None else None
 
     def _native_kernel(self, network: RNDF, native: bool | None) -> NativeForward | None:
         if native is False:
@@ -398,7 +385,7 @@ class FastRNDF(_Evaluator):
         return self._chunks[1] or self._default_chunks()[1]
 
     def _default_chunks(self) -> tuple[int, int]:
-        return default_fast_chunks(self.device, 1 if self._pool is not None else None, self.k)
+        return default_fast_chunks(self.device, 1 if self.workers > 1 else None, self.k)
 
     def _ranges(self, n: int, step: int) -> list[tuple[int, int]]:
         """[start, stop) row ranges of at most ``step`` rows; with workers, a batch of
@@ -422,16 +409,6 @@ class FastRNDF(_Evaluator):
         elif ranges:  # even one range: a worker has one intra-op thread and never waits on OpenMP
             self._pool.run(run, ranges)
 
-    def _map_native(self, fn: Callable[[int, int], None], n: int) -> None:
-        """The native kernel over n rows: one range per worker, the first in the calling
-        thread (one hand-off fewer: the latency of small requests)."""
-        ranges = self._ranges(n, max(_NATIVE_MIN_ROWS, -(-n // self.workers)))
-        if self._pool is None or len(ranges) == 1:
-            for start, stop in ranges:
-                fn(start, stop)
-        else:
-            self._pool.run_with_caller(fn, ranges)
-
     def distance(self, q: Tensor, p: Tensor) -> Tensor:
         """q (B, m), p (B, 3) -> d (B, L)."""
         self._check(q, p)
@@ -439,13 +416,9 @@ class FastRNDF(_Evaluator):
         out = q.new_empty((n, self.n_links))
         if self._native is not None:
             # checked above (_check) and contiguous: the kernel's own checks are not repeated
-            native, q, p = self._native, q.contiguous(), p.contiguous()
-
-            def native_chunk(i: int, j: int) -> None:  # the C call releases the GIL
-                native.forward_unchecked(q[i:j], p[i:j], out[i:j])
-
-            # the kernel keeps its own blocks in cache: one range per worker is enough
-            self._map_native(native_chunk, n)
+            # one call: the kernel spreads its blocks over the calling thread and its own
+            # pool threads (``workers`` in all), and releases the GIL
+            self._native.forward_unchecked(q.contiguous(), p.contiguous(), out, self.workers)
             return out
 
         def chunk(i: int, j: int) -> None:
@@ -466,14 +439,7 @@ class FastRNDF(_Evaluator):
         dd_dq = q.new_empty((n, n_links, m)) if wrt_q else None
         dd_dp = q.new_empty((n, n_links, 3)) if wrt_p else None
         if self._native is not None:
-            native, q, p = self._native, q.contiguous(), p.contiguous()
-
-            def native_chunk(i: int, j: int) -> None:  # the C call releases the GIL
-                native.jacobian_unchecked(q[i:j], p[i:j], d[i:j],
-                                          None if dd_dq is None else dd_dq[i:j],
-                                          None if dd_dp is None else dd_dp[i:j])
-
-            self._map_native(native_chunk, n)
+            self._native.jacobian_unchecked(q.contiguous(), p.contiguous(), d, dd_dq, dd_dp, self.workers)
             return DistanceJacobian(d, dd_dq, dd_dp)
 
         def chunk(i: int, j: int) -> None:

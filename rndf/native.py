@@ -27,7 +27,11 @@ the source, the compiler and the CPU (``$RNDF_NATIVE_CACHE``, default
 ``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. Without a compiler,
 ``NativeUnavailable`` says why and callers (``rndf.fast``) fall back to the torch path.
 
-The C call releases the GIL (ctypes), so worker threads run chunks side by side.
+Threads: a call's rows are cut into blocks that the calling thread and up to ``threads - 1``
+of the kernel's own pool threads (started on first use, asleep between calls) take from one
+shared counter; a pool thread that wakes late takes fewer blocks instead of delaying the
+call. One call holds the pool at a time; a call that finds it held runs on its own thread.
+The C call releases the GIL (ctypes).
 """
 
 from __future__ import annotations
@@ -53,7 +57,7 @@ __all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
-_ABI_VERSION = 3
+_ABI_VERSION = 4
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
@@ -147,10 +151,11 @@ def load_library() -> ctypes.CDLL:
         if lib.rndf_abi_version() != _ABI_VERSION:
             raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
         lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
-                                     ctypes.c_long, ctypes.c_void_p]
+                                     ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
         lib.rndf_forward.restype = ctypes.c_int
         lib.rndf_jacobian.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
-                                      ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p]
+                                      ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                      ctypes.c_int]
         lib.rndf_jacobian.restype = ctypes.c_int
         _library = lib
         return lib
@@ -236,22 +241,24 @@ class NativeForward:
             net.tail[i] = head(f"rest.{2 * i}")
         self._net = net
 
-    def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None) -> Tensor:
+    def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None, threads: int = 1) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
-        float32 (B, L) tensor to write into."""
+        float32 (B, L) tensor to write into. ``threads``: the calling thread and up to
+        threads - 1 of the kernel's own pool threads share the rows."""
         q, p = self._inputs(q, p)
         if out is None:
             out = torch.empty((q.shape[0], self.n_links), dtype=torch.float32)
         _check_output("out", out, (q.shape[0], self.n_links))
-        self.forward_unchecked(q, p, out)
+        self.forward_unchecked(q, p, out, _threads(threads))
         return out
 
     def jacobian(
-        self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None
+        self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None, threads: int = 1
     ) -> None:
         """Fill d (B, L), dd_dq (B, L, m) and dd_dp (B, L, 3) (contiguous float32; either
         derivative may be None) for q (B, m), p (B, 3): one forward pass keeping the GELU
-        derivatives and one reverse pass over all links, per block of 32 rows."""
+        derivatives and one reverse pass over all links, per block of 32 rows; ``threads``
+        as for values."""
         q, p = self._inputs(q, p)
         n, n_links = q.shape[0], self.n_links
         _check_output("d", d, (n, n_links))
@@ -259,20 +266,21 @@ class NativeForward:
             _check_output("dd_dq", dd_dq, (n, n_links, self.n_joints))
         if dd_dp is not None:
             _check_output("dd_dp", dd_dp, (n, n_links, 3))
-        self.jacobian_unchecked(q, p, d, dd_dq, dd_dp)
+        self.jacobian_unchecked(q, p, d, dd_dq, dd_dp, _threads(threads))
 
     # The C calls themselves, for callers that have checked every tensor already (as above:
     # contiguous float32 on the CPU, of these shapes); rndf.fast calls them once per chunk.
-    def forward_unchecked(self, q: Tensor, p: Tensor, out: Tensor) -> None:
+    def forward_unchecked(self, q: Tensor, p: Tensor, out: Tensor, threads: int = 1) -> None:
         _raise_for(self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
-                                          q.shape[0], out.data_ptr()))
+                                          q.shape[0], out.data_ptr(), threads))
 
     def jacobian_unchecked(
-        self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None
+        self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None, threads: int = 1
     ) -> None:
         _raise_for(self._lib.rndf_jacobian(
             ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), q.shape[0], d.data_ptr(),
-            None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr()))
+            None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr(),
+            threads))
 
 
     def _inputs(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
@@ -284,6 +292,12 @@ class NativeForward:
                 raise ValueError(f"{name} must be float32 on the CPU for the native kernel, got "
                                  f"{t.dtype} on {t.device}")
         return q.contiguous(), p.contiguous()
+
+
+def _threads(threads: int) -> int:
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise ValueError(f"threads must be a positive int, got {threads!r}")
+    return threads
 
 
 def _check_output(name: str, t: Tensor, shape: tuple[int, ...]) -> None:

@@ -24,6 +24,7 @@
  */
 #include <math.h>
 #include <pthread.h>
+#include <stdatomic.h>
 #include <stddef.h>
 #include <stdlib.h>
 #include <stdint.h>
@@ -39,7 +40,7 @@
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 3
+#define RNDF_ABI_VERSION 4
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -472,36 +473,158 @@ static float *work_area(size_t floats) {
     return w->data;
 }
 
-/* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major. Returns 0; -1 if the
-   network does not fit the fixed limits, -2 if out of memory. */
-int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *d) {
-    if (check(net)) return -1;
-    const int ld = row_stride(net);
-    struct layout layout = make_layout(net, BLOCK_ROWS, ld, 0);
+/* ---------------------------------------------------------------- threads
+ * A call's rows are cut into blocks that the calling thread and up to n_threads - 1 pool
+ * threads take from one shared counter, so a pool thread that wakes late (tens of
+ * microseconds) only takes fewer blocks instead of delaying the call. The pool threads
+ * are started on first use and sleep on a condition variable between calls. One call
+ * holds the pool at a time: a call that finds it held (another model's, say) runs on its
+ * calling thread alone. A forked child starts with an empty pool. */
+struct job {
+    const struct rndf_net *net;
+    const float *q, *p;
+    float *d, *dq, *dp;
+    long rows;
+    int derivatives;             /* 0: rndf_forward, 1: rndf_jacobian */
+    long n_blocks;
+    atomic_long next_block;      /* the next block to take */
+    atomic_int status;           /* 0, or the first error */
+};
+
+#define MAX_POOL_THREADS 255
+
+static struct {
+    pthread_mutex_t lock;
+    pthread_cond_t wake;         /* a job was posted */
+    pthread_cond_t idle;         /* a pool thread left the posted job */
+    struct job *job;             /* the posted job, NULL when none takes helpers */
+    int wanted;                  /* pool threads the posted job may take */
+    int working;                 /* pool threads in the posted job */
+    unsigned long posted;        /* counts jobs posted */
+    int started;                 /* pool threads that exist */
+    atomic_flag held;            /* a call holds the pool */
+} pool = {PTHREAD_MUTEX_INITIALIZER, PTHREAD_COND_INITIALIZER, PTHREAD_COND_INITIALIZER,
+          NULL, 0, 0, 0, 0, ATOMIC_FLAG_INIT};
+
+static void run_blocks(struct job *job) {
+    const struct rndf_net *net = job->net;
+    const int ld = row_stride(net), m = net->n_joints, n_links = net->n_links;
+    const int block = job->derivatives ? JAC_BLOCK_ROWS : BLOCK_ROWS;
+    struct layout layout = make_layout(net, block, ld, job->derivatives);
     float *work = work_area((size_t)layout.count * layout.size);
-    if (!work) return -2;
-    for (long r0 = 0; r0 < rows; r0 += BLOCK_ROWS) {
-        int br = rows - r0 < BLOCK_ROWS ? (int)(rows - r0) : BLOCK_ROWS;
-        forward_block(net, q + r0 * net->n_joints, p + r0 * 3, br, d + r0 * net->n_links, work, ld, &layout, 0);
+    if (!work) {
+        int none = 0;
+        atomic_compare_exchange_strong(&job->status, &none, -2);
+        return;
     }
-    return 0;
+    long b;
+    while ((b = atomic_fetch_add(&job->next_block, 1)) < job->n_blocks) {
+        long r0 = b * block;
+        int br = job->rows - r0 < block ? (int)(job->rows - r0) : block;
+        forward_block(net, job->q + r0 * m, job->p + r0 * 3, br, job->d + r0 * n_links, work, ld, &layout,
+                      job->derivatives);
+        if (job->derivatives)
+            reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
+                          job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout);
+    }
 }
 
-/* d (rows, L), dd/dq (rows, L, m) and dd/dp (rows, L, 3); dq or dp may be NULL. Returns as
-   rndf_forward. */
-int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
-                  float *dq, float *dp) {
-    if (check(net)) return -1;
-    const int ld = row_stride(net);
-    struct layout layout = make_layout(net, JAC_BLOCK_ROWS, ld, 1);
-    float *work = work_area((size_t)layout.count * layout.size);
-    if (!work) return -2;
-    const int m = net->n_joints, n_links = net->n_links;
-    for (long r0 = 0; r0 < rows; r0 += JAC_BLOCK_ROWS) {
-        int br = rows - r0 < JAC_BLOCK_ROWS ? (int)(rows - r0) : JAC_BLOCK_ROWS;
-        forward_block(net, q + r0 * m, p + r0 * 3, br, d + r0 * n_links, work, ld, &layout, 1);
-        reverse_block(net, br, dq ? dq + r0 * n_links * m : NULL, dp ? dp + r0 * n_links * 3 : NULL, work,
-                      ld, &layout);
+static void *pool_thread(void *arg) {
+    const int index = (int)(intptr_t)arg;
+    unsigned long seen = 0;
+    pthread_mutex_lock(&pool.lock);
+    for (;;) {
+        while (pool.posted == seen) pthread_cond_wait(&pool.wake, &pool.lock);
+        seen = pool.posted;
+        struct job *job = pool.job;
+        if (!job || index >= pool.wanted || pool.working >= pool.wanted) continue;
+        pool.working++;
+        pthread_mutex_unlock(&pool.lock);
+        run_blocks(job);
+        pthread_mutex_lock(&pool.lock);
+        if (--pool.working == 0) pthread_cond_signal(&pool.idle);
     }
-    return 0;
+    return NULL;
+}
+
+static void pool_forget(void) { /* in a forked child: the pool threads did not come along */
+    pthread_mutex_init(&pool.lock, NULL);
+    pthread_cond_init(&pool.wake, NULL);
+    pthread_cond_init(&pool.idle, NULL);
+    pool.job = NULL;
+    pool.wanted = pool.working = pool.started = 0;
+    pool.posted = 0;
+    atomic_flag_clear(&pool.held);
+}
+
+static pthread_once_t pool_once = PTHREAD_ONCE_INIT;
+static void pool_init(void) { pthread_atfork(NULL, NULL, pool_forget); }
+
+/* Start pool threads up to `helpers` (under pool.lock); returns how many exist. */
+static int pool_grow(int helpers) {
+    while (pool.started < helpers) {
+        pthread_t thread;
+        pthread_attr_t attr;
+        pthread_attr_init(&attr);
+        pthread_attr_setdetachstate(&attr, PTHREAD_CREATE_DETACHED);
+        int failed = pthread_create(&thread, &attr, pool_thread, (void *)(intptr_t)pool.started);
+        pthread_attr_destroy(&attr);
+        if (failed) break; /* fewer threads, same answers */
+        pool.started++;
+    }
+    return pool.started < helpers ? pool.started : helpers;
+}
+
+static int run_job(struct job *job, int n_threads) {
+    int helpers = n_threads - 1;
+    if (helpers > MAX_POOL_THREADS) helpers = MAX_POOL_THREADS;
+    if (helpers > job->n_blocks - 1) helpers = (int)(job->n_blocks - 1);
+    if (helpers > 0) {
+        pthread_once(&pool_once, pool_init);
+        if (atomic_flag_test_and_set(&pool.held)) helpers = 0; /* another call has it: run alone */
+    }
+    if (helpers <= 0) {
+        run_blocks(job);
+        return atomic_load(&job->status);
+    }
+    pthread_mutex_lock(&pool.lock);
+    pool.job = job;
+    pool.wanted = pool_grow(helpers);
+    pool.posted++;
+    pthread_cond_broadcast(&pool.wake);
+    pthread_mutex_unlock(&pool.lock);
+    run_blocks(job);
+    pthread_mutex_lock(&pool.lock);
+    pool.job = NULL; /* threads that wake from now on leave it alone */
+    while (pool.working > 0) pthread_cond_wait(&pool.idle, &pool.lock);
+    pthread_mutex_unlock(&pool.lock);
+    atomic_flag_clear(&pool.held);
+    return atomic_load(&job->status);
+}
+
+static int post(const struct rndf_net *net, const float *q, const float *p, long rows, float *d, float *dq,
+                float *dp, int derivatives, int n_threads) {
+    if (check(net)) return -1;
+    if (rows <= 0) return 0;
+    struct job job = {net, q, p, d, dq, dp, rows, derivatives, 0, 0, 0};
+    const long block = derivatives ? JAC_BLOCK_ROWS : BLOCK_ROWS;
+    job.n_blocks = (rows + block - 1) / block;
+    atomic_init(&job.next_block, 0);
+    atomic_init(&job.status, 0);
+    return run_job(&job, n_threads);
+}
+
+/* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major, on the calling
+   thread and up to n_threads - 1 pool threads. Returns 0; -1 if the network does not fit
+   the fixed limits, -2 if out of memory. */
+int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
+                 int n_threads) {
+    return post(net, q, p, rows, d, NULL, NULL, 0, n_threads);
+}
+
+/* d (rows, L), dd/dq (rows, L, m) and dd/dp (rows, L, 3); dq or dp may be NULL. Threads
+   and return value as rndf_forward. */
+int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
+                  float *dq, float *dp, int n_threads) {
+    return post(net, q, p, rows, d, dq, dp, 1, n_threads);
 }

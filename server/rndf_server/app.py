@@ -156,6 +156,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             max_queue_samples=config.max_queue_samples,
             max_queue_requests=config.max_queue_requests,
             observer=metrics.observer(model_id),
+            intra_op_threads=evaluators[model_id].caller_intra_op_threads,
         ).start()
     limits = Limits(config.max_request_samples, config.max_message_bytes, config.strict_joint_limits)
     servicer = RndfServicer(registry, batchers, limits, metrics)

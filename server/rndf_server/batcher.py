@@ -18,8 +18,13 @@ Policy (per model):
    passes, a pass may hold pieces of many items), each evaluated by one ``evaluate(kind,
    q, p)`` call; outputs are split back by range, after checking that they have exactly
    one row per sample.
-5. ``stop`` refuses new items (``Unavailable``), lets the worker finish everything queued,
-   and joins it.
+5. ``submit(..., inline=True)`` (unary calls, whose thread would only wait) runs the item
+   in the calling thread when no pass is running and nothing is queued, with greedy
+   batching only: the same pass the worker would run, without the two thread hand-offs
+   (about 0.2 ms of a 1,000-sample call). Items submitted meanwhile queue for the worker,
+   which starts once that pass is done. One pass runs at a time either way.
+6. ``stop`` refuses new items (``Unavailable``), lets the worker finish everything queued
+   (and any inline pass), and joins it.
 
 Knows nothing of gRPC: work items follow the ``Work`` protocol of ``compute.py``.
 """
@@ -107,6 +112,11 @@ class Batcher:
         max_delay_s: how long a batch stays open after its first item was queued.
         max_queue_samples, max_queue_requests: queue bounds; beyond them QueueFull.
         observer: metrics hooks.
+        intra_op_threads: torch intra-op threads of the worker thread (None: torch's
+            default). 1 for an evaluator that runs its own worker threads: the worker
+            thread's own ops (concatenating, gathering, splitting) are small, and an
+            OpenMP team there keeps spinning for a while after each op, on the cores that
+            the evaluator's threads need (1,000 samples took 2.3 instead of 1.3 ms).
     """
 
     def __init__(
@@ -119,6 +129,7 @@ class Batcher:
         max_queue_samples: int = 4 * 2**20,
         max_queue_requests: int = 4096,
         observer: BatchObserver | None = None,
+        intra_op_threads: int | None = None,
     ) -> None:
         self.name = name
         self._evaluate = evaluate
@@ -127,8 +138,10 @@ class Batcher:
         self.max_queue_samples = max_queue_samples
         self.max_queue_requests = max_queue_requests
         self._observer = observer or _NoObserver()
+        self.intra_op_threads = intra_op_threads
         self._queue: collections.deque[_Item] = collections.deque()
         self._queued_samples = 0
+        self._busy = False  # a pass is running (the worker's or an inline one)
         self._cond = threading.Condition()
         self._closing = False
         self._thread = threading.Thread(target=self._loop, name=f"batcher-{name}", daemon=True)
@@ -138,11 +151,13 @@ class Batcher:
         self._thread.start()
         return self
 
-    def submit(self, work: Work, deadline: float | None = None) -> Future:
+    def submit(self, work: Work, deadline: float | None = None, *, inline: bool = False) -> Future:
         """Queue ``work``; its future gets ``work.result()`` or a ServiceError.
 
         ``deadline`` is a time.monotonic() time. Raises QueueFull (queue at its bounds) or
-        Unavailable (stopping) at once instead of queueing.
+        Unavailable (stopping) at once instead of queueing. ``inline``: compute it in this
+        thread if the batcher is idle (greedy batching only); the future is then done on
+        return.
         """
         future: Future = Future()
         if work.n_samples == 0:  # nothing to compute: answer without queueing
@@ -164,10 +179,24 @@ class Batcher:
                     f"{work.n_samples} more would pass the limit of {self.max_queue_samples}; "
                     "back off and retry"
                 )
-            self._queue.append(_Item(work, future, deadline, time.monotonic()))
-            self._queued_samples += work.n_samples
-            self._observer.depth(self._queued_samples)
-            self._cond.notify()
+            item = _Item(work, future, deadline, time.monotonic())
+            run_here = inline and self.max_delay_s <= 0 and not self._busy and not self._queue
+            if run_here:
+                self._busy = True
+            else:
+                self._queue.append(item)
+                self._queued_samples += work.n_samples
+                self._observer.depth(self._queued_samples)
+                self._cond.notify_all()
+        if run_here:
+            try:
+                if self.intra_op_threads is not None and torch.get_num_threads() != self.intra_op_threads:
+                    torch.set_num_threads(self.intra_op_threads)  # this thread's own setting
+                self._process_safely([item])
+            finally:
+                with self._cond:
+                    self._busy = False
+                    self._cond.notify_all()  # the worker, for what queued meanwhile
         return future
 
     def stop(self, timeout: float | None = None) -> bool:
@@ -187,11 +216,11 @@ class Batcher:
 
     # ------------------------------------------------------------------ worker side
     def _take_batch(self) -> list[_Item] | None:
-        """Block for the first item, then gather until full or the delay has passed.
-        None when stopping with an empty queue."""
+        """Block for the first item (and for an inline pass to end), then gather until
+        full or the delay has passed. None when stopping with an empty queue."""
         with self._cond:
-            while not self._queue:
-                if self._closing:
+            while not self._queue or self._busy:
+                if self._closing and not self._queue and not self._busy:
                     return None
                 self._cond.wait()
             batch = [self._queue.popleft()]
@@ -209,17 +238,27 @@ class Batcher:
                 samples += item.work.n_samples
             self._queued_samples -= sum(item.work.n_samples for item in batch)
             self._observer.depth(self._queued_samples)
+            self._busy = True
         return batch
 
     def _loop(self) -> None:
+        if self.intra_op_threads is not None:
+            torch.set_num_threads(self.intra_op_threads)  # this thread's own setting
         while (batch := self._take_batch()) is not None:
             try:
-                self._process(batch)
-            except Exception:  # a bug here must not kill the worker: fail the batch instead
-                logger.exception("batcher %s: batch failed", self.name)
-                for item in batch:
-                    self._fail(item, ServiceError("internal error while computing"))
+                self._process_safely(batch)
+            finally:
+                with self._cond:
+                    self._busy = False
         logger.debug("batcher %s stopped", self.name)
+
+    def _process_safely(self, batch: list[_Item]) -> None:
+        try:
+            self._process(batch)
+        except Exception:  # a bug here must not kill the thread: fail the batch instead
+            logger.exception("batcher %s: batch failed", self.name)
+            for item in batch:
+                self._fail(item, ServiceError("internal error while computing"))
 
     def _claim(self, item: _Item, now: float) -> bool:
         """Start ``item`` unless cancelled or expired (failing it then)."""
@@ -275,8 +314,11 @@ class Batcher:
         n = sum(stop - start for _, start, stop in segments)
         try:
             inputs = [item.work.inputs(start, stop) for item, start, stop in segments]
-            q = torch.cat([qi for qi, _ in inputs])  # (n, m)
-            p = torch.cat([pi for _, pi in inputs])  # (n, 3)
+            if len(inputs) == 1:  # one piece: no copy
+                q, p = inputs[0]
+            else:
+                q = torch.cat([qi for qi, _ in inputs])  # (n, m)
+                p = torch.cat([pi for _, pi in inputs])  # (n, 3)
             outputs = self._evaluate(kind, q, p)
             rows = {t.shape[0] for t in outputs if t is not None}
             if rows != {n}:

@@ -108,6 +108,10 @@ class Evaluator:
         self.workers = getattr(self.impl, "workers", 1)  # threads running chunks side by side
         self.chunk_samples = self.impl.chunk_samples
         self.jacobian_chunk_samples = self.impl.jacobian_chunk_samples
+        # torch intra-op threads for the thread that calls this evaluator: 1 where the fast
+        # path runs chunks on its own workers (see Batcher), else what torch has now
+        own_threads = isinstance(self.impl, FastRNDF) and self.device.type == "cpu" and self.workers > 1
+        self.caller_intra_op_threads = 1 if own_threads else torch.get_num_threads()
 
     def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
         if not (kind.wrt_q or kind.wrt_p):
@@ -119,6 +123,24 @@ def default_chunks(device: torch.device) -> tuple[int, int]:
     """(values, Jacobian) samples per call of the *eager* network: small on CPU, where they
     stay in cache (FACTS.md 6: 4096-sample chunks beat one 100k call), large on CUDA."""
     return (8192, 2048) if device.type == "cpu" else (1 << 20, 16384)
+
+
+def grid_inputs(q: Tensor, points: Tensor, start: int, stop: int) -> tuple[Tensor, Tensor]:
+    """Samples [start, stop) of the (B, N) grid of every point at every configuration,
+    sample b * N + n = (q[b], points[n]): q (k, m), p (k, 3) with k = stop - start.
+
+    Slices and broadcasts, no index arithmetic: within one configuration q is one row
+    broadcast and p a view of points.
+    """
+    n = points.shape[0]
+    first, last = start // n, (stop - 1) // n + 1  # configurations [first, last) are touched
+    offset, size = start - first * n, stop - start
+    if last - first == 1:
+        return q[first].expand(size, -1), points[offset : offset + size]
+    span = last - first
+    q_rows = q[first:last, None].expand(span, n, -1).reshape(span * n, -1)  # (span * N, m)
+    p_rows = points[None].expand(span, n, 3).reshape(span * n, 3)  # (span * N, 3)
+    return q_rows[offset : offset + size], p_rows[offset : offset + size]
 
 
 # ---------------------------------------------------------------------------------------
@@ -184,8 +206,7 @@ class DistanceWork:
         """q (k, m), p (k, 3) of samples [start, stop)."""
         if not self.cloud:
             return self.q[start:stop], self.points[start:stop]
-        index = torch.arange(start, stop, device=self.q.device)
-        return self.q[index // self.n_points], self.points[index % self.n_points]
+        return grid_inputs(self.q, self.points, start, stop)
 
     def accept(self, start: int, stop: int, out: Outputs) -> None:
         """Store the outputs of samples [start, stop): d (k, L), dd_dq (k, L, m), dd_dp (k, L, 3)."""
@@ -260,8 +281,7 @@ class CollisionWork:
         self._link_min = np.full((n_configs, n_links), np.inf, np.float32) if link_collided else None
 
     def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
-        index = torch.arange(start, stop, device=self.q.device)
-        return self.q[index // self.n_points], self.obstacles[index % self.n_points]
+        return grid_inputs(self.q, self.obstacles, start, stop)
 
     def accept(self, start: int, stop: int, out: Outputs) -> None:
         """Fold d (k, L) of samples [start, stop) into the running minima of their configurations."""

@@ -94,15 +94,15 @@ class ServerConfig:
         "fast",
         "fast | eager. fast: RNDF models through rndf.fast (stacked heads, derivatives by a "
         "hand-written reverse pass; values by the C kernel of rndf.native where a C compiler is "
-        "found (RNDF_NATIVE=0 turns it off); the same answers within float32 rounding; on CPU the chunks "
-        "of a pass run side by side on one worker thread per torch thread), the baselines "
+        "found (RNDF_NATIVE=0 turns it off); the same answers within float32 rounding; on CPU a pass is "
+        "shared by compute-workers threads), the baselines "
         "eagerly; eager: every model through the plain PyTorch network (the reference)",
     )
     compute_workers: int = _opt(
         0,
-        "fast path on CPU: worker threads that run the chunks of a pass side by side, each with "
-        "one torch thread; 0 = as many as torch threads; 1 = one chunk at a time, each op on "
-        "torch's intra-op (OpenMP) threads",
+        "fast path on CPU: threads that share a pass (the C kernel's blocks, or the torch "
+        "path's chunks, each with one torch thread); 0 = as many as torch threads; 1 = one "
+        "thread (the torch path's ops then use torch's intra-op threads)",
     )
     chunk_samples: int = _opt(
         0,

@@ -89,15 +89,19 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
             self._metrics.observe_request(method, code, time.perf_counter() - start)
         raise AssertionError("unreachable: context.abort raises")
 
-    def _submit(self, model_id: str, work: Any, context: grpc.ServicerContext) -> tuple[Future, float | None]:
+    def _submit(
+        self, model_id: str, work: Any, context: grpc.ServicerContext, *, inline: bool = False
+    ) -> tuple[Future, float | None]:
         remaining = _time_remaining(context)
         if remaining is not None and remaining <= 0:
             raise DeadlineExceeded("the call's deadline passed before compute started")
         deadline = None if remaining is None else time.monotonic() + remaining
-        return self._batchers[model_id].submit(work, deadline), remaining
+        return self._batchers[model_id].submit(work, deadline, inline=inline), remaining
 
     def _compute(self, model_id: str, work: Any, context: grpc.ServicerContext) -> Any:
-        future, remaining = self._submit(model_id, work, context)
+        # a unary call's thread would only wait: it computes the pass itself when the
+        # model's batcher is idle (a stream's reader must go on reading instead)
+        future, remaining = self._submit(model_id, work, context, inline=True)
         context.add_callback(future.cancel)  # the client went away: drop it if still queued
         try:
             return future.result(timeout=remaining)

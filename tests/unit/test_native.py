@@ -220,21 +220,66 @@ def test_builds_once_into_the_cache(monkeypatch, tmp_path):
 
 
 @needs_native
-def test_kernel_errors_reach_the_caller_after_every_range_is_done():
-    import threading
-    import time
+@pytest.mark.parametrize("n", [1, 63, 64, 65, 1000, 3001])
+def test_threads_give_the_same_bits(n):
+    """The kernel's pool threads take blocks from a shared counter: however they share
+    them, every row is computed alike."""
+    kernel = NativeForward(rndf(64, 2.0))
+    q, p = inputs(n)
+    alone = kernel(q, p, threads=1)
+    d, dq, dp = torch.empty(n, L), torch.empty(n, L, M), torch.empty(n, L, 3)
+    kernel.jacobian(q, p, d, dq, dp, threads=1)
+    for threads in (2, 3, 8):
+        assert torch.equal(kernel(q, p, threads=threads), alone)
+        d_t, dq_t, dp_t = torch.empty(n, L), torch.empty(n, L, M), torch.empty(n, L, 3)
+        kernel.jacobian(q, p, d_t, dq_t, dp_t, threads=threads)
+        assert torch.equal(d_t, d) and torch.equal(dq_t, dq) and torch.equal(dp_t, dp)
 
-    fast = FastRNDF(rndf(64, 2.0), workers=2)
-    finished = []
 
-    class Broken:
-        def forward_unchecked(self, q, p, out):
-            if threading.current_thread() is threading.main_thread():
-                raise RuntimeError("boom in the caller")
-            time.sleep(0.05)
-            finished.append(q.shape[0])
+@needs_native
+def test_calls_from_many_threads_at_once():
+    """One call holds the pool; the others run on their own threads: all correct."""
+    from concurrent.futures import ThreadPoolExecutor
 
-    fast._native = Broken()
-    with pytest.raises(RuntimeError, match="boom in the caller"):
-        fast.distance(*inputs(1000))
-    assert finished == [500]  # the worker's range completed before the error was raised
+    net = rndf(64, 2.0)
+    kernel = NativeForward(net)
+    batches = [inputs(700 + 64 * i, seed=i) for i in range(6)]
+    want = [kernel(q, p, threads=1) for q, p in batches]
+    with ThreadPoolExecutor(6) as pool:
+        for _ in range(5):
+            got = list(pool.map(lambda qp: kernel(*qp, threads=2), batches))
+            assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
+
+
+@needs_native
+def test_pool_works_in_a_forked_child():
+    """The pool's threads do not survive fork(): the child starts its own."""
+    import multiprocessing
+    import os
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("no fork here")
+    kernel = NativeForward(rndf(64, 2.0))
+    q, p = inputs(2000)
+    want = kernel(q, p, threads=2)  # the parent's pool exists now
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: report, never return into pytest
+        ok = False
+        try:
+            ok = torch.equal(kernel(q, p, threads=2), want)
+        finally:
+            os.write(write, b"1" if ok else b"0")
+            os._exit(0)
+    os.close(write)
+    answer = os.read(read, 1)
+    os.waitpid(pid, 0)
+    assert answer == b"1"
+
+
+@needs_native
+def test_threads_must_be_positive():
+    kernel = NativeForward(rndf(64, 2.0))
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            kernel(*inputs(4), threads=bad)

@@ -52,6 +52,20 @@ class FakeNetwork:
         return Outputs(d, None, None)
 
 
+class Recording(FakeNetwork):
+    """Also records, per pass, the thread it ran on and that thread's torch intra-op threads."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.threads: list[threading.Thread] = []
+        self.intra_op: list[int] = []
+
+    def __call__(self, kind, q, p) -> Outputs:
+        self.threads.append(threading.current_thread())
+        self.intra_op.append(torch.get_num_threads())
+        return super().__call__(kind, q, p)
+
+
 @pytest.fixture
 def make_batcher():
     made: list[Batcher] = []
@@ -196,3 +210,65 @@ def test_empty_work_is_answered_without_the_worker(make_batcher):
     future = make_batcher(network).submit(FakeWork(0))
     assert future.done() and future.result().shape == (0,)
     assert network.passes == []
+
+
+def test_inline_submit_computes_in_the_calling_thread_when_idle(make_batcher):
+    network = Recording()
+    batcher = make_batcher(network)
+    work = FakeWork(4, offset=1.0)
+    future = batcher.submit(work, inline=True)
+    assert future.done()  # computed before submit returned
+    torch.testing.assert_close(future.result(), 2 * work.values)
+    assert network.threads == [threading.current_thread()]
+    future = batcher.submit(FakeWork(4))  # not inline: the worker computes it
+    future.result(timeout=5)
+    assert network.threads[-1] is not threading.current_thread()
+
+
+def test_requests_during_an_inline_pass_queue_for_the_next_pass(make_batcher):
+    network = FakeNetwork(gate=True)
+    batcher = make_batcher(network)
+    first = FakeWork(2)
+    inline = threading.Thread(target=lambda: batcher.submit(first, inline=True))
+    inline.start()
+    assert network.entered.wait(5)  # the inline pass runs (and blocks) in that thread
+    waiting = [batcher.submit(FakeWork(3, offset=10 * i), inline=True) for i in range(1, 4)]
+    assert not any(f.done() for f in waiting)  # busy: queued, not run inline, not run alongside
+    assert len(network.passes) == 1
+    network.release.set()
+    inline.join(5)
+    for future in waiting:
+        future.result(timeout=5)
+    # one pass at a time: the three queued requests shared the worker's next pass
+    assert [size for _, size, _ in network.passes] == [2, 9]
+
+
+def test_stop_waits_for_an_inline_pass(make_batcher):
+    network = FakeNetwork(gate=True)
+    batcher = make_batcher(network)
+    work = FakeWork(2, offset=3.0)
+    inline = threading.Thread(target=lambda: batcher.submit(work, inline=True))
+    inline.start()
+    assert network.entered.wait(5)
+    threading.Timer(0.1, network.release.set).start()
+    assert batcher.stop(timeout=5)
+    torch.testing.assert_close(work.out, 2 * work.values)  # the pass had ended
+    inline.join(5)
+
+
+def test_inline_needs_greedy_batching(make_batcher):
+    """With a batching window the request waits for company instead."""
+    network = FakeNetwork()
+    batcher = make_batcher(network, max_delay_s=0.05)
+    future = batcher.submit(FakeWork(2), inline=True)
+    assert not future.done()
+    future.result(timeout=5)
+
+
+def test_the_worker_thread_takes_its_intra_op_threads(make_batcher):
+    network = Recording()
+    before = torch.get_num_threads()
+    batcher = make_batcher(network, intra_op_threads=1)
+    batcher.submit(FakeWork(2)).result(timeout=5)
+    assert network.intra_op == [1]
+    assert torch.get_num_threads() == before  # this thread's own setting is untouched

@@ -149,3 +149,12 @@ def test_fast_path_is_the_default_for_rndf_and_baselines_fall_back_to_eager():
     assert out.dd_dq.shape == (3, L, M) and out.dd_dp is None
     with pytest.raises(ValueError, match="compute_path"):
         compute.Evaluator(baseline, compute_path="onnx")
+
+
+@pytest.mark.parametrize("start, stop", [(0, 1), (0, N), (1, N - 1), (N - 2, N + 3), (0, B * N), (N + 1, 3 * N - 1)])
+def test_grid_inputs_match_index_arithmetic(inputs, start, stop):
+    """Cloud and collision samples [start, stop) are (q[s // N], points[s % N])."""
+    q, points = inputs
+    index = torch.arange(start, stop)
+    q_rows, p_rows = compute.grid_inputs(q, points, start, stop)
+    assert torch.equal(q_rows, q[index // N]) and torch.equal(p_rows, points[index % N])
