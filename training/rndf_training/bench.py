@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import logging
 import os
 import platform
@@ -101,6 +102,47 @@ def _measure(
             sync()
         times.append(time.perf_counter() - t0)
     return {"median_s": statistics.median(times), "min_s": min(times), "reps": len(times)}
+
+
+def _measure_side_by_side(
+    plans: dict[Any, tuple[Callable[[], Any], float, int]],
+    *,
+    run_s: float = 0.02,
+    max_reps: int = 10_000,
+    sync: Callable[[], None] | None = None,
+) -> dict[Any, dict[str, float]]:
+    """Like ``_measure`` for several functions at once, ``plans[key] = (fn, min_time,
+    min_reps)``, in rounds: each round calls every function in a run of calls (about
+    ``run_s`` seconds, at least 2), until every function has had its time and repetitions;
+    so a slow spell of a shared machine hits all of them alike. The first call of each run
+    is not counted: it pays for what the previous function left behind (torch's OpenMP
+    threads spin-wait for milliseconds after every parallel op, on the cores the next
+    function needs; caches). Returns ``_measure``'s dict per key."""
+    run_length = {}
+    for key, (fn, _, _) in plans.items():  # warm-up, and the length of a run
+        t0 = time.perf_counter()
+        fn()
+        if sync:
+            sync()
+        run_length[key] = 1 + max(1, min(1000, math.ceil(run_s / max(time.perf_counter() - t0, 1e-7))))
+    times: dict[Any, list[float]] = {key: [] for key in plans}
+
+    def done(key: Any) -> bool:
+        _, min_time, min_reps = plans[key]
+        return len(times[key]) >= max_reps or (len(times[key]) >= min_reps and sum(times[key]) >= min_time)
+
+    while not all(done(key) for key in plans):
+        for key, (fn, _, _) in plans.items():
+            for i in range(run_length[key]):
+                t0 = time.perf_counter()
+                fn()
+                if sync:
+                    sync()
+                if i > 0:
+                    times[key].append(time.perf_counter() - t0)
+    return {
+        key: {"median_s": statistics.median(ts), "min_s": min(ts), "reps": len(ts)} for key, ts in times.items()
+    }
 
 
 def _load_average() -> list[float] | None:
@@ -217,25 +259,30 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                 ("eager", "values+jacobian"): eager_chunked.distance_and_jacobian,
                 ("fast", "values+jacobian"): fast.distance_and_jacobian,
             }
-            for (method, output), fn in methods.items():
-                for batch in settings.batches:
-                    if batch > n_samples:
-                        continue
-                    q, p = q_all[:batch], p_all[:batch]
-                    # the eager Jacobian is slow: fewer repetitions at large batches
-                    min_time = (
-                        settings.min_time_s
-                        if batch * (30 if method == "eager" else 1) < 2e5
-                        else settings.min_time_s / 4
-                    )
-                    t = _measure(
-                        lambda fn=fn, q=q, p=p: fn(q, p),
-                        min_time=min_time,
-                        min_reps=1 if batch >= 16384 and method == "eager" else 3,
-                        sync=sync,
-                    )
-                    timing.append(
-                        {
+            # Per batch size, eager values, fast values and fast values + dd/dq are timed
+            # side by side (one call of each per round), so that the ratios of the targets
+            # share the machine's state; the slow eager Jacobian is timed on its own.
+            groups = [
+                [("eager", "values"), ("fast", "values"), ("fast", "values+jacobian")],
+                [("eager", "values+jacobian")],
+            ]
+            rows: dict[tuple[str, str, int], dict] = {}
+            for batch in settings.batches:
+                if batch > n_samples:
+                    continue
+                q, p = q_all[:batch], p_all[:batch]
+                for group in groups:
+                    plans = {}
+                    for method, output in group:
+                        # the eager methods are slow: fewer repetitions at large batches
+                        slow = batch * (30 if method == "eager" else 1) >= 2e5
+                        plans[(method, output)] = (
+                            lambda fn=methods[(method, output)], q=q, p=p: fn(q, p),
+                            settings.min_time_s / 4 if slow else settings.min_time_s,
+                            1 if batch >= 16384 and method == "eager" else 3,
+                        )
+                    for (method, output), t in _measure_side_by_side(plans, sync=sync).items():
+                        rows[(method, output, batch)] = {
                             "model": name,
                             "model_id": checkpoint.model_id,
                             "arch": config.arch,
@@ -249,11 +296,14 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                             "samples_per_s": batch / t["median_s"],
                             "reps": t["reps"],
                         }
-                    )
-                    record(
-                        f"{name} {device_name} {method} {output} batch {batch}: "
-                        f"{timing[-1]['us_per_sample']:.3f} us/sample"
-                    )
+            for (method, output), _ in methods.items():  # the table's order
+                for batch in settings.batches:
+                    if (method, output, batch) in rows:
+                        timing.append(rows[(method, output, batch)])
+                        record(
+                            f"{name} {device_name} {method} {output} batch {batch}: "
+                            f"{timing[-1]['us_per_sample']:.3f} us/sample"
+                        )
             # accuracy against the exact labels, and fast against eager, on every sample
             with torch.inference_mode():
                 d_eager = (
