@@ -272,3 +272,12 @@ def test_the_worker_thread_takes_its_intra_op_threads(make_batcher):
     batcher.submit(FakeWork(2)).result(timeout=5)
     assert network.intra_op == [1]
     assert torch.get_num_threads() == before  # this thread's own setting is untouched
+
+
+def test_an_inline_pass_runs_with_the_batchers_intra_op_threads(make_batcher):
+    network = Recording()
+    batcher = make_batcher(network, intra_op_threads=1)
+    caller = threading.Thread(target=lambda: batcher.submit(FakeWork(2), inline=True))  # not this thread:
+    caller.start()  # the setting stays with the thread that computed
+    caller.join(5)
+    assert network.threads == [caller] and network.intra_op == [1]

@@ -158,3 +158,13 @@ def test_grid_inputs_match_index_arithmetic(inputs, start, stop):
     index = torch.arange(start, stop)
     q_rows, p_rows = compute.grid_inputs(q, points, start, stop)
     assert torch.equal(q_rows, q[index // N]) and torch.equal(p_rows, points[index % N])
+
+
+def test_callers_of_a_pooled_fast_path_run_torch_on_one_thread():
+    """The thread that calls an evaluator with its own CPU workers should not start an
+    OpenMP team of its own (its spinning threads would take the workers' cores)."""
+    torch.manual_seed(0)
+    rndf = build_network(NetworkConfig("rndf", M, L, k=32)).eval()
+    assert compute.Evaluator(rndf, workers=2).caller_intra_op_threads == 1
+    assert compute.Evaluator(rndf, workers=1).caller_intra_op_threads == torch.get_num_threads()
+    assert compute.Evaluator(rndf, compute_path="eager").caller_intra_op_threads == torch.get_num_threads()
