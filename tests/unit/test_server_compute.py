@@ -151,7 +151,9 @@ def test_fast_path_is_the_default_for_rndf_and_baselines_fall_back_to_eager():
         compute.Evaluator(baseline, compute_path="onnx")
 
 
-@pytest.mark.parametrize("start, stop", [(0, 1), (0, N), (1, N - 1), (N - 2, N + 3), (0, B * N), (N + 1, 3 * N - 1)])
+@pytest.mark.parametrize(
+    "start, stop", [(0, 1), (0, N), (1, N - 1), (N - 2, N + 3), (0, B * N), (N + 1, 3 * N - 1)]
+)
 def test_grid_inputs_match_index_arithmetic(inputs, start, stop):
     """Cloud and collision samples [start, stop) are (q[s // N], points[s % N])."""
     q, points = inputs

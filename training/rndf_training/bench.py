@@ -27,8 +27,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import logging
+import math
 import os
 import platform
 import shutil
@@ -140,9 +140,8 @@ def _measure_side_by_side(
                     sync()
                 if i > 0:
                     times[key].append(time.perf_counter() - t0)
-    return {
-        key: {"median_s": statistics.median(ts), "min_s": min(ts), "reps": len(ts)} for key, ts in times.items()
-    }
+    return {key: {"median_s": statistics.median(t), "min_s": min(t), "reps": len(t)}
+            for key, t in times.items()}
 
 
 def _load_average() -> list[float] | None:
