@@ -27,6 +27,18 @@ the source, the compiler and the CPU (``$RNDF_NATIVE_CACHE``, default
 ``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. Without a compiler,
 ``NativeUnavailable`` says why and callers (``rndf.fast``) fall back to the torch path.
 
+Reduced precision, measured and not used (``scripts/reduced_precision.py``): this CPU
+has AMX bf16 matrix units (about 1,250 GMAC/s per core at peak, 16x its float32 FMAs),
+but products of operands split into bf16 parts reach the 1e-5 m bound on values only
+with three parts each and six products (bf16x3: 3.2e-5 m, bf16x5: 2.3e-5 m, bf16x6:
+1.9e-6 m on the bundled K=64 model), and six products leave little of the gain: a
+throwaway AMX kernel for a 64 x 64 layer over a block of 64 rows ran 2.3x faster than
+this kernel's float32 tiles before splitting the activations into parts and 1.4x with
+it; with GELU, the narrow layers and the separate epilogue unchanged, about 1.2-1.3x on
+the whole values pass. For derivatives (bound 1e-4 of their norm) bf16x4 in the reverse
+pass gave 5.9e-5 and bf16x3 7e-5 to 1.2e-4 depending on the samples: too close to the
+bound to ship.
+
 Threads: a call's rows are cut into blocks that the calling thread and up to ``threads - 1``
 of the kernel's own pool threads (started on first use, asleep between calls) take from one
 shared counter; a pool thread that wakes late takes fewer blocks instead of delaying the
