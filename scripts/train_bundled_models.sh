@@ -24,7 +24,7 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
     local resume=()
     [ -f "$out/state.pt" ] && resume=(--resume)
     stage=$((stage + 1))
-    [ $stage = $# ] && version=1.1.0  # the last stage is the bundled 1.1.0
+    [ $stage = $# ] && version=1.2.0  # the last stage is the bundled 1.2.0
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
       --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 \
       --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" --model-version "$version" \
@@ -35,7 +35,8 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
   "$BIN/rndf-train" eval --model "rndf/models/iiwa-rndf-k$k.safetensors" --data data/iiwa-test \
     --out "docs/models/iiwa-rndf-k$k" --threads "$THREADS" --record
 }
-# K=64: 50 epochs, re-stretched to 70, then to 110 (version 1.1.0)
-train 64 0 50 70 110
-# K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to 50
-train 128 85 36 50
+# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), then to 185 (1.2.0)
+train 64 0 50 70 110 185
+# K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
+# 50 (1.1.0), then to 92 (1.2.0)
+train 128 85 36 50 92
