@@ -632,13 +632,27 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
             for jac in (False, True):
                 for size in sizes:
                     q, p = samples["q"][:size], samples["p"][:size]
-                    t = _measure(
-                        lambda q=q, p=p, jac=jac, model_id=model_id: client.distance(
-                            q, p, mode="paired", jacobian=jac, model_id=model_id
-                        ),
-                        min_time=settings.min_time_s,
-                        min_reps=3,
+                    q_t, p_t = torch.from_numpy(q), torch.from_numpy(p)
+                    # the same batch in this process, in alternating runs: the share of
+                    # in-process speed that the service keeps, at one state of the machine
+                    in_process = fast.distance_and_jacobian if jac else fast.distance
+                    times = _measure_side_by_side(
+                        {
+                            "grpc": (
+                                lambda q=q, p=p, jac=jac, model_id=model_id: client.distance(
+                                    q, p, mode="paired", jacobian=jac, model_id=model_id
+                                ),
+                                settings.min_time_s,
+                                3,
+                            ),
+                            "in_process": (
+                                lambda fn=in_process, q_t=q_t, p_t=p_t: fn(q_t, p_t),
+                                settings.min_time_s,
+                                3,
+                            ),
+                        }
                     )
+                    t, t_in = times["grpc"], times["in_process"]
                     rows.append(
                         {
                             "model_id": model_id,
@@ -650,6 +664,7 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
                             "latency_p50_ms": t["median_s"] * 1e3,
                             "us_per_sample": t["median_s"] / size * 1e6,
                             "samples_per_s": size / t["median_s"],
+                            "in_process_samples_per_s": size / t_in["median_s"],
                         }
                     )
             # cloud: 1 configuration x 1,000 points (latency), and 16 x 1,024 (throughput)
@@ -776,11 +791,14 @@ def evaluate_targets(results: dict) -> list[dict[str, Any]]:
             if row["model_id"] != model_id:
                 continue
             if row["mode"] == "paired" and row["samples"] == 16384 and not row["jacobian"]:
-                inproc = _timing(
+                # against the same batch in process, timed beside it (older results: the
+                # in-process table's figure)
+                table = _timing(
                     results, model_id=model_id, device="cpu", method="fast", output="values", batch=16384
                 )
+                inproc = row.get("in_process_samples_per_s") or (table or {}).get("samples_per_s")
                 if inproc:
-                    share = row["samples_per_s"] / inproc["samples_per_s"]
+                    share = row["samples_per_s"] / inproc
                     add(
                         f"{model_id} gRPC paired 16,384: share of in-process samples/s",
                         share,
@@ -958,16 +976,22 @@ def write_markdown(results: dict, path: Path) -> None:
             "",
             f"`rndf-server --device cpu` with the server's defaults"
             f"{' and ' + ' '.join(grpc.get('server_args', [])) if grpc.get('server_args') else ''}; "
-            "the client is `rndf_client.DistanceClient` in the benchmark's process.",
+            "the client is `rndf_client.DistanceClient` in the benchmark's process. Paired requests "
+            "alternate (in runs, as in process) with the same batch through `rndf.fast` in the "
+            "benchmark's process: the last column is the service's share of that speed.",
             "",
-            "| model | mode | configs x points | jacobian | p50 latency (ms) | us/sample | samples/s |",
-            "|---|---|---|---|---|---|---|",
+            "| model | mode | configs x points | jacobian | p50 latency (ms) | us/sample | samples/s "
+            "| share of in-process |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in grpc["requests"]:
+            inproc = r.get("in_process_samples_per_s")
+            share = r["samples_per_s"] / inproc if inproc else None
             lines.append(
                 f"| {r['model_id']} | {r['mode']} | {r['configs']} x {r['points']:,} | "
                 f"{'yes' if r['jacobian'] else 'no'} | {_fmt(r['latency_p50_ms'])} | "
-                f"{_fmt(r['us_per_sample'])} | {_fmt(r['samples_per_s'])} |"
+                f"{_fmt(r['us_per_sample'])} | {_fmt(r['samples_per_s'])} | "
+                f"{'' if share is None else f'{share:.0%}'} |"
             )
         rss = grpc.get("rss_mb", {})
         lines += [
