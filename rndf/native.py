@@ -281,7 +281,7 @@ class NativeForward:
         self.jacobian_unchecked(q, p, d, dd_dq, dd_dp, _threads(threads))
 
     # The C calls themselves, for callers that have checked every tensor already (as above:
-    # contiguous float32 on the CPU, of these shapes); rndf.fast calls them once per chunk.
+    # contiguous float32 on the CPU, of these shapes); rndf.fast calls them once per batch.
     def forward_unchecked(self, q: Tensor, p: Tensor, out: Tensor, threads: int = 1) -> None:
         _raise_for(self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
                                           q.shape[0], out.data_ptr(), threads))

@@ -486,6 +486,7 @@ struct job {
     float *d, *dq, *dp;
     long rows;
     int derivatives;             /* 0: rndf_forward, 1: rndf_jacobian */
+    int block;                   /* rows per block */
     long n_blocks;
     atomic_long next_block;      /* the next block to take */
     atomic_int status;           /* 0, or the first error */
@@ -508,8 +509,7 @@ static struct {
 
 static void run_blocks(struct job *job) {
     const struct rndf_net *net = job->net;
-    const int ld = row_stride(net), m = net->n_joints, n_links = net->n_links;
-    const int block = job->derivatives ? JAC_BLOCK_ROWS : BLOCK_ROWS;
+    const int ld = row_stride(net), m = net->n_joints, n_links = net->n_links, block = job->block;
     struct layout layout = make_layout(net, block, ld, job->derivatives);
     float *work = work_area((size_t)layout.count * layout.size);
     if (!work) {
@@ -537,7 +537,7 @@ static void *pool_thread(void *arg) {
         while (pool.posted == seen) pthread_cond_wait(&pool.wake, &pool.lock);
         seen = pool.posted;
         struct job *job = pool.job;
-        if (!job || index >= pool.wanted || pool.working >= pool.wanted) continue;
+        if (!job || index >= pool.wanted) continue; /* threads 0 .. wanted - 1 join, once each */
         pool.working++;
         pthread_mutex_unlock(&pool.lock);
         run_blocks(job);
@@ -606,9 +606,9 @@ static int post(const struct rndf_net *net, const float *q, const float *p, long
                 float *dp, int derivatives, int n_threads) {
     if (check(net)) return -1;
     if (rows <= 0) return 0;
-    struct job job = {net, q, p, d, dq, dp, rows, derivatives, 0, 0, 0};
-    const long block = derivatives ? JAC_BLOCK_ROWS : BLOCK_ROWS;
-    job.n_blocks = (rows + block - 1) / block;
+    const int block = derivatives ? JAC_BLOCK_ROWS : BLOCK_ROWS;
+    struct job job = {.net = net, .q = q, .p = p, .d = d, .dq = dq, .dp = dp, .rows = rows,
+                      .derivatives = derivatives, .block = block, .n_blocks = (rows + block - 1) / block};
     atomic_init(&job.next_block, 0);
     atomic_init(&job.status, 0);
     return run_job(&job, n_threads);

@@ -190,8 +190,7 @@ class Batcher:
                 self._cond.notify_all()
         if run_here:
             try:
-                if self.intra_op_threads is not None and torch.get_num_threads() != self.intra_op_threads:
-                    torch.set_num_threads(self.intra_op_threads)  # this thread's own setting
+                self._use_intra_op_threads()
                 self._process_safely([item])
             finally:
                 with self._cond:
@@ -241,9 +240,14 @@ class Batcher:
             self._busy = True
         return batch
 
+    def _use_intra_op_threads(self) -> None:
+        """Give the calling thread (the worker, or a thread computing inline) the intra-op
+        threads asked for; torch keeps the setting per thread."""
+        if self.intra_op_threads is not None and torch.get_num_threads() != self.intra_op_threads:
+            torch.set_num_threads(self.intra_op_threads)
+
     def _loop(self) -> None:
-        if self.intra_op_threads is not None:
-            torch.set_num_threads(self.intra_op_threads)  # this thread's own setting
+        self._use_intra_op_threads()
         while (batch := self._take_batch()) is not None:
             try:
                 self._process_safely(batch)

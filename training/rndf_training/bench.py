@@ -80,6 +80,19 @@ class Settings:
 
 
 # --------------------------------------------------------------------------- timing
+def _timed(fn: Callable[[], Any], sync: Callable[[], None] | None) -> float:
+    """Seconds of one call of ``fn`` (``sync`` after it: a CUDA device's queue)."""
+    t0 = time.perf_counter()
+    fn()
+    if sync:
+        sync()
+    return time.perf_counter() - t0
+
+
+def _summary(times: list[float]) -> dict[str, float]:
+    return {"median_s": statistics.median(times), "min_s": min(times), "reps": len(times)}
+
+
 def _measure(
     fn: Callable[[], Any],
     *,
@@ -90,18 +103,12 @@ def _measure(
 ) -> dict[str, float]:
     """Call ``fn`` once to warm up, then until ``min_time`` seconds and ``min_reps`` calls
     have passed; returns the median and the best seconds per call."""
-    fn()
-    if sync:
-        sync()
+    _timed(fn, sync)
     times: list[float] = []
     started = time.perf_counter()
     while len(times) < min_reps or (time.perf_counter() - started < min_time and len(times) < max_reps):
-        t0 = time.perf_counter()
-        fn()
-        if sync:
-            sync()
-        times.append(time.perf_counter() - t0)
-    return {"median_s": statistics.median(times), "min_s": min(times), "reps": len(times)}
+        times.append(_timed(fn, sync))
+    return _summary(times)
 
 
 def _measure_side_by_side(
@@ -120,11 +127,7 @@ def _measure_side_by_side(
     function needs; caches). Returns ``_measure``'s dict per key."""
     run_length = {}
     for key, (fn, _, _) in plans.items():  # warm-up, and the length of a run
-        t0 = time.perf_counter()
-        fn()
-        if sync:
-            sync()
-        run_length[key] = 1 + max(1, min(1000, math.ceil(run_s / max(time.perf_counter() - t0, 1e-7))))
+        run_length[key] = 1 + max(1, min(1000, math.ceil(run_s / max(_timed(fn, sync), 1e-7))))
     times: dict[Any, list[float]] = {key: [] for key in plans}
 
     def done(key: Any) -> bool:
@@ -133,15 +136,9 @@ def _measure_side_by_side(
 
     while not all(done(key) for key in plans):
         for key, (fn, _, _) in plans.items():
-            for i in range(run_length[key]):
-                t0 = time.perf_counter()
-                fn()
-                if sync:
-                    sync()
-                if i > 0:
-                    times[key].append(time.perf_counter() - t0)
-    return {key: {"median_s": statistics.median(t), "min_s": min(t), "reps": len(t)}
-            for key, t in times.items()}
+            _timed(fn, sync)  # the run's first call, not counted
+            times[key] += [_timed(fn, sync) for _ in range(run_length[key] - 1)]
+    return {key: _summary(t) for key, t in times.items()}
 
 
 def _load_average() -> list[float] | None:
@@ -259,7 +256,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                 ("fast", "values+jacobian"): fast.distance_and_jacobian,
             }
             # Per batch size, eager values, fast values and fast values + dd/dq are timed
-            # side by side (one call of each per round), so that the ratios of the targets
+            # side by side (alternating runs of calls), so that the ratios of the targets
             # share the machine's state; the slow eager Jacobian is timed on its own.
             groups = [
                 [("eager", "values"), ("fast", "values"), ("fast", "values+jacobian")],
