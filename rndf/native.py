@@ -69,6 +69,7 @@ __all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
+_SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
 _ABI_VERSION = 4
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
@@ -140,40 +141,47 @@ def load_library() -> ctypes.CDLL:
     """Compile (once per source, compiler and CPU) and load the kernel; thread-safe."""
     global _library
     with _lock:
-        if _library is not None:
-            return _library
-        if not native_enabled():
-            raise NativeUnavailable("the native RNDF kernel is turned off (RNDF_NATIVE=0)")
-        if platform.system() == "Windows":
-            raise NativeUnavailable("the native RNDF kernel is built on Linux and macOS only")
-        cc = _compiler()
-        try:
-            version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-        except (OSError, subprocess.SubprocessError) as e:
-            raise NativeUnavailable(f"the C compiler {cc} does not run: {e}") from e
-        source = _SOURCE.read_bytes()
-        key = hashlib.sha256(b"\0".join([source, version.encode(), _cpu_id().encode(),
-                                         " ".join(_FLAGS).encode()])).hexdigest()[:16]
-        cache = Path(os.environ.get("RNDF_NATIVE_CACHE") or Path.home() / ".cache" / "rndf" / "native")
-        target = cache / f"rndf_forward-{key}.so"
-        if not target.exists():
-            _build(cc, target)
-        lib = ctypes.CDLL(str(target))
-        lib.rndf_abi_version.restype = ctypes.c_int
-        if lib.rndf_abi_version() != _ABI_VERSION:
-            raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
-        lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
-                                     ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
-        lib.rndf_forward.restype = ctypes.c_int
-        lib.rndf_jacobian.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
-                                      ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
-                                      ctypes.c_int]
-        lib.rndf_jacobian.restype = ctypes.c_int
-        _library = lib
-        return lib
+        if _library is None:
+            if not native_enabled():
+                raise NativeUnavailable("the native RNDF kernel is turned off (RNDF_NATIVE=0)")
+            cache = Path(os.environ.get("RNDF_NATIVE_CACHE") or Path.home() / ".cache" / "rndf" / "native")
+            _library = build_library(cache)
+        return _library
 
 
-def _build(cc: str, target: Path) -> None:
+def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL:
+    """Compile the kernel into ``cache`` (unless it is there already), load and bind it.
+    ``extra_flags`` go after the usual ones: the tests build the generic-vector variant
+    with ``-mno-avx512f``."""
+    if platform.system() == "Windows":
+        raise NativeUnavailable("the native RNDF kernel is built on Linux and macOS only")
+    cc = _compiler()
+    try:
+        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError) as e:
+        raise NativeUnavailable(f"the C compiler {cc} does not run: {e}") from e
+    flags = [*_FLAGS, *extra_flags]
+    source = b"\0".join(path.read_bytes() for path in _SOURCES)
+    key = hashlib.sha256(b"\0".join([source, version.encode(), _cpu_id().encode(),
+                                     " ".join(flags).encode()])).hexdigest()[:16]
+    target = Path(cache) / f"rndf_forward-{key}.so"
+    if not target.exists():
+        _build(cc, target, flags)
+    lib = ctypes.CDLL(str(target))
+    lib.rndf_abi_version.restype = ctypes.c_int
+    if lib.rndf_abi_version() != _ABI_VERSION:
+        raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
+    lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
+                                 ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
+    lib.rndf_forward.restype = ctypes.c_int
+    lib.rndf_jacobian.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
+                                  ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+                                  ctypes.c_int]
+    lib.rndf_jacobian.restype = ctypes.c_int
+    return lib
+
+
+def _build(cc: str, target: Path, flags: list[str]) -> None:
     """Compile into a temporary file and rename it into place (atomic: processes that
     build at the same time do not see each other's half-written files)."""
     try:
@@ -182,7 +190,7 @@ def _build(cc: str, target: Path) -> None:
         os.close(fd)
     except OSError as e:
         raise NativeUnavailable(f"cannot write the native kernel's cache {target.parent}: {e}") from e
-    cmd = [cc, *_FLAGS, "-o", tmp, str(_SOURCE), "-lm"]
+    cmd = [cc, *flags, "-o", tmp, str(_SOURCE), "-lm"]
     try:
         result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
@@ -208,7 +216,7 @@ class NativeForward:
     network (more than 8 backbone or tail layers, or wider than 1,024).
     """
 
-    def __init__(self, network: RNDF) -> None:
+    def __init__(self, network: RNDF, library: ctypes.CDLL | None = None) -> None:
         if not isinstance(network, RNDF):
             raise NativeUnavailable(f"the native kernel takes RNDF networks, not {type(network).__name__}")
         sd = {k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()}
@@ -219,7 +227,7 @@ class NativeForward:
         if n_backbone > _MAX_LAYERS or n_tail > _MAX_LAYERS or max(k, widest) > _MAX_WIDTH:
             raise NativeUnavailable(f"the native kernel takes at most {_MAX_LAYERS} layers per part and "
                                     f"widths up to {_MAX_WIDTH}")
-        self._lib = load_library()
+        self._lib = library or load_library()  # library: one from build_library (tests)
         self.n_joints, self.n_links, self.k = network.n_joints, n_links, k
         self._keep: list[Tensor] = []  # the padded weights the struct points into
 

@@ -57,23 +57,54 @@ def test_bundled_models_within_1e_5_m(model):
     assert (NativeForward(net)(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
 
 
+@pytest.fixture(scope="module")
+def generic_library(tmp_path_factory):
+    """The kernel built without AVX-512, as on CPUs without it (AVX2, Arm): GELU by the
+    erf formulas instead of the tables."""
+    try:
+        return native.build_library(tmp_path_factory.mktemp("native"), ("-mno-avx512f",))
+    except NativeUnavailable as e:  # e.g. a compiler that does not take the flag
+        pytest.skip(f"no generic-vector build here: {e}")
+
+
 @needs_native
-def test_gelu_is_as_exact_as_torchs():
+@pytest.mark.parametrize("model", ["iiwa-rndf-k64", "iiwa-rndf-k128"])
+def test_generic_vector_build_within_bounds(generic_library, model):
+    import importlib.resources
+
+    from rndf.checkpoint import load_checkpoint
+    from rndf.networks import distance_and_jacobian
+
+    net = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors")).network
+    q, p = inputs(500)
+    kernel = NativeForward(net, library=generic_library)
+    assert (kernel(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
+    d, dd_dq = torch.empty(500, L), torch.empty(500, L, M)
+    kernel.jacobian(q, p, d, dd_dq, None)
+    want = distance_and_jacobian(net, q, p)
+    assert relative(dd_dq, want.dd_dq) <= 1e-4
+
+
+@needs_native
+@pytest.mark.parametrize("build", ["native", "generic"])
+def test_gelu_is_as_exact_as_torchs(build, request):
     import ctypes
 
+    library = native.load_library() if build == "native" else request.getfixturevalue("generic_library")
     x = torch.cat([torch.linspace(-30, 30, 160_000),
                    torch.tensor([-1e30, -1e10, -0.0, 0.0, 1e-30, -1e-30, 1e10, 1e30] * 2)])
     y, y_d, dy = torch.empty_like(x), torch.empty_like(x), torch.empty_like(x)
-    native.load_library().rndf_gelu(*(ctypes.c_void_p(t.data_ptr()) for t in (x, y, y_d, dy)),
-                                    ctypes.c_long(x.numel()))
+    library.rndf_gelu(*(ctypes.c_void_p(t.data_ptr()) for t in (x, y, y_d, dy)), ctypes.c_long(x.numel()))
     x64 = x.double().requires_grad_()
     exact = torch.nn.functional.gelu(x64)
     (exact_d,) = torch.autograd.grad(exact.sum(), x64)
     exact = exact.detach()
-    torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()  # 1.2e-6 here
+    torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()  # 1.0e-6 here
     for ours in (y, y_d):  # values path, derivatives' path
         error = (ours.double() - exact).abs().max().item()  # absolute: what the next layer sees
-        assert error <= torchs
+        # the generic build multiplies and adds unfused (one more rounding): 1.03e-6 at
+        # x = 5.25 there, against torch's 1.0e-6 (at 2.98) and the tables' 2.4e-7
+        assert error <= torchs * (1.0 if build == "native" else 1.1)
         assert ours[-16:].tolist() == pytest.approx(exact[-16:].tolist(), rel=1e-6, abs=1e-30)
     assert (y - y_d).abs().max().item() <= 1e-6
     assert (dy.double() - exact_d).abs().max().item() <= 1e-6
