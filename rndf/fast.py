@@ -30,8 +30,10 @@ The torch path is a hand-written forward pass:
   [1, cos x, -sin x] gives dd/dq and dd/dp together (dd/dp costs nothing extra).
   Its arithmetic is 4.9x that of the values (K=64: 93k multiply-adds per sample forward,
   365k backward: 36 (head, output) pairs of 8.2k, the backbone 8 x 6.1k, the head tails
-  8 x 2.7k), so values + Jacobian cannot cost less than about 4.5-5x the values alone
-  with exact derivatives; forward mode (m + 3 tangents) needs 10 x 93k.
+  8 x 2.7k); forward mode (m + 3 tangents) needs 10 x 93k. In time, values + Jacobian
+  cannot cost less than about 1 + 3.9 x (the products' share of the values pass, 0.8 in
+  the C kernel) = 4.1x the values alone with exact derivatives: the C kernel takes 4.2x
+  (one thread, K=64: 8.14 against 1.92 us/sample).
 
 Options measured for the torch path (before the C kernel; us per (q, p) sample, all 8
 links, K=64, float32; one torch thread, CPU time (``time.thread_time``), best of

@@ -9,16 +9,22 @@ time outside the matrix products: one pass over memory per bias, GELU, residual 
 feature sum, and per-op dispatch. The kernel takes blocks of 64 rows (32 with derivatives)
 through every layer while they stay in the L1/L2 caches, with bias, residual, GELU and the
 feature sum done on each register tile (8 rows x 32 columns of accumulators). It gives the
-eager network's values to float32 rounding (GELU from a rational erf on the values path and
-from Abramowitz & Stegun's erf, whose exp also gives GELU's derivative, on the derivatives'
-path; both as exact as torch's own float32 GELU, so values from the two paths agree to
-about 1e-6 m; tests hold the values to 1e-5 m and the Jacobians to 1e-4 of their norm
-against autograd). Every product is an explicit FMA, so a
-row's answer does not depend on the other rows of its batch.
+eager network's values to float32 rounding: GELU and its derivative come from tables of
+degree-4 polynomials picked by AVX-512 permutes (``scripts/gelu_table.py``; no division or
+exp, 2.4e-7 from exact GELU, where torch's own float32 GELU is 1e-6 off), or from erf
+formulas on CPUs without AVX-512. Tests hold the values to 1e-5 m and the Jacobians to
+1e-4 of their norm against autograd. Every product is an explicit FMA, so a row's answer
+does not depend on the other rows of its batch.
+
+GELU's cost, K=64, one thread, 16,384 rows (alternating in one process): the values pass
+took 2.13 us/sample with the rational erf, 1.92 with the tables, and 1.55 with GELU left
+out (a wrong answer, to bound what GELU costs). The derivatives' pass went from 13.95 to
+8.14 us/sample (4,096 rows) when its Abramowitz & Stegun erf with a polynomial exp gave
+way to the tables.
 
 Derivatives: one forward pass keeping each GELU's derivative, then one reverse pass for
-all L links (the arithmetic of exact derivatives is about 4.9x that of the values, see
-``rndf.fast``), with transposed weight copies so that every reverse product uses the same
+all L links (the multiply-adds of exact derivatives are about 4.9x those of the values,
+the time at least about 4.1x, see ``rndf.fast``), with transposed weight copies so that every reverse product uses the same
 kernel.
 
 The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``)
