@@ -218,6 +218,88 @@ static inline vf gelu(vf x) { /* the values path */
 }
 #endif
 
+/* ---------------------------------------------------------------- the encoding's sin, cos
+ * With AVX-512: both at once on a vector, x = k pi/2 + r (k nearest; pi/2 in three float
+ * parts, each product exact by FMA), Cephes' float polynomials for sin r and cos r on
+ * [-pi/4, pi/4] (about 1 ulp), swapped and signed by k mod 4. Lanes with |x| > 8192 (where
+ * the reduction would lose bits), infinite or NaN take libm's sinf and cosf, as do
+ * CPUs without AVX-512.
+ */
+#ifdef GELU_TABLES
+static void sincos_vector(const float *x, float *s_out, float *c_out) { /* VW values each */
+    __m512 v = _mm512_loadu_ps(x);
+    __m512 kf = _mm512_roundscale_ps(_mm512_mul_ps(v, _mm512_set1_ps(0.636619746685028076f)),
+                                     _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(1.57079637050628662f), v);
+    r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(-4.37113882867379300e-08f), r);
+    r = _mm512_fnmadd_ps(kf, _mm512_set1_ps(-1.71512451000588190e-15f), r);
+    __m512 z = _mm512_mul_ps(r, r);
+    __m512 sp = _mm512_fmadd_ps(z, _mm512_set1_ps(-1.9515295891e-4f), _mm512_set1_ps(8.3321608736e-3f));
+    sp = _mm512_fmadd_ps(sp, z, _mm512_set1_ps(-1.6666654611e-1f));
+    __m512 sin_r = _mm512_fmadd_ps(_mm512_mul_ps(sp, z), r, r);
+    __m512 cp = _mm512_fmadd_ps(z, _mm512_set1_ps(2.443315711809948e-5f), _mm512_set1_ps(-1.388731625493765e-3f));
+    cp = _mm512_fmadd_ps(cp, z, _mm512_set1_ps(4.166664568298827e-2f));
+    __m512 cos_r = _mm512_fmadd_ps(_mm512_mul_ps(cp, z), z, _mm512_fnmadd_ps(z, _mm512_set1_ps(0.5f), _mm512_set1_ps(1.0f)));
+    __m512i k = _mm512_cvtps_epi32(kf);
+    __mmask16 odd = _mm512_test_epi32_mask(k, _mm512_set1_epi32(1)); /* sin <-> cos */
+    __m512 sin_x = _mm512_mask_blend_ps(odd, sin_r, cos_r), cos_x = _mm512_mask_blend_ps(odd, cos_r, sin_r);
+    /* sin x negated for k mod 4 in {2, 3}, cos x for {1, 2} */
+    __m512i sin_sign = _mm512_slli_epi32(_mm512_and_si512(k, _mm512_set1_epi32(2)), 30);
+    __m512i cos_sign = _mm512_slli_epi32(_mm512_and_si512(_mm512_add_epi32(k, _mm512_set1_epi32(1)),
+                                                          _mm512_set1_epi32(2)), 30);
+    sin_x = _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(sin_x), sin_sign));
+    cos_x = _mm512_castsi512_ps(_mm512_xor_si512(_mm512_castps_si512(cos_x), cos_sign));
+    _mm512_storeu_ps(s_out, sin_x);
+    _mm512_storeu_ps(c_out, cos_x);
+    /* not |x| <= 8192: large, infinite or NaN */
+    __mmask16 other = _mm512_cmp_ps_mask(_mm512_abs_ps(v), _mm512_set1_ps(8192.0f), _CMP_NLE_UQ);
+    for (int j = 0; other; j++, other >>= 1)
+        if (other & 1) {
+            s_out[j] = sinf(x[j]);
+            c_out[j] = cosf(x[j]);
+        }
+}
+#endif
+
+/* enc[r] = [x, sin x, cos x] (3 n values at row stride ld) for x = [q[r], p[r]], r < rows */
+static void encode(const float *q, const float *p, int m, int rows, float *enc, int ld) {
+    const int n = m + 3;
+    for (int r = 0; r < rows; r++) {
+        float *e = enc + (size_t)r * ld;
+        for (int j = 0; j < m; j++) e[j] = q[(size_t)r * m + j];
+        for (int j = 0; j < 3; j++) e[m + j] = p[(size_t)r * 3 + j];
+    }
+#ifdef GELU_TABLES
+    /* the rows' x values side by side, VW at a time (the last vector zero-padded); (r, j):
+       the row and column of the next value to take in, (r_out, j_out) to write out */
+    float x[VW], s[VW], c[VW];
+    int r = 0, j = 0, r_out = 0, j_out = 0;
+    while (r < rows) {
+        int have = 0;
+        for (; have < VW && r < rows; have++) {
+            x[have] = enc[(size_t)r * ld + j];
+            if (++j == n) j = 0, r++;
+        }
+        for (int i = have; i < VW; i++) x[i] = 0.0f;
+        sincos_vector(x, s, c);
+        for (int i = 0; i < have; i++) {
+            float *e = enc + (size_t)r_out * ld;
+            e[n + j_out] = s[i];
+            e[2 * n + j_out] = c[i];
+            if (++j_out == n) j_out = 0, r_out++;
+        }
+    }
+#else
+    for (int r = 0; r < rows; r++) {
+        float *e = enc + (size_t)r * ld;
+        for (int j = 0; j < n; j++) {
+            e[n + j] = sinf(e[j]);
+            e[2 * n + j] = cosf(e[j]);
+        }
+    }
+#endif
+}
+
 static int pad(int n) { return (n + VW - 1) / VW * VW; }
 
 static const float zeros[MAX_WIDTH]; /* the bias of the reverse products */
@@ -233,7 +315,7 @@ static const float zeros[MAX_WIDTH]; /* the bias of the reverse products */
  */
 enum { EP_LINEAR, EP_GELU, EP_SAVE, EP_MUL };
 
-#define DENSE_TILE(NV)                                                                        \
+#define DENSE_TILE(NV, TR)                                                                    \
     do {                                                                                      \
         vf acc[TILE_ROWS][NV];                                                                \
         _Pragma("GCC unroll 8") for (int r = 0; r < TILE_ROWS; r++)                           \
@@ -243,13 +325,13 @@ enum { EP_LINEAR, EP_GELU, EP_SAVE, EP_MUL };
             vf wv[NV];                                                                        \
             _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++) wv[v] = load(wr + v * VW);   \
             _Pragma("GCC unroll 8") for (int r = 0; r < TILE_ROWS; r++) {                     \
-                float a = in[(size_t)(r0 + (r < tr ? r : 0)) * ld + i];                       \
+                float a = in[(size_t)(r0 + (r < (TR) ? r : 0)) * ld + i];                     \
                 _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++)                          \
                     acc[r][v] = fmadd_scalar(wv[v], a, acc[r][v]);                            \
             }                                                                                 \
         }                                                                                     \
         _Pragma("GCC unroll 8") for (int r = 0; r < TILE_ROWS; r++) {                         \
-            if (r >= tr) break;                                                               \
+            if (r >= (TR)) break;                                                             \
             size_t at = (size_t)(r0 + r) * ld + c0;                                           \
             _Pragma("GCC unroll 2") for (int v = 0; v < NV; v++) {                            \
                 vf y = acc[r][v] + load(b + c0 + v * VW);                                     \
@@ -270,8 +352,13 @@ static void dense(const float *in, int rows, int ld, const float *w, const float
     for (int r0 = 0; r0 < rows; r0 += TILE_ROWS) {
         int tr = rows - r0 < TILE_ROWS ? rows - r0 : TILE_ROWS;
         int c0 = 0;
-        for (; c0 + 2 * VW <= n_pad; c0 += 2 * VW) DENSE_TILE(2);
-        for (; c0 < n_pad; c0 += VW) DENSE_TILE(1);
+        if (tr == TILE_ROWS) { /* every tile but a block's last: no row tests in the loops */
+            for (; c0 + 2 * VW <= n_pad; c0 += 2 * VW) DENSE_TILE(2, TILE_ROWS);
+            for (; c0 < n_pad; c0 += VW) DENSE_TILE(1, TILE_ROWS);
+        } else {
+            for (; c0 + 2 * VW <= n_pad; c0 += 2 * VW) DENSE_TILE(2, tr);
+            for (; c0 < n_pad; c0 += VW) DENSE_TILE(1, tr);
+        }
     }
 }
 
@@ -356,15 +443,7 @@ static void forward_block(const struct rndf_net *net, const float *q, const floa
 
     /* f = [backbone(enc), enc]; the encoding goes in at column k_bb and is read there */
     float *enc = feat + k_bb;
-    for (int r = 0; r < rows; r++) {
-        float *e = enc + (size_t)r * ld;
-        for (int j = 0; j < m; j++) e[j] = q[(size_t)r * m + j];
-        for (int j = 0; j < 3; j++) e[m + j] = p[(size_t)r * 3 + j];
-        for (int j = 0; j < n; j++) {
-            e[n + j] = sinf(e[j]); /* scalar: 20 values a row */
-            e[2 * n + j] = cosf(e[j]);
-        }
-    }
+    encode(q, p, m, rows, enc, ld);
     const float *src = enc;
     for (int i = 0; i < net->n_backbone; i++) {
         float *dst = BUF(i % 2 ? B_TMP_B : B_TMP_A);
@@ -479,6 +558,12 @@ void rndf_gelu(const float *x, float *y, float *y_d, float *dy, long n) {
         store(y_d + i, gelu_d(load(x + i), &d));
         store(dy + i, d);
     }
+}
+
+/* for the tests: enc (rows, 3 (m + 3)) = [x, sin x, cos x] for x = [q, p], q (rows, m),
+   p (rows, 3), as the forward pass encodes a block's rows */
+void rndf_encode(const float *q, const float *p, int m, int rows, float *enc) {
+    encode(q, p, m, rows, enc, 3 * (m + 3));
 }
 
 /* The calling thread's work area, kept between calls (an allocation this size would be a

@@ -111,6 +111,30 @@ def test_gelu_is_as_exact_as_torchs(build, request):
 
 
 @needs_native
+@pytest.mark.parametrize("build", ["native", "generic"])
+def test_encoding_sin_cos_within_two_ulps(build, request):
+    import ctypes
+
+    library = native.load_library() if build == "native" else request.getfixturevalue("generic_library")
+    rows, m = 1001, 7  # a block's rows: the last vector of x values is part-filled
+    x = torch.cat([torch.linspace(-8200, 8200, rows * (m + 3) - 12),
+                   torch.tensor([0.0, -0.0, 1e-30, 8192.0, -8192.5, 1e5, -3e7, 1e30,
+                                 float("inf"), float("-inf"), float("nan"), 3.1415927])])
+    x = x[torch.randperm(x.numel(), generator=torch.Generator().manual_seed(0))].reshape(rows, m + 3)
+    q, p = x[:, :m].contiguous(), x[:, m:].contiguous()
+    enc = torch.empty(rows, 3 * (m + 3))
+    library.rndf_encode(*(ctypes.c_void_p(t.data_ptr()) for t in (q, p)), ctypes.c_int(m), ctypes.c_int(rows),
+                        ctypes.c_void_p(enc.data_ptr()))
+    want = torch.cat([x, torch.sin(x.double()), torch.cos(x.double())], 1)  # exact, rounded once
+    got = enc.double()
+    assert torch.equal(got[:, : m + 3].nan_to_num(7.0), want[:, : m + 3].nan_to_num(7.0))
+    finite = x.isfinite().repeat(1, 2)
+    assert got[:, m + 3:][~finite].isnan().all()  # sin and cos of inf and nan
+    # 8e-8 here with the AVX-512 reduction and polynomials (torch's float32 sin, cos: 3.5e-8)
+    assert (got[:, m + 3:] - want[:, m + 3:]).abs()[finite].max().item() <= 1.2e-7  # 2 ulps of 1
+
+
+@needs_native
 def test_other_robots_and_layouts():
     net = rndf(64, 2.0, n_joints=16, n_links=21)  # an Allegro-sized network
     q, p = inputs(150, 16)
