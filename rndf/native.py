@@ -24,8 +24,8 @@ way to the tables.
 
 Derivatives: one forward pass keeping each GELU's derivative, then one reverse pass for
 all L links (the multiply-adds of exact derivatives are about 4.9x those of the values,
-the time at least about 4.1x, see ``rndf.fast``), with transposed weight copies so that every reverse product uses the same
-kernel.
+the time at least about 4.1x, see ``rndf.fast``), with transposed weight copies so that
+every reverse product uses the same kernel.
 
 The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``)
 for the machine's own vector units (``-march=native``), into a cache directory keyed by
