@@ -1,8 +1,10 @@
-"""RNDF values and Jacobians by a compiled C kernel (``rndf/csrc/rndf_forward.c``): CPU, float32.
+"""RNDF values, Jacobians and training gradients by a compiled C kernel
+(``rndf/csrc/rndf_forward.c``): CPU, float32.
 
     kernel = NativeForward(network)          # an rndf.networks.RNDF; raises NativeUnavailable
     d = kernel(q, p)                         # q (B, m), p (B, 3) float32 CPU -> d (B, L)
     kernel.jacobian(q, p, d, dd_dq, dd_dp)   # fills d (B, L), dd_dq (B, L, m), dd_dp (B, L, 3)
+    kernel.refresh(network); kernel.train_gradients(q, p, y, d, grads)  # see rndf_training.native_step
 
 Why C: the RNDF layers are narrow (K/2 .. 8 columns), so eager PyTorch spends most of its
 time outside the matrix products: one pass over memory per bias, GELU, residual add and
@@ -76,7 +78,7 @@ logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
-_ABI_VERSION = 4
+_ABI_VERSION = 5
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
@@ -113,6 +115,20 @@ class _Net(ctypes.Structure):
         ("fc_in", _Dense),
         ("n_tail", ctypes.c_int),
         ("tail", _Dense * _MAX_LAYERS),
+    ]
+
+
+class _Grad(ctypes.Structure):
+    _fields_ = [("w", ctypes.c_void_p), ("b", ctypes.c_void_p)]
+
+
+class _Grads(ctypes.Structure):
+    _fields_ = [
+        ("backbone", _Grad * _MAX_LAYERS),
+        ("res1", _Grad),
+        ("res2", _Grad),
+        ("fc_in", _Grad),
+        ("tail", _Grad * _MAX_LAYERS),
     ]
 
 
@@ -184,6 +200,10 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
                                   ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                   ctypes.c_int]
     lib.rndf_jacobian.restype = ctypes.c_int
+    lib.rndf_train_gradients.argtypes = [
+        ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
+        ctypes.c_void_p, ctypes.POINTER(_Grads), ctypes.POINTER(ctypes.c_double), ctypes.c_int]
+    lib.rndf_train_gradients.restype = ctypes.c_int
     return lib
 
 
@@ -235,37 +255,50 @@ class NativeForward:
                                     f"widths up to {_MAX_WIDTH}")
         self._lib = library or load_library()  # library: one from build_library (tests)
         self.n_joints, self.n_links, self.k = network.n_joints, n_links, k
-        self._keep: list[Tensor] = []  # the padded weights the struct points into
+        # per dense layer, in the C struct's order: (field, index or None, the parameter name
+        # prefix of each copy (head), W^T (heads, in, n_pad) for the forward, W (heads, out,
+        # n_in_pad) for the reverse pass, b (heads, n_pad)); the struct points into them
+        self.layers: list[tuple[str, int | None, list[str], Tensor, Tensor, Tensor]] = []
 
-        def dense(weights: list[Tensor], biases: list[Tensor]) -> _Dense:
-            # weights: one (out, in) per head (or one for the backbone) -> W^T (heads, in, n_pad)
-            # for the forward and W (heads, out, n_in_pad) for the reverse pass
-            n_out, n_in = weights[0].shape
+        def dense(field: str, index: int | None, prefixes: list[str]) -> _Dense:
+            n_out, n_in = sd[f"{prefixes[0]}.weight"].shape
             n_pad, n_in_pad = _pad(n_out), _pad(n_in)
-            w = torch.zeros((len(weights), n_in, n_pad))
-            wt = torch.zeros((len(weights), n_out, n_in_pad))
-            b = torch.zeros((len(weights), n_pad))
-            for i, (wi, bi) in enumerate(zip(weights, biases, strict=True)):
-                w[i, :, :n_out] = wi.T
-                wt[i, :, :n_in] = wi
-                b[i, :n_out] = bi
-            self._keep += [w, wt, b]
+            w = torch.zeros((len(prefixes), n_in, n_pad))
+            wt = torch.zeros((len(prefixes), n_out, n_in_pad))
+            b = torch.zeros((len(prefixes), n_pad))
+            self.layers.append((field, index, prefixes, w, wt, b))
             return _Dense(n_in, n_out, n_pad, n_in_pad, w.data_ptr(), b.data_ptr(), wt.data_ptr())
 
-        def head(name: str) -> _Dense:
-            return dense([sd[f"heads.{i}.{name}.weight"] for i in range(n_links)],
-                         [sd[f"heads.{i}.{name}.bias"] for i in range(n_links)])
+        def head(field: str, name: str, index: int | None = None) -> _Dense:
+            return dense(field, index, [f"heads.{i}.{name}" for i in range(n_links)])
 
         net = _Net()
         net.n_joints, net.k, net.n_links = self.n_joints, k, n_links
         net.n_backbone = n_backbone
         for i in range(n_backbone):
-            net.backbone[i] = dense([sd[f"backbone.layers.{i}.weight"]], [sd[f"backbone.layers.{i}.bias"]])
-        net.res1, net.res2, net.fc_in = head("res.fc_1"), head("res.fc_2"), head("fc_in")
+            net.backbone[i] = dense("backbone", i, [f"backbone.layers.{i}"])
+        net.res1, net.res2 = head("res1", "res.fc_1"), head("res2", "res.fc_2")
+        net.fc_in = head("fc_in", "fc_in")
         net.n_tail = n_tail
         for i in range(n_tail):
-            net.tail[i] = head(f"rest.{2 * i}")
+            net.tail[i] = head("tail", f"rest.{2 * i}", i)
         self._net = net
+        self._load(sd)
+
+    def refresh(self, network: RNDF) -> None:
+        """Copy ``network``'s current weights in (the one this kernel was made for, or one of
+        the same architecture), e.g. after an optimiser step."""
+        with torch.no_grad():
+            self._load({k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()})
+
+    def _load(self, sd: dict[str, Tensor]) -> None:
+        for _, _, prefixes, w, wt, b in self.layers:
+            for i, prefix in enumerate(prefixes):
+                weight, bias = sd[f"{prefix}.weight"], sd[f"{prefix}.bias"]
+                n_out, n_in = weight.shape
+                w[i, :, :n_out] = weight.T
+                wt[i, :, :n_in] = weight
+                b[i, :n_out] = bias
 
     def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None, threads: int = 1) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
@@ -308,6 +341,30 @@ class NativeForward:
             None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr(),
             threads))
 
+
+    def train_gradients(self, q: Tensor, p: Tensor, y: Tensor, d: Tensor, grads: list[tuple[Tensor, Tensor]],
+                        threads: int = 1) -> float:
+        """d (B, L) as the values, and the gradient of sum((d - y)^2) / 2 with respect to the
+        weights added into ``grads``: per entry of ``layers``, (dW like its W^T (heads, in,
+        n_pad), db like its b (heads, n_pad)), contiguous float32; returns sum((d - y)^2).
+        q, p, y, d as for ``jacobian`` (y (B, L) targets). See rndf.native_training."""
+        q, p = self._inputs(q, p)
+        _check_output("y", y, (q.shape[0], self.n_links))
+        _check_output("d", d, (q.shape[0], self.n_links))
+        g = _Grads()
+        for (field, index, _, w, _, b), (dw, db) in zip(self.layers, grads, strict=True):
+            _check_output("dW", dw, tuple(w.shape))
+            _check_output("db", db, tuple(b.shape))
+            entry = _Grad(dw.data_ptr(), db.data_ptr())
+            if index is None:
+                setattr(g, field, entry)
+            else:
+                getattr(g, field)[index] = entry
+        sse = ctypes.c_double(0.0)
+        _raise_for(self._lib.rndf_train_gradients(
+            ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), y.data_ptr(), q.shape[0], d.data_ptr(),
+            ctypes.byref(g), ctypes.byref(sse), _threads(threads)))
+        return sse.value
 
     def _inputs(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
         """The C code reads raw pointers: anything but contiguous float32 CPU tensors of the

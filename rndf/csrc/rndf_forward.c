@@ -40,7 +40,7 @@
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 4
+#define RNDF_ABI_VERSION 5
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -413,13 +413,19 @@ static int row_stride(const struct rndf_net *net) {
 enum { B_FEAT, B_TMP_A, B_TMP_B, B_HSUM, B_RES_A, B_RES_R, B_HEAD, B_TAIL_A, B_TAIL_B,
        B_REV_A, B_REV_B, B_REV_C, B_SAVED };
 /* then, only with derivatives: the backbone's GELU derivatives (n_backbone), each head's
-   (2 + n_tail: res1, res2, fc_in, the tail's GELU layers), dd_l/dH_l (L), dd_l/df (L) */
+   (2 + n_tail: res1, res2, fc_in, the tail's GELU layers), dd_l/dH_l (L), dd_l/df (L);
+   then, only for training (the weights' gradients need every layer's input): the
+   backbone's activations but the last (n_backbone - 1) and each head's (2 + n_tail: res1,
+   res2, H_l, the tail's GELU layers). Without training the activations share the B_
+   buffers above. */
+enum { MODE_VALUES, MODE_JACOBIAN, MODE_TRAIN };
 struct layout {
     size_t size; /* floats per buffer */
     int bb_dg, head_dg, per_head, g_h, g_f, count;
+    int train, n_backbone, n_tail, act_bb, act_head; /* act_head: per_head buffers a head */
 };
 
-static struct layout make_layout(const struct rndf_net *net, int block, int ld, int derivatives) {
+static struct layout make_layout(const struct rndf_net *net, int block, int ld, int mode) {
     struct layout o;
     o.size = (size_t)block * ld;
     o.bb_dg = B_SAVED;
@@ -427,8 +433,23 @@ static struct layout make_layout(const struct rndf_net *net, int block, int ld, 
     o.per_head = 2 + net->n_tail;
     o.g_h = o.head_dg + net->n_links * o.per_head;
     o.g_f = o.g_h + net->n_links;
-    o.count = derivatives ? o.g_f + net->n_links : B_SAVED;
+    o.act_bb = o.g_f + net->n_links;
+    o.act_head = o.act_bb + net->n_backbone - 1;
+    o.train = mode == MODE_TRAIN, o.n_backbone = net->n_backbone, o.n_tail = net->n_tail;
+    o.count = mode == MODE_TRAIN ? o.act_head + net->n_links * o.per_head
+              : mode == MODE_JACOBIAN ? o.g_f + net->n_links : B_SAVED;
     return o;
+}
+
+/* where the forward pass puts each activation: its own buffer when training, else shared */
+static int bb_out(const struct layout *o, int i) {
+    return o->train && i < o->n_backbone - 1 ? o->act_bb + i : i % 2 ? B_TMP_B : B_TMP_A;
+}
+static int res_a(const struct layout *o, int l) { return o->train ? o->act_head + l * o->per_head : B_RES_A; }
+static int res_r(const struct layout *o, int l) { return o->train ? o->act_head + l * o->per_head + 1 : B_RES_R; }
+static int h_sum(const struct layout *o, int l) { return o->train ? o->act_head + l * o->per_head + 2 : B_HSUM; }
+static int tail_out(const struct layout *o, int l, int t) {
+    return o->train && t < o->n_tail - 1 ? o->act_head + l * o->per_head + 3 + t : t % 2 ? B_TAIL_B : B_TAIL_A;
 }
 
 #define BUF(i) (work + (size_t)(i) * lay->size)
@@ -446,7 +467,7 @@ static void forward_block(const struct rndf_net *net, const float *q, const floa
     encode(q, p, m, rows, enc, ld);
     const float *src = enc;
     for (int i = 0; i < net->n_backbone; i++) {
-        float *dst = BUF(i % 2 ? B_TMP_B : B_TMP_A);
+        float *dst = BUF(bb_out(lay, i));
         layer_fwd(&net->backbone[i], 0, src, rows, ld, NULL, dst, save ? EP_SAVE : EP_GELU,
                   save ? BUF(lay->bb_dg + i) : NULL);
         src = dst;
@@ -457,15 +478,20 @@ static void forward_block(const struct rndf_net *net, const float *q, const floa
     for (int l = 0; l < n_links; l++) {
         int saved = lay->head_dg + l * lay->per_head;
         int ep = save ? EP_SAVE : EP_GELU;
-        layer_fwd(&net->res1, l, feat, rows, ld, NULL, BUF(B_RES_A), ep, save ? BUF(saved) : NULL);
-        layer_fwd(&net->res2, l, BUF(B_RES_A), rows, ld, feat, BUF(B_RES_R), ep, save ? BUF(saved + 1) : NULL);
-        float *h_l = BUF(l == 0 ? B_HSUM : B_HEAD);
-        layer_fwd(&net->fc_in, l, BUF(B_RES_R), rows, ld, NULL, h_l, ep, save ? BUF(saved + 2) : NULL);
-        if (l > 0) add_rows(BUF(B_HSUM), h_l, rows, ld, h);
-        src = BUF(B_HSUM);
+        layer_fwd(&net->res1, l, feat, rows, ld, NULL, BUF(res_a(lay, l)), ep, save ? BUF(saved) : NULL);
+        layer_fwd(&net->res2, l, BUF(res_a(lay, l)), rows, ld, feat, BUF(res_r(lay, l)), ep,
+                  save ? BUF(saved + 1) : NULL);
+        /* H_l = H_(l-1) + h_l: kept per head when training, else summed in place */
+        float *h_l = BUF(l == 0 || lay->train ? h_sum(lay, l) : B_HEAD);
+        layer_fwd(&net->fc_in, l, BUF(res_r(lay, l)), rows, ld, NULL, h_l, ep, save ? BUF(saved + 2) : NULL);
+        if (l > 0) {
+            if (lay->train) add_rows(h_l, BUF(h_sum(lay, l - 1)), rows, ld, h);
+            else add_rows(BUF(B_HSUM), h_l, rows, ld, h);
+        }
+        src = BUF(h_sum(lay, l));
         for (int t = 0; t < net->n_tail; t++) {
             int last = t == net->n_tail - 1;
-            float *dst = BUF(t % 2 ? B_TAIL_B : B_TAIL_A);
+            float *dst = BUF(tail_out(lay, l, t));
             layer_fwd(&net->tail[t], l, src, rows, ld, NULL, dst, last ? EP_LINEAR : ep,
                       save && !last ? BUF(saved + 3 + t) : NULL);
             src = dst;
@@ -542,6 +568,143 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
     }
 }
 
+/* ---------------------------------------------------------------- training gradients
+ * The gradient of sum over rows and links of (d - y)^2 / 2 with respect to every weight and
+ * bias (the caller scales it to its loss: RMSE's is this over B L RMSE). One cotangent,
+ * d - y, goes back through each head's tail; head j's feature takes the sum of those of
+ * the outputs j..L-1 (feature passing), the backbone the sum over heads. Each layer's
+ * weights take in^T g (g: the cotangent at its pre-activation) and its bias sum_rows g.
+ * The layout of a gradient is its weights' (struct rndf_dense: w (heads, n_in, n_pad),
+ * b (heads, n_pad)); padded columns hold values that mean nothing.
+ */
+struct rndf_grad { float *w, *b; };
+struct rndf_grads {
+    struct rndf_grad backbone[MAX_LAYERS];
+    struct rndf_grad res1, res2, fc_in;
+    struct rndf_grad tail[MAX_LAYERS];
+};
+
+/* dw[i, c] += sum_r in[r, i] g[r, c] for i < n_in, c < n_pad; db[c] += sum_r g[r, c] */
+static void dense_wgrad(const float *in, const float *g, int rows, int ld, int n_in, int n_pad,
+                        float *dw, float *db) {
+    for (int c = 0; c < n_pad; c += VW) {
+        vf sum = {0};
+        for (int r = 0; r < rows; r++) sum += load(g + (size_t)r * ld + c);
+        store(db + c, load(db + c) + sum);
+    }
+    int i = 0;
+    for (; i + 4 <= n_in; i += 4) { /* four input columns x two vectors: 8 accumulators */
+        int c = 0;
+        for (; c + 2 * VW <= n_pad; c += 2 * VW) {
+            vf a[4][2] = {{{0}}};
+            for (int r = 0; r < rows; r++) {
+                const float *x = in + (size_t)r * ld + i;
+                vf g0 = load(g + (size_t)r * ld + c), g1 = load(g + (size_t)r * ld + c + VW);
+                _Pragma("GCC unroll 4") for (int u = 0; u < 4; u++) {
+                    a[u][0] = fmadd_scalar(g0, x[u], a[u][0]);
+                    a[u][1] = fmadd_scalar(g1, x[u], a[u][1]);
+                }
+            }
+            _Pragma("GCC unroll 4") for (int u = 0; u < 4; u++) {
+                float *w = dw + (size_t)(i + u) * n_pad + c;
+                store(w, load(w) + a[u][0]);
+                store(w + VW, load(w + VW) + a[u][1]);
+            }
+        }
+        for (; c < n_pad; c += VW) { /* four input columns x one vector */
+            vf a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
+            for (int r = 0; r < rows; r++) {
+                const float *x = in + (size_t)r * ld + i;
+                vf gv = load(g + (size_t)r * ld + c);
+                a0 = fmadd_scalar(gv, x[0], a0);
+                a1 = fmadd_scalar(gv, x[1], a1);
+                a2 = fmadd_scalar(gv, x[2], a2);
+                a3 = fmadd_scalar(gv, x[3], a3);
+            }
+            float *w = dw + (size_t)i * n_pad + c;
+            store(w, load(w) + a0);
+            store(w + n_pad, load(w + n_pad) + a1);
+            store(w + 2 * n_pad, load(w + 2 * n_pad) + a2);
+            store(w + 3 * n_pad, load(w + 3 * n_pad) + a3);
+        }
+    }
+    for (; i < n_in; i++)
+        for (int c = 0; c < n_pad; c += VW) {
+            vf a = {0};
+            for (int r = 0; r < rows; r++) a = fmadd_scalar(load(g + (size_t)r * ld + c), in[(size_t)r * ld + i], a);
+            float *w = dw + (size_t)i * n_pad + c;
+            store(w, load(w) + a);
+        }
+}
+
+/* layer d of head l (0 for the backbone): its weights' gradients from input x and cotangent g */
+static void layer_wgrad(const struct rndf_dense *d, const struct rndf_grad *gr, int l, const float *x,
+                        const float *g, int rows, int ld) {
+    dense_wgrad(x, g, rows, ld, d->n_in, d->n_pad, gr->w + (size_t)l * d->n_in * d->n_pad,
+                gr->b + (size_t)l * d->n_pad);
+}
+
+/* After forward_block (MODE_TRAIN layout, save = 1) of a block with outputs d (rows, L) and
+   targets y (rows, L): accumulate the weights' gradients into *gr; returns sum (d - y)^2. */
+static double train_reverse_block(const struct rndf_net *net, int rows, const float *d, const float *y,
+                                  const struct rndf_grads *gr, float *work, int ld, const struct layout *lay) {
+    const int m = net->n_joints, k = net->k, n_links = net->n_links;
+    const int k_bb = k - 3 * (m + 3), nt = net->n_tail, nb = net->n_backbone, kp = pad(k);
+    float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
+    double sse = 0.0;
+
+    /* each head's tail, from the cotangent d - y at its output to the one at H_l (g_h) */
+    for (int l = 0; l < n_links; l++) {
+        int saved = lay->head_dg + l * lay->per_head;
+        float *g = rev[0];
+        for (int r = 0; r < rows; r++) {
+            float e = d[(size_t)r * n_links + l] - y[(size_t)r * n_links + l];
+            sse += (double)e * e;
+            memset(g + (size_t)r * ld, 0, VW * sizeof(float));
+            g[(size_t)r * ld] = e;
+        }
+        int cur = 0;
+        for (int t = nt - 1; t >= 0; t--, cur ^= 1) {
+            const float *x = BUF(t == 0 ? h_sum(lay, l) : tail_out(lay, l, t - 1));
+            layer_wgrad(&net->tail[t], &gr->tail[t], l, x, rev[cur], rows, ld);
+            if (t > 0)
+                layer_rev(&net->tail[t], l, rev[cur], rows, ld, NULL, rev[cur ^ 1], EP_MUL, BUF(saved + 3 + t - 1));
+            else
+                layer_rev(&net->tail[0], l, rev[cur], rows, ld, NULL, BUF(lay->g_h + l), EP_LINEAR, NULL);
+        }
+    }
+    /* feature passing: h_j feeds H_j .. H_(L-1), so its cotangent is the sum of theirs */
+    const int h = net->fc_in.n_pad;
+    for (int l = n_links - 2; l >= 0; l--) add_rows(BUF(lay->g_h + l), BUF(lay->g_h + l + 1), rows, ld, h);
+
+    /* heads: fc_in, the residual block; g_f sums the cotangents at the feature f */
+    float *g_f = BUF(lay->g_f), *c3 = rev[0], *c2 = rev[1], *c1 = BUF(B_REV_C);
+    const float *feat = BUF(B_FEAT);
+    memset(g_f, 0, lay->size * sizeof(float));
+    for (int j = 0; j < n_links; j++) {
+        int saved = lay->head_dg + j * lay->per_head;
+        mul_rows(BUF(lay->g_h + j), 0, BUF(saved + 2), rows, ld, h, c3); /* at fc_in's output */
+        layer_wgrad(&net->fc_in, &gr->fc_in, j, BUF(res_r(lay, j)), c3, rows, ld);
+        layer_rev(&net->fc_in, j, c3, rows, ld, NULL, c2, EP_MUL, BUF(saved + 1)); /* at res2's */
+        layer_wgrad(&net->res2, &gr->res2, j, BUF(res_a(lay, j)), c2, rows, ld);
+        add_rows(g_f, c2, rows, ld, kp); /* the residual's identity path */
+        layer_rev(&net->res2, j, c2, rows, ld, NULL, c1, EP_MUL, BUF(saved)); /* at res1's */
+        layer_wgrad(&net->res1, &gr->res1, j, feat, c1, rows, ld);
+        layer_rev(&net->res1, j, c1, rows, ld, g_f, g_f, EP_LINEAR, NULL);
+    }
+
+    /* the backbone: its output is f's first k_bb columns (the rest is the encoding) */
+    mul_rows(g_f, 0, BUF(lay->bb_dg + nb - 1), rows, ld, net->backbone[nb - 1].n_pad, rev[0]);
+    int cur = 0;
+    for (int i = nb - 1; i >= 0; i--, cur ^= 1) {
+        const float *x = i == 0 ? feat + k_bb : BUF(bb_out(lay, i - 1)); /* the encoding sits at k_bb */
+        layer_wgrad(&net->backbone[i], &gr->backbone[i], 0, x, rev[cur], rows, ld);
+        if (i > 0)
+            layer_rev(&net->backbone[i], 0, rev[cur], rows, ld, NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
+    }
+    return sse;
+}
+
 static int check(const struct rndf_net *net) {
     if (net->n_backbone < 1 || net->n_backbone > MAX_LAYERS || net->n_tail < 1 || net->n_tail > MAX_LAYERS)
         return -1;
@@ -613,12 +776,61 @@ struct job {
     const float *q, *p;
     float *d, *dq, *dp;
     long rows;
-    int derivatives;             /* 0: rndf_forward, 1: rndf_jacobian */
+    int mode;                    /* MODE_VALUES, MODE_JACOBIAN or MODE_TRAIN */
     int block;                   /* rows per block */
     long n_blocks;
     atomic_long next_block;      /* the next block to take */
     atomic_int status;           /* 0, or the first error */
+    /* MODE_TRAIN: targets (rows, L); each thread sums its blocks' gradients in its own work
+       area, then adds them and its squared errors to these under the lock */
+    const float *y;
+    const struct rndf_grads *grads;
+    double sse;
+    pthread_mutex_t lock;
 };
+
+/* the dense layers of a network with the number of copies (heads) of each, in one order */
+static int dense_layers(const struct rndf_net *net, const struct rndf_dense **layers, int *copies) {
+    int n = 0;
+    for (int i = 0; i < net->n_backbone; i++) layers[n] = &net->backbone[i], copies[n++] = 1;
+    layers[n] = &net->res1, copies[n++] = net->n_links;
+    layers[n] = &net->res2, copies[n++] = net->n_links;
+    layers[n] = &net->fc_in, copies[n++] = net->n_links;
+    for (int i = 0; i < net->n_tail; i++) layers[n] = &net->tail[i], copies[n++] = net->n_links;
+    return n;
+}
+
+static struct rndf_grad *grad_of(struct rndf_grads *g, const struct rndf_net *net, int index) {
+    if (index < net->n_backbone) return &g->backbone[index];
+    index -= net->n_backbone;
+    if (index < 3) return index == 0 ? &g->res1 : index == 1 ? &g->res2 : &g->fc_in;
+    return &g->tail[index - 3];
+}
+
+/* Lay gradients out over base (NULL: only count); returns the floats they take. */
+static size_t grads_view(const struct rndf_net *net, float *base, struct rndf_grads *g) {
+    const struct rndf_dense *layers[2 * MAX_LAYERS + 3];
+    int copies[2 * MAX_LAYERS + 3], n = dense_layers(net, layers, copies);
+    size_t used = 0;
+    for (int i = 0; i < n; i++) {
+        size_t w = (size_t)copies[i] * layers[i]->n_in * layers[i]->n_pad, b = (size_t)copies[i] * layers[i]->n_pad;
+        if (base) grad_of(g, net, i)->w = base + used, grad_of(g, net, i)->b = base + used + w;
+        used += w + b;
+    }
+    return used;
+}
+
+/* out += mine, layer by layer */
+static void grads_add(const struct rndf_net *net, const struct rndf_grads *out, struct rndf_grads *mine) {
+    const struct rndf_dense *layers[2 * MAX_LAYERS + 3];
+    int copies[2 * MAX_LAYERS + 3], n = dense_layers(net, layers, copies);
+    for (int i = 0; i < n; i++) {
+        const struct rndf_grad *o = grad_of((struct rndf_grads *)out, net, i), *g = grad_of(mine, net, i);
+        size_t w = (size_t)copies[i] * layers[i]->n_in * layers[i]->n_pad, b = (size_t)copies[i] * layers[i]->n_pad;
+        for (size_t j = 0; j < w; j++) o->w[j] += g->w[j];
+        for (size_t j = 0; j < b; j++) o->b[j] += g->b[j];
+    }
+}
 
 #define MAX_POOL_THREADS 255
 
@@ -638,22 +850,39 @@ static struct {
 static void run_blocks(struct job *job) {
     const struct rndf_net *net = job->net;
     const int ld = row_stride(net), m = net->n_joints, n_links = net->n_links, block = job->block;
-    struct layout layout = make_layout(net, block, ld, job->derivatives);
-    float *work = work_area((size_t)layout.count * layout.size);
+    struct layout layout = make_layout(net, block, ld, job->mode);
+    size_t activations = (size_t)layout.count * layout.size;
+    size_t gradients = job->mode == MODE_TRAIN ? grads_view(net, NULL, NULL) : 0;
+    float *work = work_area(activations + gradients);
     if (!work) {
         int none = 0;
         atomic_compare_exchange_strong(&job->status, &none, -2);
         return;
     }
-    long b;
+    struct rndf_grads mine;
+    if (gradients) {
+        grads_view(net, work + activations, &mine);
+        memset(work + activations, 0, gradients * sizeof(float));
+    }
+    double sse = 0.0;
+    long b, taken = 0;
     while ((b = atomic_fetch_add(&job->next_block, 1)) < job->n_blocks) {
         long r0 = b * block;
         int br = job->rows - r0 < block ? (int)(job->rows - r0) : block;
-        forward_block(net, job->q + r0 * m, job->p + r0 * 3, br, job->d + r0 * n_links, work, ld, &layout,
-                      job->derivatives);
-        if (job->derivatives)
+        float *d = job->d + r0 * n_links;
+        forward_block(net, job->q + r0 * m, job->p + r0 * 3, br, d, work, ld, &layout, job->mode != MODE_VALUES);
+        if (job->mode == MODE_JACOBIAN)
             reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
                           job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout);
+        else if (job->mode == MODE_TRAIN)
+            sse += train_reverse_block(net, br, d, job->y + r0 * n_links, &mine, work, ld, &layout);
+        taken++;
+    }
+    if (gradients && taken) {
+        pthread_mutex_lock(&job->lock);
+        grads_add(net, job->grads, &mine);
+        job->sse += sse;
+        pthread_mutex_unlock(&job->lock);
     }
 }
 
@@ -730,16 +959,14 @@ static int run_job(struct job *job, int n_threads) {
     return atomic_load(&job->status);
 }
 
-static int post(const struct rndf_net *net, const float *q, const float *p, long rows, float *d, float *dq,
-                float *dp, int derivatives, int n_threads) {
-    if (check(net)) return -1;
-    if (rows <= 0) return 0;
-    const int block = derivatives ? JAC_BLOCK_ROWS : BLOCK_ROWS;
-    struct job job = {.net = net, .q = q, .p = p, .d = d, .dq = dq, .dp = dp, .rows = rows,
-                      .derivatives = derivatives, .block = block, .n_blocks = (rows + block - 1) / block};
-    atomic_init(&job.next_block, 0);
-    atomic_init(&job.status, 0);
-    return run_job(&job, n_threads);
+static int post(struct job *job, int n_threads) {
+    if (check(job->net)) return -1;
+    if (job->rows <= 0) return 0;
+    job->block = job->mode == MODE_VALUES ? BLOCK_ROWS : JAC_BLOCK_ROWS;
+    job->n_blocks = (job->rows + job->block - 1) / job->block;
+    atomic_init(&job->next_block, 0);
+    atomic_init(&job->status, 0);
+    return run_job(job, n_threads);
 }
 
 /* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major, on the calling
@@ -747,12 +974,29 @@ static int post(const struct rndf_net *net, const float *q, const float *p, long
    the fixed limits, -2 if out of memory. */
 int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
                  int n_threads) {
-    return post(net, q, p, rows, d, NULL, NULL, 0, n_threads);
+    struct job job = {.net = net, .q = q, .p = p, .d = d, .rows = rows, .mode = MODE_VALUES};
+    return post(&job, n_threads);
 }
 
 /* d (rows, L), dd/dq (rows, L, m) and dd/dp (rows, L, 3); dq or dp may be NULL. Threads
    and return value as rndf_forward. */
 int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
                   float *dq, float *dp, int n_threads) {
-    return post(net, q, p, rows, d, dq, dp, 1, n_threads);
+    struct job job = {.net = net, .q = q, .p = p, .d = d, .dq = dq, .dp = dp, .rows = rows, .mode = MODE_JACOBIAN};
+    return post(&job, n_threads);
+}
+
+/* Training: d (rows, L) as rndf_forward, and the gradient of sum (d - y)^2 / 2 over rows
+   and links (y: targets (rows, L)) added into *grads (the caller zeroes it; laid out as
+   the weights, see struct rndf_grads); *sse = sum (d - y)^2. Threads and return value as
+   rndf_forward; the sums over threads make the last float bits depend on their number. */
+int rndf_train_gradients(const struct rndf_net *net, const float *q, const float *p, const float *y, long rows,
+                         float *d, const struct rndf_grads *grads, double *sse, int n_threads) {
+    struct job job = {.net = net, .q = q, .p = p, .d = d, .rows = rows, .mode = MODE_TRAIN, .y = y,
+                      .grads = grads, .sse = 0.0};
+    pthread_mutex_init(&job.lock, NULL);
+    int status = post(&job, n_threads);
+    pthread_mutex_destroy(&job.lock);
+    *sse = job.sse;
+    return status;
 }

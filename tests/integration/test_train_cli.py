@@ -80,3 +80,25 @@ def test_resume_on_another_dataset_is_refused(tiny_data, tmp_path, capsys):
     assert main(["fit", "--data", str(other), "--out", str(run), "--epochs", "2", "--resume",
                  *FIT]) == 2
     assert "not the dataset this run was trained on" in capsys.readouterr().err
+
+
+def test_fit_native_gradients_follow_autograd(tiny_data, tmp_path):
+    """The C kernel's gradients (the default for RNDF on the CPU) train as autograd's do,
+    deterministically; the checkpoint says which computed them."""
+    runs = {}
+    for name, native in (("c", "on"), ("c2", "on"), ("torch", "off")):
+        assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / name), "--epochs", "3",
+                     "--k", "32", "--native", native, *FIT]) == 0
+        runs[name] = [float(r["val_rmse_mm"]) for r in _rows(tmp_path / name / "log.csv")]
+    assert runs["c"] == runs["c2"]
+    assert runs["c"] == pytest.approx(runs["torch"], rel=1e-3)
+    assert runs["c"][-1] < runs["c"][0]
+    gradients = {name: load_checkpoint(tmp_path / name / "best.safetensors").training["gradients"]
+                 for name in ("c", "torch")}
+    assert gradients == {"c": "rndf C kernel", "torch": "torch autograd"}
+
+
+def test_fit_native_on_refuses_what_it_cannot_train(tiny_data, tmp_path, capsys):
+    assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / "r"), "--epochs", "1",
+                 "--arch", "njsdf", "--native", "on", *FIT]) == 2
+    assert "cannot train here" in capsys.readouterr().err

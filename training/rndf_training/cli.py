@@ -110,6 +110,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
         model_id=args.model_id or "", model_version=args.model_version, compile=args.compile,
+        native=args.native,
     )
     summary = fit(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
     print(f"{summary['model_id']}: best validation RMSE {summary['best_val_rmse_mm']:.3f} mm at epoch "
@@ -226,6 +227,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--model-id", default=None, help="default: ROBOT-ARCH[-kK]")
     fit.add_argument("--model-version", default="1.0.0")
     fit.add_argument("--compile", action="store_true", help="torch.compile the training forward")
+    fit.add_argument("--native", choices=("auto", "on", "off"), default="auto",
+                     help="RNDF on the CPU: losses and gradients by the C kernel (about 2x torch's "
+                          "speed, same gradients to float32 rounding); auto: where it builds")
     fit.add_argument("--resume", action="store_true", help="continue the run in --out")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(run=_cmd_fit)

@@ -59,6 +59,9 @@ class TrainConfig:
     threads: int = 0  # torch CPU threads; 0 = torch's default
     max_minutes: float = 0.0  # stop (resumably) after this much training time; 0 = no limit
     compile: bool = False  # torch.compile the training forward (about 1.3x on CPU here)
+    # RNDF on the CPU: loss and gradients by the C kernel (rndf_training.native_step); "auto"
+    # where it builds, "on" fails where it does not, "off" is torch's autograd
+    native: str = "auto"
     model_id: str = ""  # default: {robot}-{arch}[-k{K}]
     model_version: str = "1.0.0"
 
@@ -205,7 +208,8 @@ def fit(
         state = torch.load(state_path, map_location=device, weights_only=False)
         if state["config"] != config.to_dict():
             changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
-            allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "model_version"}
+            allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
+                       "model_version"}
             if set(changed) - allowed:
                 raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                                  "may change")
@@ -246,6 +250,8 @@ def fit(
 
     # The compiled module shares parameters with `network`; checkpoints use `network`.
     train_forward = torch.compile(network) if config.compile else network
+    native_loss = _native_loss(network, device, config)
+    gradients = "rndf C kernel" if native_loss is not None else "torch autograd"  # for the reports
     started = time.perf_counter()
     stop_reason = "epochs"
     network.train()
@@ -263,10 +269,13 @@ def fit(
                    disable=not progress, leave=False, unit="step")
         for step in bar:
             q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
-            mse = torch.mean((train_forward(q, p) - d) ** 2)
-            loss = torch.sqrt(mse)  # RMSE, the paper's loss
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            if native_loss is not None:
+                mse = native_loss(q, p, d) ** 2  # sets the gradients of the RMSE
+            else:
+                mse = torch.mean((train_forward(q, p) - d) ** 2)
+                loss = torch.sqrt(mse)  # RMSE, the paper's loss
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
             optimizer.step()
             scheduler.step()
             sq_sum += float(mse.detach()) * len(q)
@@ -308,6 +317,7 @@ def fit(
             "best_val_rmse_mm": best_rmse,
             "train_seconds": train_seconds,
             "hardware": describe_hardware(device),
+            "gradients": gradients,
             "device": str(device),
             "torch": torch.__version__,
             "parameters": count_parameters(network),
@@ -346,12 +356,41 @@ def fit(
         "train_seconds": train_seconds,
         "wall_seconds_this_run": time.perf_counter() - started,
         "hardware": describe_hardware(device),
+        "gradients": gradients,
         "parameters": count_parameters(network),
         "config": config.to_dict(),
         "dataset": dataset_record,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
+
+
+def _native_loss(network: DistanceNetwork, device: torch.device, config: TrainConfig):
+    """The C kernel's RMSE and gradients (rndf_training.native_step) where config.native and
+    the network and device allow it, else None (torch's autograd)."""
+    if config.native not in ("auto", "on", "off"):
+        raise ValueError(f"native must be auto, on or off, got {config.native!r}")
+    if config.native == "off":
+        return None
+    from rndf.native import NativeUnavailable
+    from rndf.networks import RNDF
+
+    reason = None
+    if not isinstance(network, RNDF):
+        reason = f"it takes RNDF networks, not {type(network).__name__}"
+    elif device.type != "cpu":
+        reason = f"it runs on the CPU, not {device}"
+    else:
+        from rndf_training.native_step import NativeLoss
+
+        try:
+            return NativeLoss(network, threads=torch.get_num_threads())
+        except NativeUnavailable as e:
+            reason = str(e)
+    if config.native == "on":
+        raise ValueError(f"--native on: the C kernel cannot train here: {reason}")
+    logger.info("training with torch's autograd (the C kernel cannot: %s)", reason)
+    return None
 
 
 def _save_state(path: Path, state: dict) -> None:

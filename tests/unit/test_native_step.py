@@ -1,0 +1,108 @@
+"""rndf_training.native_step (the C kernel's training gradients) against autograd: the
+RMSE loss and every parameter's gradient, for every block boundary, layout and thread
+count, and a few optimiser steps that follow autograd's."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from random_rndf import L, M, inputs, rndf
+
+import rndf.native as native
+from rndf.native import NativeUnavailable
+
+try:
+    native.load_library()
+    HAVE_NATIVE = True
+except NativeUnavailable:
+    HAVE_NATIVE = False
+pytestmark = pytest.mark.skipif(not HAVE_NATIVE, reason="the native kernel cannot be built here")
+
+
+def targets(n: int, n_links: int = L, seed: int = 2) -> torch.Tensor:
+    return torch.rand(n, n_links, generator=torch.Generator().manual_seed(seed)) * 0.4 - 0.1
+
+
+def autograd_loss(net, q, p, y):
+    """The trainer's loss, in float64: RMSE over all samples and links, and its gradients."""
+    net64 = _copy(net).double()
+    loss = torch.sqrt(torch.mean((net64(q.double(), p.double()) - y.double()) ** 2))
+    grads = torch.autograd.grad(loss, list(net64.parameters()))
+    return loss.item(), dict(zip([name for name, _ in net64.named_parameters()], grads, strict=True))
+
+
+def _copy(net):
+    import copy
+
+    return copy.deepcopy(net)
+
+
+def check_gradients(net, want: dict) -> None:
+    """All gradients together within 1e-5 of autograd's (norms over every parameter), and
+    each tensor within 1e-3 of its own: a head whose output nearly equals its target gets
+    a gradient from a cancelled difference d - y, which float32 rounds (autograd in float32
+    is 1.3e-4 off on such a head's tail, alone in a batch of 1)."""
+    names = [name for name, _ in net.named_parameters()]
+    got = {name: param.grad.double() for name, param in net.named_parameters()}
+    total = torch.cat([(got[n] - want[n]).flatten() for n in names]).norm()
+    assert (total / torch.cat([want[n].flatten() for n in names]).norm()).item() <= 1e-5
+    for n in names:
+        assert ((got[n] - want[n]).norm() / want[n].norm().clamp_min(1e-30)).item() <= 1e-3, n
+
+
+@pytest.mark.parametrize("k, n_joints, n_links", [(64, M, L), (32, M, L), (128, M, L), (64, 16, 21)])
+@pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
+def test_gradients_match_autograd(k, n_joints, n_links, n):
+    from rndf_training.native_step import NativeLoss
+
+    net = rndf(k, 2.0, n_joints=n_joints, n_links=n_links).train()
+    q, p = inputs(n, n_joints)
+    y = targets(n, n_links)
+    want_loss, want = autograd_loss(net, q, p, y)
+    loss = NativeLoss(net)(q, p, y)
+    assert loss.item() == pytest.approx(want_loss, rel=1e-5)
+    check_gradients(net, want)
+
+
+@pytest.mark.parametrize("threads", [2, 3, 8])
+def test_threads_give_the_same_gradients(threads):
+    from rndf_training.native_step import NativeLoss
+
+    net = rndf(64, 2.0).train()
+    q, p = inputs(1000)
+    y = targets(1000)
+    _, want = autograd_loss(net, q, p, y)
+    NativeLoss(net, threads=threads)(q, p, y)
+    check_gradients(net, want)
+
+
+def test_training_steps_follow_autograd():
+    """Adam on the kernel's gradients ends where Adam on autograd's does."""
+    from rndf_training.native_step import NativeLoss
+
+    nets = [rndf(32, 2.0, seed=3).train() for _ in range(2)]
+    optimizers = [torch.optim.Adam(net.parameters(), lr=1e-3) for net in nets]
+    native_loss = NativeLoss(nets[0])
+    for step in range(20):
+        q, p = inputs(256, seed=10 + step)
+        y = targets(256, seed=30 + step)
+        native_loss(q, p, y)
+        optimizers[0].step()
+        optimizers[1].zero_grad()
+        torch.sqrt(torch.mean((nets[1](q, p) - y) ** 2)).backward()
+        optimizers[1].step()
+    for a, b in zip(nets[0].parameters(), nets[1].parameters(), strict=True):
+        assert (a - b).abs().max().item() <= 1e-4 * max(1.0, b.abs().max().item())
+
+
+def test_bad_batches_are_refused():
+    from rndf_training.native_step import NativeLoss
+
+    step = NativeLoss(rndf(32))
+    q, p = inputs(10)
+    with pytest.raises(ValueError, match="at least one sample"):
+        step(q[:0], p[:0], targets(0))
+    with pytest.raises(ValueError, match="y must be"):
+        step(q, p, targets(9))
+    with pytest.raises(ValueError, match="float32"):
+        step(q.double(), p.double(), targets(10))
