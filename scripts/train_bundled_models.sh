@@ -5,7 +5,9 @@
 #   DEVICE=cuda scripts/train_bundled_models.sh
 #
 # The datasets are regenerated from their seeds (identical checksums); an interrupted
-# training resumes with the same command (RESUME=1).
+# training resumes with the same command. On the CPU the gradients come from the
+# C kernel (rndf-train fit --native auto; the stages before 1.3.0 used torch's autograd,
+# equal to float32 rounding).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${VENV:-.venv}/bin
@@ -24,9 +26,10 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
     local resume=()
     [ -f "$out/state.pt" ] && resume=(--resume)
     stage=$((stage + 1))
-    [ $stage = $# ] && version=1.2.0  # the last stage is the bundled 1.2.0
+    [ $stage = $# ] && version=1.3.0  # the last stage is the bundled 1.3.0
+    # --patience 1000: a warm restart makes the validation error worse for a while
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
-      --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 \
+      --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 --patience 1000 \
       --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" --model-version "$version" \
       --max-minutes "$minutes" "${resume[@]}"
     minutes=0
@@ -35,8 +38,9 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
   "$BIN/rndf-train" eval --model "rndf/models/iiwa-rndf-k$k.safetensors" --data data/iiwa-test \
     --out "docs/models/iiwa-rndf-k$k" --threads "$THREADS" --record
 }
-# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), then to 185 (1.2.0)
-train 64 0 50 70 110 185
+# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), then to 320
+# (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 in restarts, see docs/models/README.md)
+train 64 0 50 70 110 185 320
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
-# 50 (1.1.0), then to 92 (1.2.0)
-train 128 85 36 50 92
+# 50 (1.1.0), to 92 (1.2.0), then to 160 (1.3.0; the bundled run went 92 -> 125 -> 160)
+train 128 85 36 50 92 160
