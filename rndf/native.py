@@ -293,12 +293,11 @@ class NativeForward:
 
     def _load(self, sd: dict[str, Tensor]) -> None:
         for _, _, prefixes, w, wt, b in self.layers:
-            for i, prefix in enumerate(prefixes):
-                weight, bias = sd[f"{prefix}.weight"], sd[f"{prefix}.bias"]
-                n_out, n_in = weight.shape
-                w[i, :, :n_out] = weight.T
-                wt[i, :, :n_in] = weight
-                b[i, :n_out] = bias
+            weight = torch.stack([sd[f"{prefix}.weight"] for prefix in prefixes])  # (heads, out, in)
+            n_out, n_in = weight.shape[1:]
+            w[:, :, :n_out] = weight.transpose(1, 2)
+            wt[:, :, :n_in] = weight
+            b[:, :n_out] = torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes])
 
     def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None, threads: int = 1) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous

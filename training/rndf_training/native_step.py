@@ -56,11 +56,13 @@ class NativeLoss:
         scale = 1.0 / (count * rmse) if rmse > 0 else 0.0
         with torch.no_grad():
             for (dw, db), copies in zip(self._buffers, self._params, strict=True):
-                for i, (weight, bias) in enumerate(copies):
-                    n_out = weight.shape[0]
-                    # dW (in, n_pad) -> (out, in); the padded columns are not gradients
-                    _set_grad(weight, dw[i, :, :n_out].T * scale)
-                    _set_grad(bias, db[i, :n_out] * scale)
+                n_out = copies[0][0].shape[0]
+                # dW (heads, in, n_pad) -> (heads, out, in); the padded columns are not gradients
+                weights = (dw[:, :, :n_out].transpose(1, 2) * scale).unbind(0)
+                biases = (db[:, :n_out] * scale).unbind(0)
+                for (weight, bias), gw, gb in zip(copies, weights, biases, strict=True):
+                    _set_grad(weight, gw)
+                    _set_grad(bias, gb)
         return torch.tensor(rmse, dtype=torch.float32)
 
 
