@@ -1,4 +1,5 @@
-/* RNDF values and derivatives on the CPU: float32, every layer of a block of rows in cache.
+/* RNDF values, derivatives and training gradients on the CPU: float32, every layer of a
+ * block of rows in cache.
  *
  * Built and loaded by rndf/native.py (C11 with GCC/Clang vector extensions, no Python or torch headers; compiled
  * with the machine's C compiler for the machine's own vector units). The Python side
@@ -21,6 +22,10 @@
  * cotangents of the outputs j..L-1 its feature feeds (feature passing); the backbone and
  * the encoding [x, sin x, cos x] take all L. Transposed copies of the weights (wt) make
  * every reverse product the same row-times-matrix kernel as the forward's.
+ *
+ * Training (rndf_train_gradients): the forward pass also keeps every layer's input, then
+ * one reverse pass with the single cotangent d - y gives every weight's and bias's
+ * gradient (see "training gradients" below).
  */
 #include <math.h>
 #include <pthread.h>
