@@ -42,5 +42,5 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
 # (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 in restarts, see docs/models/README.md)
 train 64 0 50 70 110 185 320
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
-# 50 (1.1.0), to 92 (1.2.0), then to 160 (1.3.0; the bundled run went 92 -> 125 -> 160)
+# 50 (1.1.0), to 92 (1.2.0), then to 160 (1.3.0)
 train 128 85 36 50 92 160
