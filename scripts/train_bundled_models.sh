@@ -38,9 +38,9 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
   "$BIN/rndf-train" eval --model "rndf/models/iiwa-rndf-k$k.safetensors" --data data/iiwa-test \
     --out "docs/models/iiwa-rndf-k$k" --threads "$THREADS" --record
 }
-# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), then to 320
-# (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 in restarts, see docs/models/README.md)
-train 64 0 50 70 110 185 320
+# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), to 320 and
+# to 450 (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 -> 450, see docs/models/README.md)
+train 64 0 50 70 110 185 320 450
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
 # 50 (1.1.0), to 92 (1.2.0), then to 160 (1.3.0)
 train 128 85 36 50 92 160
