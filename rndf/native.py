@@ -340,13 +340,12 @@ class NativeForward:
             None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr(),
             threads))
 
-
     def train_gradients(self, q: Tensor, p: Tensor, y: Tensor, d: Tensor, grads: list[tuple[Tensor, Tensor]],
                         threads: int = 1) -> float:
         """d (B, L) as the values, and the gradient of sum((d - y)^2) / 2 with respect to the
         weights added into ``grads``: per entry of ``layers``, (dW like its W^T (heads, in,
         n_pad), db like its b (heads, n_pad)), contiguous float32; returns sum((d - y)^2).
-        q, p, y, d as for ``jacobian`` (y (B, L) targets). See rndf.native_training."""
+        q, p, y, d as for ``jacobian`` (y (B, L) targets). See rndf_training.native_step."""
         q, p = self._inputs(q, p)
         _check_output("y", y, (q.shape[0], self.n_links))
         _check_output("d", d, (q.shape[0], self.n_links))

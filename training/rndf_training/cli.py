@@ -228,8 +228,8 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--model-version", default="1.0.0")
     fit.add_argument("--compile", action="store_true", help="torch.compile the training forward")
     fit.add_argument("--native", choices=("auto", "on", "off"), default="auto",
-                     help="RNDF on the CPU: losses and gradients by the C kernel (about 2x torch's "
-                          "speed, same gradients to float32 rounding); auto: where it builds")
+                     help="RNDF on the CPU: losses and gradients by the C kernel (1.8-2.5x torch's "
+                          "speed per step, same gradients to float32 rounding); auto: where it builds")
     fit.add_argument("--resume", action="store_true", help="continue the run in --out")
     fit.add_argument("--quiet", action="store_true")
     fit.set_defaults(run=_cmd_fit)
