@@ -110,7 +110,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from rndf.native import NativeForward, NativeUnavailable
+from rndf.native import NativeForward, NativeUnavailable, kernel_rows
 from rndf.networks import RNDF, DistanceJacobian, DistanceNetwork, check_inputs, distance_and_jacobian
 
 __all__ = ["EagerEvaluator", "FastRNDF", "default_fast_chunks", "fast_evaluator"]
@@ -417,10 +417,11 @@ class FastRNDF(_Evaluator):
         n = q.shape[0]
         out = q.new_empty((n, self.n_links))
         if self._native is not None:
-            # checked above (_check) and contiguous: the kernel's own checks are not repeated
+            # checked above (_check); q contiguous or one row broadcast (kernel_rows), p
+            # contiguous: the kernel's own checks are not repeated
             # one call: the kernel spreads its blocks over the calling thread and its own
             # pool threads (``workers`` in all), and releases the GIL
-            self._native.forward_unchecked(q.contiguous(), p.contiguous(), out, self.workers)
+            self._native.forward_unchecked(kernel_rows(q), p.contiguous(), out, self.workers)
             return out
 
         def chunk(i: int, j: int) -> None:
@@ -441,7 +442,7 @@ class FastRNDF(_Evaluator):
         dd_dq = q.new_empty((n, n_links, m)) if wrt_q else None
         dd_dp = q.new_empty((n, n_links, 3)) if wrt_p else None
         if self._native is not None:
-            self._native.jacobian_unchecked(q.contiguous(), p.contiguous(), d, dd_dq, dd_dp, self.workers)
+            self._native.jacobian_unchecked(kernel_rows(q), p.contiguous(), d, dd_dq, dd_dp, self.workers)
             return DistanceJacobian(d, dd_dq, dd_dp)
 
         def chunk(i: int, j: int) -> None:

@@ -72,13 +72,13 @@ from torch import Tensor
 
 from rndf.networks import RNDF, check_inputs
 
-__all__ = ["NativeForward", "NativeUnavailable", "load_library", "native_enabled"]
+__all__ = ["NativeForward", "NativeUnavailable", "kernel_rows", "load_library", "native_enabled"]
 
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
-_ABI_VERSION = 5
+_ABI_VERSION = 6
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
@@ -193,10 +193,10 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
     lib.rndf_abi_version.restype = ctypes.c_int
     if lib.rndf_abi_version() != _ABI_VERSION:
         raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
-    lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
+    lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                                  ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
     lib.rndf_forward.restype = ctypes.c_int
-    lib.rndf_jacobian.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p,
+    lib.rndf_jacobian.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                                   ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                   ctypes.c_int]
     lib.rndf_jacobian.restype = ctypes.c_int
@@ -327,16 +327,17 @@ class NativeForward:
         self.jacobian_unchecked(q, p, d, dd_dq, dd_dp, _threads(threads))
 
     # The C calls themselves, for callers that have checked every tensor already (as above:
-    # contiguous float32 on the CPU, of these shapes); rndf.fast calls them once per batch.
+    # float32 on the CPU, of these shapes, contiguous, except that q may be one row
+    # broadcast to every row, as ``kernel_rows`` leaves it); rndf.fast calls them once per batch.
     def forward_unchecked(self, q: Tensor, p: Tensor, out: Tensor, threads: int = 1) -> None:
-        _raise_for(self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), p.data_ptr(),
+        _raise_for(self._lib.rndf_forward(ctypes.byref(self._net), q.data_ptr(), q.stride(0), p.data_ptr(),
                                           q.shape[0], out.data_ptr(), threads))
 
     def jacobian_unchecked(
         self, q: Tensor, p: Tensor, d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None, threads: int = 1
     ) -> None:
         _raise_for(self._lib.rndf_jacobian(
-            ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), q.shape[0], d.data_ptr(),
+            ctypes.byref(self._net), q.data_ptr(), q.stride(0), p.data_ptr(), q.shape[0], d.data_ptr(),
             None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr(),
             threads))
 
@@ -347,6 +348,7 @@ class NativeForward:
         n_pad), db like its b (heads, n_pad)), contiguous float32; returns sum((d - y)^2).
         q, p, y, d as for ``jacobian`` (y (B, L) targets). See rndf_training.native_step."""
         q, p = self._inputs(q, p)
+        q = q.contiguous()  # the training entry point reads q's rows m floats apart
         _check_output("y", y, (q.shape[0], self.n_links))
         _check_output("d", d, (q.shape[0], self.n_links))
         g = _Grads()
@@ -372,7 +374,21 @@ class NativeForward:
             if t.dtype != torch.float32 or t.device.type != "cpu":
                 raise ValueError(f"{name} must be float32 on the CPU for the native kernel, got "
                                  f"{t.dtype} on {t.device}")
-        return q.contiguous(), p.contiguous()
+        return kernel_rows(q), p.contiguous()
+
+
+def kernel_rows(q: Tensor) -> Tensor:
+    """q (B, m) as the kernel reads it: rows q.stride(0) floats apart, each row contiguous.
+
+    A contiguous q is returned as it is, and so is one configuration broadcast to every row
+    (``q[b].expand(B, -1)``, row stride 0: a cloud's rows, read without a copy per row);
+    anything else is copied into a contiguous tensor.
+    """
+    rows, m = q.shape
+    unit_columns = q.stride(1) == 1 or m == 1
+    if unit_columns and (rows <= 1 or q.stride(0) in (0, m)):  # one row: its stride is never used
+        return q
+    return q.contiguous()
 
 
 def _threads(threads: int) -> int:

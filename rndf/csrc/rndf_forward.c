@@ -45,7 +45,7 @@
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 5
+#define RNDF_ABI_VERSION 6
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -266,12 +266,13 @@ static void sincos_vector(const float *x, float *s_out, float *c_out) { /* VW va
 }
 #endif
 
-/* enc[r] = [x, sin x, cos x] (3 n values at row stride ld) for x = [q[r], p[r]], r < rows */
-static void encode(const float *q, const float *p, int m, int rows, float *enc, int ld) {
+/* enc[r] = [x, sin x, cos x] (3 n values at row stride ld) for x = [q[r], p[r]], r < rows;
+   q's rows are q_stride floats apart (m, or 0 for one configuration shared by every row) */
+static void encode(const float *q, long q_stride, const float *p, int m, int rows, float *enc, int ld) {
     const int n = m + 3;
     for (int r = 0; r < rows; r++) {
         float *e = enc + (size_t)r * ld;
-        for (int j = 0; j < m; j++) e[j] = q[(size_t)r * m + j];
+        for (int j = 0; j < m; j++) e[j] = q[(size_t)r * q_stride + j];
         for (int j = 0; j < 3; j++) e[m + j] = p[(size_t)r * 3 + j];
     }
 #ifdef GELU_TABLES
@@ -461,7 +462,7 @@ static int tail_out(const struct layout *o, int l, int t) {
 
 /* One block of rows through the whole network: d (rows, L); with derivatives (save),
    every GELU's derivative is kept in the saved buffers. */
-static void forward_block(const struct rndf_net *net, const float *q, const float *p, int rows,
+static void forward_block(const struct rndf_net *net, const float *q, long q_stride, const float *p, int rows,
                           float *d_out, float *work, int ld, const struct layout *lay, int save) {
     const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
     const int n_enc = 3 * n, k_bb = k - n_enc;
@@ -469,7 +470,7 @@ static void forward_block(const struct rndf_net *net, const float *q, const floa
 
     /* f = [backbone(enc), enc]; the encoding goes in at column k_bb and is read there */
     float *enc = feat + k_bb;
-    encode(q, p, m, rows, enc, ld);
+    encode(q, q_stride, p, m, rows, enc, ld);
     const float *src = enc;
     for (int i = 0; i < net->n_backbone; i++) {
         float *dst = BUF(bb_out(lay, i));
@@ -731,7 +732,7 @@ void rndf_gelu(const float *x, float *y, float *y_d, float *dy, long n) {
 /* for the tests: enc (rows, 3 (m + 3)) = [x, sin x, cos x] for x = [q, p], q (rows, m),
    p (rows, 3), as the forward pass encodes a block's rows */
 void rndf_encode(const float *q, const float *p, int m, int rows, float *enc) {
-    encode(q, p, m, rows, enc, 3 * (m + 3));
+    encode(q, m, p, m, rows, enc, 3 * (m + 3));
 }
 
 /* The calling thread's work area, kept between calls (an allocation this size would be a
@@ -779,6 +780,7 @@ static float *work_area(size_t floats) {
 struct job {
     const struct rndf_net *net;
     const float *q, *p;
+    long q_stride;               /* floats between q's rows: m, or 0 (one row for all) */
     float *d, *dq, *dp;
     long rows;
     int mode;                    /* MODE_VALUES, MODE_JACOBIAN or MODE_TRAIN */
@@ -875,7 +877,8 @@ static void run_blocks(struct job *job) {
         long r0 = b * block;
         int br = job->rows - r0 < block ? (int)(job->rows - r0) : block;
         float *d = job->d + r0 * n_links;
-        forward_block(net, job->q + r0 * m, job->p + r0 * 3, br, d, work, ld, &layout, job->mode != MODE_VALUES);
+        forward_block(net, job->q + r0 * job->q_stride, job->q_stride, job->p + r0 * 3, br, d, work, ld, &layout,
+                      job->mode != MODE_VALUES);
         if (job->mode == MODE_JACOBIAN)
             reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
                           job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout);
@@ -975,19 +978,24 @@ static int post(struct job *job, int n_threads) {
 }
 
 /* d (rows, L) for q (rows, m) and p (rows, 3), all float32 row-major, on the calling
-   thread and up to n_threads - 1 pool threads. Returns 0; -1 if the network does not fit
-   the fixed limits, -2 if out of memory. */
-int rndf_forward(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
+   thread and up to n_threads - 1 pool threads. q_stride: floats from one row of q to the
+   next, m, or 0 where one configuration q[0] goes with every point (a cloud: no copy of it
+   per row). Returns 0; -1 if the network does not fit the fixed limits or q_stride is
+   negative, -2 if out of memory. */
+int rndf_forward(const struct rndf_net *net, const float *q, long q_stride, const float *p, long rows, float *d,
                  int n_threads) {
-    struct job job = {.net = net, .q = q, .p = p, .d = d, .rows = rows, .mode = MODE_VALUES};
+    if (q_stride < 0) return -1;
+    struct job job = {.net = net, .q = q, .q_stride = q_stride, .p = p, .d = d, .rows = rows, .mode = MODE_VALUES};
     return post(&job, n_threads);
 }
 
-/* d (rows, L), dd/dq (rows, L, m) and dd/dp (rows, L, 3); dq or dp may be NULL. Threads
-   and return value as rndf_forward. */
-int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, long rows, float *d,
+/* d (rows, L), dd/dq (rows, L, m) and dd/dp (rows, L, 3); dq or dp may be NULL. q_stride,
+   threads and return value as rndf_forward. */
+int rndf_jacobian(const struct rndf_net *net, const float *q, long q_stride, const float *p, long rows, float *d,
                   float *dq, float *dp, int n_threads) {
-    struct job job = {.net = net, .q = q, .p = p, .d = d, .dq = dq, .dp = dp, .rows = rows, .mode = MODE_JACOBIAN};
+    if (q_stride < 0) return -1;
+    struct job job = {.net = net, .q = q, .q_stride = q_stride, .p = p, .d = d, .dq = dq, .dp = dp, .rows = rows,
+                      .mode = MODE_JACOBIAN};
     return post(&job, n_threads);
 }
 
@@ -997,7 +1005,7 @@ int rndf_jacobian(const struct rndf_net *net, const float *q, const float *p, lo
    rndf_forward; the sums over threads make the last float bits depend on their number. */
 int rndf_train_gradients(const struct rndf_net *net, const float *q, const float *p, const float *y, long rows,
                          float *d, const struct rndf_grads *grads, double *sse, int n_threads) {
-    struct job job = {.net = net, .q = q, .p = p, .d = d, .rows = rows, .mode = MODE_TRAIN, .y = y,
+    struct job job = {.net = net, .q = q, .q_stride = net->n_joints, .p = p, .d = d, .rows = rows, .mode = MODE_TRAIN, .y = y,
                       .grads = grads, .sse = 0.0};
     pthread_mutex_init(&job.lock, NULL);
     int status = post(&job, n_threads);

@@ -195,7 +195,8 @@ class Batcher:
             finally:
                 with self._cond:
                     self._busy = False
-                    self._cond.notify_all()  # the worker, for what queued meanwhile
+                    if self._queue or self._closing:  # the worker waits for these only:
+                        self._cond.notify_all()  # waking it for nothing costs a call ~50 us
         return future
 
     def stop(self, timeout: float | None = None) -> bool:
@@ -339,7 +340,9 @@ class Batcher:
             size = stop - start
             if not item.failed:
                 try:
-                    item.work.accept(start, stop, outputs.rows(offset, offset + size))
+                    # the whole pass is this piece (a lone request): no slicing
+                    piece = outputs if size == n else outputs.rows(offset, offset + size)
+                    item.work.accept(start, stop, piece)
                     item.accepted += size
                     if item.accepted == item.work.n_samples:
                         item.future.set_result(item.work.result())

@@ -77,6 +77,8 @@ def _array(tensor: tensor_pb2.Tensor, name: str, shape: tuple) -> np.ndarray:
 
 
 def _check_finite(array: np.ndarray, name: str) -> None:
+    if np.isfinite(array).all():
+        return
     bad = ~np.isfinite(array)
     if bad.any():
         where = tuple(int(i) for i in np.argwhere(bad)[0])
@@ -116,7 +118,8 @@ def _check_response_bytes(n_bytes: int, limits: Limits, hint: str) -> None:
 
 
 def _tensor_to(array: np.ndarray, model: ServedModel) -> torch.Tensor:
-    return torch.from_numpy(array).to(model.device)
+    tensor = torch.from_numpy(array)  # shares the array's memory
+    return tensor if model.device.type == "cpu" else tensor.to(model.device)
 
 
 def _enum(value: int, enum: Any, name: str, allowed: tuple[int, ...]) -> int:

@@ -62,7 +62,10 @@ class Outputs(NamedTuple):
 
 
 def _numpy(t: Tensor) -> np.ndarray:
-    return t.detach().to("cpu").numpy()
+    """A CPU tensor's numpy view (no copy), else a copy to the host."""
+    if t.requires_grad:
+        t = t.detach()
+    return t.numpy() if t.device.type == "cpu" else t.cpu().numpy()
 
 
 COMPUTE_PATHS = ("fast", "eager")
@@ -195,12 +198,21 @@ class DistanceWork:
         self.n_samples = math.prod(self.batch_shape)
         self.kind = Kind(jacobian, point_gradient)
         self.min_over_links = min_over_links
-        n = self.n_samples
-        per_link = () if min_over_links else (n_links,)
+        self._sizes = (n_links, n_joints)
+        # the results, (n_samples, ...): allocated by the first accept of a part, or taken
+        # over from a pass that computed all of this work's samples at once (no copy)
+        self._distance: np.ndarray | None = None
+        self._closest: np.ndarray | None = None
+        self._jacobian: np.ndarray | None = None
+        self._gradient: np.ndarray | None = None
+
+    def _allocate(self) -> None:
+        n, (n_links, n_joints) = self.n_samples, self._sizes
+        per_link = () if self.min_over_links else (n_links,)
         self._distance = np.zeros((n, *per_link), np.float32)
-        self._closest = np.zeros(n, np.int32) if min_over_links else None
-        self._jacobian = np.zeros((n, *per_link, n_joints), np.float32) if jacobian else None
-        self._gradient = np.zeros((n, *per_link, 3), np.float32) if point_gradient else None
+        self._closest = np.zeros(n, np.int32) if self.min_over_links else None
+        self._jacobian = np.zeros((n, *per_link, n_joints), np.float32) if self.kind.wrt_q else None
+        self._gradient = np.zeros((n, *per_link, 3), np.float32) if self.kind.wrt_p else None
 
     def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
         """q (k, m), p (k, 3) of samples [start, stop)."""
@@ -210,6 +222,13 @@ class DistanceWork:
 
     def accept(self, start: int, stop: int, out: Outputs) -> None:
         """Store the outputs of samples [start, stop): d (k, L), dd_dq (k, L, m), dd_dp (k, L, 3)."""
+        if self._distance is None:
+            if start == 0 and stop == self.n_samples and not self.min_over_links:  # all at once
+                self._distance = _numpy(out.d)
+                self._jacobian = _numpy(out.dd_dq) if self.kind.wrt_q else None
+                self._gradient = _numpy(out.dd_dp) if self.kind.wrt_p else None
+                return
+            self._allocate()
         if self.min_over_links:
             d, link = out.d.min(dim=1)  # (k,), (k,): the first link on ties
             rows = torch.arange(d.shape[0], device=d.device)
@@ -227,6 +246,9 @@ class DistanceWork:
             self._gradient[start:stop] = _numpy(out.dd_dp)
 
     def result(self) -> DistanceResult:
+        if self._distance is None:  # no samples
+            self._allocate()
+
         def shaped(a: np.ndarray | None) -> np.ndarray | None:
             return None if a is None else a.reshape(*self.batch_shape, *a.shape[1:])
 

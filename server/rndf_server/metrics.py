@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
@@ -63,11 +64,18 @@ class Metrics:
         )
         self._http = None
         self._lock = threading.Lock()
+        self._request_children: dict[tuple[str, str], tuple[Any, Any]] = {}
 
     def observe_request(self, method: str, code: str, seconds: float) -> None:
         """One finished RPC or stream query; ``code`` is a grpc.StatusCode name, e.g. "OK"."""
-        self.requests.labels(method, code).inc()
-        self.request_seconds.labels(method).observe(seconds)
+        children = self._request_children.get((method, code))
+        if children is None:  # labels() looks the series up under a lock: once per pair
+            children = self._request_children.setdefault(
+                (method, code), (self.requests.labels(method, code), self.request_seconds.labels(method))
+            )
+        count, seconds_histogram = children
+        count.inc()
+        seconds_histogram.observe(seconds)
 
     def rejected(self, method: str, code: str) -> None:
         """A call turned away before its handler ran (e.g. UNAUTHENTICATED): counted, not timed."""

@@ -102,7 +102,8 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
         # a unary call's thread would only wait: it computes the pass itself when the
         # model's batcher is idle (a stream's reader must go on reading instead)
         future, remaining = self._submit(model_id, work, context, inline=True)
-        context.add_callback(future.cancel)  # the client went away: drop it if still queued
+        if not future.done():  # computed inline, it is
+            context.add_callback(future.cancel)  # the client went away: drop it if still queued
         try:
             return future.result(timeout=remaining)
         except FutureTimeout:

@@ -164,6 +164,31 @@ def test_wrong_inputs_and_outputs_are_refused_not_read():
 
 
 @needs_native
+@pytest.mark.parametrize("n", [1, 65, 300])
+def test_one_configuration_broadcast_to_every_row_is_read_without_a_copy(n):
+    """A cloud's rows (q[b].expand(N, -1), row stride 0) go to the kernel as they are and
+    give the bits of the copied rows; other layouts are copied first."""
+    from rndf.native import kernel_rows
+
+    kernel = NativeForward(rndf(64, 2.0))
+    q, p = inputs(n)
+    one = q[:1].expand(n, -1)
+    assert kernel_rows(one).data_ptr() == one.data_ptr() and kernel_rows(q) is q
+    strided = torch.stack([q, q], 2)[:, :, 0]  # q with column stride 2: copied
+    assert kernel_rows(strided).is_contiguous()
+    rows = one.contiguous()
+    assert torch.equal(kernel(one, p, threads=2), kernel(rows, p))
+    assert torch.equal(kernel(strided, p), kernel(q, p))
+    got = [torch.empty(n, L), torch.empty(n, L, M), torch.empty(n, L, 3)]
+    want = [torch.empty(n, L), torch.empty(n, L, M), torch.empty(n, L, 3)]
+    kernel.jacobian(one, p, *got, threads=2)
+    kernel.jacobian(rows, p, *want)
+    assert all(torch.equal(g, w) for g, w in zip(got, want, strict=True))
+    fast = FastRNDF(rndf(64, 2.0))
+    assert torch.equal(fast.distance(one, p), fast.distance(rows, p))
+
+
+@needs_native
 def test_empty_batch():
     assert NativeForward(rndf(64, 2.0))(*inputs(0)).shape == (0, L)
     jac = FastRNDF(rndf(64, 2.0)).distance_and_jacobian(*inputs(0), wrt_q=True, wrt_p=True)

@@ -46,7 +46,8 @@ EVALUATOR_ARGS = {"chunk_samples": 7, "jacobian_chunk_samples": 5}
 @pytest.mark.parametrize("compute_path", compute.COMPUTE_PATHS)
 @pytest.mark.parametrize("cloud", [False, True])
 @pytest.mark.parametrize("min_over_links", [False, True])
-def test_distance_work_matches_the_network(network, inputs, cloud, min_over_links, compute_path):
+@pytest.mark.parametrize("max_samples", [13, 1 << 16])  # in pieces, or one pass taken over whole
+def test_distance_work_matches_the_network(network, inputs, cloud, min_over_links, compute_path, max_samples):
     q, points = inputs
     if not cloud:
         points = points[:B]
@@ -55,7 +56,7 @@ def test_distance_work_matches_the_network(network, inputs, cloud, min_over_link
     work = compute.DistanceWork(
         q, points, n_links=L, cloud=cloud, jacobian=True, point_gradient=True, min_over_links=min_over_links
     )
-    result = compute.run(work, evaluator, max_samples=13)
+    result = compute.run(work, evaluator, max_samples=max_samples)
     qq, pp = (q.repeat_interleave(N, 0), points.repeat(B, 1)) if cloud else (q, points)
     d, dd_dq, dd_dp = reference(network, qq, pp)
     lead = (B, N) if cloud else (B,)
