@@ -30,6 +30,9 @@ from rndf_server.errors import StartupError
 __all__ = ["ServerConfig", "build_parser", "bundled_model_dir", "config_from_args"]
 
 _ENV_PREFIX = "RNDF_"
+# The bundled models' default: K=64 is as accurate as K=128 on the held-out set and about
+# twice as fast (docs/models/README.md, docs/bench); K=128 stays one model_id away.
+BUNDLED_DEFAULT_MODEL = "iiwa-rndf-k64"
 
 
 def _opt(default: Any, help_text: str, **kwargs: Any) -> Any:
@@ -73,7 +76,9 @@ class ServerConfig:
         ),
     )
     default_model: str = _opt(
-        "", "model used when a request leaves model_id empty; default: the first model by id"
+        "",
+        f"model used when a request leaves model_id empty; default: {BUNDLED_DEFAULT_MODEL} "
+        "when serving the bundled models, else the first model by id",
     )
     require_models: bool = _opt(False, "fail to start unless at least one model loads")
     device: str = _opt("auto", "auto | cpu | cuda | cuda:N (auto: cuda when available)")
@@ -203,6 +208,15 @@ class ServerConfig:
     @property
     def resolved_model_dir(self) -> Path:
         return self.model_dir if self.model_dir is not None else bundled_model_dir()
+
+    @property
+    def resolved_default_model(self) -> str:
+        """``default_model``; else, for the bundled models, BUNDLED_DEFAULT_MODEL where it
+        is installed; else "" (the registry takes the first model by id)."""
+        if self.default_model or self.model_dir is not None:
+            return self.default_model
+        installed = (bundled_model_dir() / f"{BUNDLED_DEFAULT_MODEL}.safetensors").is_file()
+        return BUNDLED_DEFAULT_MODEL if installed else ""
 
     def tokens(self) -> frozenset[str]:
         """Accepted bearer tokens: ``auth_tokens`` plus the lines of ``auth_token_file``."""

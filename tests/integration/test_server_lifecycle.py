@@ -82,6 +82,16 @@ def test_no_models_serves_nothing_and_says_so(tmp_path, caplog):
     assert any("serving no models" in r.getMessage() for r in caplog.records)
 
 
+def test_the_bundled_models_default_to_k64_and_a_directory_to_its_first_id(model_dir):
+    bundled = ServerConfig(address="127.0.0.1:0", torch_threads=1)
+    assert bundled.resolved_default_model == "iiwa-rndf-k64"
+    with run_server(bundled) as server:
+        assert server.registry.default_id == "iiwa-rndf-k64"
+        assert sorted(server.registry) == ["iiwa-rndf-k128", "iiwa-rndf-k64"]
+    assert ServerConfig(model_dir=model_dir).resolved_default_model == ""
+    assert ServerConfig(default_model="iiwa-rndf-k128").resolved_default_model == "iiwa-rndf-k128"
+
+
 def test_require_models_and_duplicates_stop_the_start(tmp_path, model_dir):
     with (
         pytest.raises(StartupError, match="require_models"),
