@@ -70,6 +70,28 @@ def test_resume_regenerates_only_missing_or_corrupt_shards(dataset_dir, tmp_path
     assert "0 generated, 3 reused" in capsys.readouterr().out
 
 
+def test_a_complete_dataset_is_left_untouched_and_a_second_generator_waits(dataset_dir):
+    """Re-running on a complete dataset does not rewrite its manifest (so a training that
+    reads it meanwhile never sees it incomplete); a run that finds the directory's lock
+    held waits for it."""
+    import threading
+
+    from rndf_training.dataset import _generation_lock
+
+    manifest = dataset_dir / "manifest.json"
+    before = (manifest.read_bytes(), manifest.stat().st_mtime_ns)
+    args = ["data", "--robot", "iiwa", "--seed", "3", "--out", str(dataset_dir), "--workers", "1", *SMALL]
+    assert main(args) == 0
+    assert (manifest.read_bytes(), manifest.stat().st_mtime_ns) == before
+    done = threading.Event()
+    with _generation_lock(dataset_dir):
+        runner = threading.Thread(target=lambda: (main(args), done.set()))
+        runner.start()
+        assert not done.wait(1.0)  # blocked on the lock
+    runner.join(60)
+    assert done.is_set() and manifest.read_bytes() == before[0]
+
+
 def test_other_settings_in_same_directory_are_refused(dataset_dir, capsys):
     code = main(["data", "--robot", "iiwa", "--seed", "4", "--out", str(dataset_dir), *SMALL])
     assert code == 2

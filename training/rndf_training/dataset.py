@@ -19,6 +19,8 @@ computed from the float32-rounded inputs, so stored inputs and labels agree exac
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import logging
@@ -78,6 +80,24 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+@contextlib.contextmanager
+def _generation_lock(out: Path) -> Iterator[None]:
+    """Hold ``out``'s generation lock (an flock on out/.lock, freed with the process):
+    a second ``rndf-train data`` on the same directory waits for the first, then finds its
+    shards done, instead of marking the manifest incomplete under the first's readers."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / ".lock", "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            logger.info("%s: another process is generating this dataset; waiting for it", out)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -220,7 +240,28 @@ def generate_dataset(
     settings = _settings(spec, robot, config, sampler.workspace, n_configs, seed, shard_size)
 
     out = Path(out)
+    with _generation_lock(out):
+        return _generate_locked(spec, out, settings, config, n_configs=n_configs, seed=seed,
+                                shard_size=shard_size, workers=workers, verify_checksums=verify_checksums,
+                                progress=progress)
+
+
+def _generate_locked(
+    spec: RobotSpec,
+    out: Path,
+    settings: dict,
+    config: SamplerConfig,
+    *,
+    n_configs: int,
+    seed: int,
+    shard_size: int,
+    workers: int | None,
+    verify_checksums: bool,
+    progress: Callable[[int], None] | None,
+) -> GenerationResult:
+    """generate_dataset's work, under the directory's lock."""
     manifest_path = out / "manifest.json"
+    previous = None
     if manifest_path.exists():
         try:
             previous = json.loads(manifest_path.read_text())
@@ -232,9 +273,7 @@ def generate_dataset(
                 f"{out} holds a dataset made with other settings ({', '.join(differing)}); "
                 "choose another --out or delete it"
             )
-    out.mkdir(parents=True, exist_ok=True)
     (out / "shards").mkdir(exist_ok=True)
-    _write_json(manifest_path, {**settings, "complete": False})
 
     bounds = [(i, i * shard_size, min((i + 1) * shard_size, n_configs))
               for i in range((n_configs + shard_size - 1) // shard_size)]
@@ -250,6 +289,10 @@ def generate_dataset(
                 progress(stop - start)
     reused = len(records)
     logger.info("%s: %d shards to generate, %d reused", out, len(pending), reused)
+    shards = [records.get(i) for i, _, _ in bounds]
+    if not pending and previous is not None and previous.get("complete") and previous.get("shards") == shards:
+        return GenerationResult(previous, 0, reused, 0.0)  # complete already: the manifest stays as it is
+    _write_json(manifest_path, {**settings, "complete": False})
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
     initargs = (spec, config.to_dict(), settings["workspace"], 1)
