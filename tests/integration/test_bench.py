@@ -107,6 +107,8 @@ def test_a_tiny_run_writes_table_json_and_plot(tiny_data, models, tmp_path):
     assert ("bench-k32", "paired", 1, 1, False) in modes and ("bench-k64", "paired", 64, 1, True) in modes
     cloud = [r for r in grpc["requests"] if r["mode"] == "cloud" and r["configs"] == 1]
     assert cloud and all(r["latency_p50_ms"] > 0 and r["requests"] == 3 for r in cloud)
+    # the server's own time per call, from its metrics: part of the client's latency
+    assert all(0 < r["server_handler_mean_ms"] < max(r["latency_p99_ms"], r["latency_p50_ms"]) for r in cloud)
     assert max(grpc["max_abs_diff_vs_in_process_m"].values()) <= 1e-5
     assert 0 < grpc["rss_mb"]["VmRSS"] <= grpc["rss_mb"]["VmHWM"]
     assert sorted(grpc["models"]) == ["bench-k32", "bench-k64"]
@@ -125,6 +127,7 @@ def test_a_tiny_run_writes_table_json_and_plot(tiny_data, models, tmp_path):
     ):
         assert f"## {heading}" in markdown
     assert "python-fcl (convex hull, GJK)" in markdown
+    assert "the server's handler (`rndf_request_seconds`" in markdown
     image = imread(out / "time_per_sample.png")
     assert image.shape[0] > 100 and image.shape[1] > 100
 

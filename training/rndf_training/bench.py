@@ -533,6 +533,34 @@ def _server_command() -> list[str]:
     return [sys.executable, "-c", "import sys; from rndf_server.main import main; sys.exit(main())"]
 
 
+def _handler_seconds(metrics_port: int, method: str) -> tuple[float, float] | None:
+    """(sum, count) of the server's rndf_request_seconds for ``method``, from its
+    Prometheus endpoint; None if it cannot be read."""
+    import urllib.request
+
+    from prometheus_client.parser import text_string_to_metric_families
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5) as reply:
+            text = reply.read().decode()
+    except OSError:
+        return None
+    found = {}
+    for family in text_string_to_metric_families(text):
+        if family.name == "rndf_request_seconds":
+            for sample in family.samples:
+                if sample.labels.get("method") == method and sample.name.endswith(("_sum", "_count")):
+                    found[sample.name.rsplit("_", 1)[1]] = sample.value
+    return (found["sum"], found["count"]) if len(found) == 2 else None
+
+
+def _mean_ms(before: tuple[float, float] | None, after: tuple[float, float] | None) -> float | None:
+    """Mean seconds per call between two (sum, count) readings, in ms."""
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return (after[0] - before[0]) / (after[1] - before[1]) * 1e3
+
+
 def _rss_mb(pid: int) -> dict[str, float]:
     """VmRSS and VmHWM (peak) of a process, MB (MiB), from /proc."""
     out = {}
@@ -613,7 +641,9 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
     server_args = [*settings.server_args]
     if settings.fast_workers:
         server_args += ["--compute-workers", str(settings.fast_workers)]
-    results["server_args"] = server_args
+    results["server_args"] = list(server_args)
+    metrics_port = _free_port()  # the server's own time per call, beside the client's
+    server_args += ["--metrics-port", str(metrics_port)]
     with _server(settings.models, settings.threads, log_path, server_args) as (
         client,
         process,
@@ -669,10 +699,12 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
             lat = []
             q1 = samples["q"][:1]
             client.distance(q1, cloud_p, mode="cloud", model_id=model_id)
+            handled_before = _handler_seconds(metrics_port, "Distance")
             for _ in range(settings.latency_requests):
                 t0 = time.perf_counter()
                 client.distance(q1, cloud_p, mode="cloud", model_id=model_id)
                 lat.append(time.perf_counter() - t0)
+            handled_after = _handler_seconds(metrics_port, "Distance")
             lat_ms = np.array(lat) * 1e3
             rows.append(
                 {
@@ -685,6 +717,7 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
                     "latency_p50_ms": float(np.percentile(lat_ms, 50)),
                     "latency_p90_ms": float(np.percentile(lat_ms, 90)),
                     "latency_p99_ms": float(np.percentile(lat_ms, 99)),
+                    "server_handler_mean_ms": _mean_ms(handled_before, handled_after),
                     "requests": len(lat),
                     "us_per_sample": float(np.median(lat_ms)) * 1e3 / len(cloud_p),
                     "samples_per_s": len(cloud_p) / (float(np.median(lat_ms)) * 1e-3),
@@ -990,6 +1023,15 @@ def write_markdown(results: dict, path: Path) -> None:
                 f"{_fmt(r['us_per_sample'])} | {_fmt(r['samples_per_s'])} | "
                 f"{'' if share is None else f'{share:.0%}'} |"
             )
+        for r in grpc["requests"]:
+            if r.get("server_handler_mean_ms") is not None:
+                lines += [
+                    "",
+                    f"{r['model_id']} cloud {r['configs']} x {r['points']:,}: the server's handler "
+                    f"(`rndf_request_seconds`, mean over the {r['requests']} calls) took "
+                    f"{_fmt(r['server_handler_mean_ms'])} ms of the client's p50 "
+                    f"{_fmt(r['latency_p50_ms'])} ms; the rest is gRPC transport and the client.",
+                ]
         rss = grpc.get("rss_mb", {})
         lines += [
             "",
