@@ -9,6 +9,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
+import time
 from collections.abc import AsyncIterator, Callable
 from types import TracebackType
 from typing import Any
@@ -146,7 +147,7 @@ class AsyncDistanceStream:
             futures = [stream.distance(q, points) for q in batch]
             results = await asyncio.gather(*futures)
 
-    Matching, failures and closing as `DistanceStream`.
+    Matching, reopening after UNAVAILABLE, failures and closing as `DistanceStream`.
     """
 
     def __init__(
@@ -160,41 +161,77 @@ class AsyncDistanceStream:
         self._client = client
         self._model_id = model_id
         self._dispatcher = StreamDispatcher()
-        self._requests: asyncio.Queue[rndf_service_pb2.StreamDistanceRequest | None] = asyncio.Queue()
+        self._deadline = None if timeout is None else time.monotonic() + timeout
         self._closed = False
+        self._cancelled = asyncio.Event()
         self._loop = asyncio.get_running_loop()
-        self._call = stub.StreamDistance(self._request_iterator(), timeout=timeout, metadata=client._metadata)
+        self._call, self._requests = self._open(stub, [])
         self._reader = self._loop.create_task(self._read())
 
-    async def _request_iterator(self) -> AsyncIterator[rndf_service_pb2.StreamDistanceRequest]:
-        while (request := await self._requests.get()) is not None:
-            yield request
+    def _open(
+        self, stub: rndf_service_pb2_grpc.RndfServiceStub, resend: list[rndf_service_pb2.StreamDistanceRequest]
+    ) -> tuple[Any, asyncio.Queue]:
+        """A new call whose request queue starts with ``resend`` (half-closed after them if
+        the stream is closed already)."""
+        requests: asyncio.Queue[rndf_service_pb2.StreamDistanceRequest | None] = asyncio.Queue()
+        for request in resend:
+            requests.put_nowait(request)
+        if self._closed:
+            requests.put_nowait(None)
+        timeout = None if self._deadline is None else max(0.0, self._deadline - time.monotonic())
+        call = stub.StreamDistance(_drain(requests), timeout=timeout, metadata=self._client._metadata)
+        return call, requests
 
     async def _read(self) -> None:
-        """Reader task: resolve futures as answers arrive; fail the rest when the call ends."""
-        try:
-            async for response in self._call:
-                if not self._dispatcher.resolve(response):
-                    logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
-        except grpc.RpcError as exc:
-            self._dispatcher.fail_all(lambda e=exc: _stream_error(e))  # bind: `exc` is unset after the block
-        except asyncio.CancelledError:  # the call (or this task) was cancelled
-            self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
-            raise
-        else:
-            self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
-        finally:
-            self._requests.put_nowait(None)  # lets gRPC's request-sending task finish
+        """Reader task: resolve futures as answers arrive; reopen the call after an
+        UNAVAILABLE while retries allow, else fail what is pending when the call ends."""
+        attempt, answered = 1, 0
+        while True:
+            call, requests = self._call, self._requests
+            try:
+                async for response in call:
+                    if not self._dispatcher.resolve(response):
+                        logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
+            except grpc.RpcError as exc:
+                requests.put_nowait(None)  # lets gRPC's request-sending task of that call finish
+                if self._dispatcher.answered > answered:  # the call worked: a fresh count of tries
+                    attempt, answered = 1, self._dispatcher.answered
+                # a status grpc.aio lost (see _stream_error) may well have been UNAVAILABLE
+                lost = _lost_status(exc)
+                wait = None if self._cancelled.is_set() else self._client._retry_wait(
+                    exc, attempt, self._deadline, retryable=lost)
+                if wait is None:
+                    self._dispatcher.fail_all(lambda e=exc: _stream_error(e))  # bind: `exc` is unset after the block
+                    return
+                logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
+                            exc.code().name, wait, self._dispatcher.pending)
+                try:
+                    await asyncio.wait_for(self._cancelled.wait(), wait)
+                    self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
+                    return
+                except asyncio.TimeoutError:  # waited the backoff out: reopen
+                    pass
+                attempt += 1
+                resend = self._dispatcher.unanswered()
+                if self._closed and not resend:  # nothing left to ask
+                    self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
+                    return
+                self._call, self._requests = self._open(self._client._next_stub(), resend)
+            except asyncio.CancelledError:  # the call (or this task) was cancelled
+                self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
+                raise
+            else:
+                requests.put_nowait(None)
+                self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
+                return
 
     def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> asyncio.Future[Any]:
         if self._closed:
             raise RuntimeError("the stream is closed")
         future: asyncio.Future[Any] = self._loop.create_future()
-        request_id = self._dispatcher.add(future, kind, parse)
-        if request_id is not None:  # else the stream is over and the future failed already
-            self._requests.put_nowait(
-                rndf_service_pb2.StreamDistanceRequest(request_id=request_id, **{kind: query})
-            )
+        request = self._dispatcher.add(future, kind, query, parse)
+        if request is not None:  # else the stream is over and the future failed already
+            self._requests.put_nowait(request)
         return future
 
     def distance(
@@ -260,6 +297,7 @@ class AsyncDistanceStream:
     async def cancel(self) -> None:
         """End the call now; pending queries fail with `Cancelled`."""
         self._closed = True
+        self._cancelled.set()
         self._call.cancel()
         await asyncio.wait({self._reader})
 
@@ -284,11 +322,24 @@ def _stream_error(exc: grpc.RpcError) -> RndfError:
     The real status cannot be recovered; say so instead of blaming the server.
     """
     error = error_from_rpc(exc)
-    debug = exc.debug_error_string() if callable(getattr(exc, "debug_error_string", None)) else ""
-    if error.code == grpc.StatusCode.INTERNAL and "execute_batch" in debug:
+    if _lost_status(exc):
         error = Internal(
             f"{error.details}: the server ended the stream while a query was being sent, and grpc.aio "
             "lost the server's status (grpc/grpc#36066); the sync DistanceStream reports it"
         )
         error.__cause__ = exc
     return error
+
+
+def _lost_status(exc: grpc.RpcError) -> bool:
+    """grpc.aio's INTERNAL "Internal error from Core" in place of the server's status
+    (grpc/grpc#36066)."""
+    code = exc.code() if callable(getattr(exc, "code", None)) else None
+    debug = exc.debug_error_string() if callable(getattr(exc, "debug_error_string", None)) else ""
+    return code == grpc.StatusCode.INTERNAL and "execute_batch" in debug
+
+
+async def _drain(requests: asyncio.Queue) -> AsyncIterator[Any]:
+    """A call's request iterator: the queue's requests until its None."""
+    while (request := await requests.get()) is not None:
+        yield request

@@ -114,10 +114,13 @@ class BaseClient(Generic[ChannelT]):
             raise DeadlineExceeded("deadline passed between retries")
         return left
 
-    def _retry_wait(self, exc: grpc.RpcError, attempt: int, deadline: float | None) -> float | None:
-        """Seconds to wait before retrying after ``attempt`` failed with ``exc``; None: give up."""
+    def _retry_wait(
+        self, exc: grpc.RpcError, attempt: int, deadline: float | None, *, retryable: bool = False
+    ) -> float | None:
+        """Seconds to wait before retrying after ``attempt`` failed with ``exc``; None: give up.
+        Only UNAVAILABLE is retried, or any code where the caller knows better (``retryable``)."""
         code = exc.code() if callable(getattr(exc, "code", None)) else None
-        if code != grpc.StatusCode.UNAVAILABLE or attempt >= self.retry.max_attempts:
+        if not (retryable or code == grpc.StatusCode.UNAVAILABLE) or attempt >= self.retry.max_attempts:
             return None
         wait = self.retry.backoff(attempt, self._rng)
         if deadline is not None and time.monotonic() + wait >= deadline:
@@ -184,7 +187,8 @@ Parser = Callable[[rndf_service_pb2.StreamDistanceResponse], Any]
 
 
 class StreamDispatcher:
-    """Matches StreamDistance responses to their queries by request_id.
+    """Matches StreamDistance responses to their queries by request_id, and keeps the
+    requests of unanswered queries so that a new call can send them again.
 
     Shared by the sync and async streams. Thread-safe: the sync stream adds from
     the caller's threads and resolves from its reader thread.
@@ -192,17 +196,21 @@ class StreamDispatcher:
 
     def __init__(self) -> None:
         self._ids = itertools.count(1)
-        self._pending: dict[str, tuple[FutureLike[Any], Parser]] = {}
+        # request_id -> (future, parser, the request as sent), in the order sent
+        self._pending: dict[str, tuple[FutureLike[Any], Parser, rndf_service_pb2.StreamDistanceRequest]] = {}
         self._lock = threading.Lock()
         self._failure: Callable[[], RndfError] | None = None  # set once the stream is over
+        self.answered = 0  # answers matched to their queries, in all
 
     def add(
         self,
         future: FutureLike[Any],
         kind: str,
+        query: Any,
         parse: Callable[[Any], Any],
-    ) -> str | None:
-        """Register ``future`` for a query whose answer is the ``kind`` field; returns its id.
+    ) -> rndf_service_pb2.StreamDistanceRequest | None:
+        """Register ``future`` for ``query``, sent and answered as the ``kind`` field;
+        returns the request to send (its request_id new).
 
         If the stream is already over, fails ``future`` with the stream's failure
         instead and returns None: there is nothing to send.
@@ -218,18 +226,27 @@ class StreamDispatcher:
             failure = self._failure
             if failure is None:
                 request_id = str(next(self._ids))
-                self._pending[request_id] = (future, parser)
-                return request_id
+                request = rndf_service_pb2.StreamDistanceRequest(request_id=request_id, **{kind: query})
+                self._pending[request_id] = (future, parser, request)
+                return request
         future.set_exception(failure())
         return None
+
+    def unanswered(self) -> list[rndf_service_pb2.StreamDistanceRequest]:
+        """The requests of the queries not answered yet, oldest first: what a stream that
+        reopens its call sends again (queries are pure reads: answering one twice is harmless)."""
+        with self._lock:
+            return [request for _, _, request in self._pending.values()]
 
     def resolve(self, response: rndf_service_pb2.StreamDistanceResponse) -> bool:
         """Complete the future of ``response``; False when its request_id is unknown."""
         with self._lock:
             entry = self._pending.pop(response.request_id, None)
+            if entry is not None:
+                self.answered += 1
         if entry is None:
             return False
-        future, parser = entry
+        future, parser, _ = entry
         if future.done():  # an asyncio future the caller cancelled
             return True
         if response.WhichOneof("result") == "error":
@@ -247,7 +264,7 @@ class StreamDispatcher:
             if self._failure is None:
                 self._failure = failure
             pending, self._pending = self._pending, {}
-        for future, _ in pending.values():
+        for future, _, _ in pending.values():
             if not future.done():
                 future.set_exception(failure())
 

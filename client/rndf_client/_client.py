@@ -17,7 +17,7 @@ import numpy.typing as npt
 
 from rndf_client import _messages
 from rndf_client._base import BaseClient, StreamDispatcher
-from rndf_client._errors import ProtocolError, error_from_rpc
+from rndf_client._errors import Cancelled, ProtocolError, error_from_rpc
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
 
@@ -203,12 +203,19 @@ class DistanceStream:
     For planners that query in a loop: no per-call setup, and many queries can be
     in flight at once. Answers may arrive in any order and are matched to their
     queries by request_id. A failed query fails only its future (with an
-    `RndfError`); a failure of the whole stream (UNAVAILABLE, UNAUTHENTICATED,
-    the stream's deadline) fails every pending and later query. Not retried::
+    `RndfError`)::
 
         with client.stream() as stream:
             futures = [stream.distance(q, points) for q in batch]
             results = [f.result() for f in futures]
+
+    When the call ends with UNAVAILABLE (the server closing a connection at its
+    ``max_connection_age``, a server draining for a restart, a lost connection),
+    the stream opens a new call (on the client's next address) and sends the
+    unanswered queries again: the client's retry policy, its attempts counted
+    since the last answer, and the stream's deadline bound this. Any other
+    failure of the whole call (UNAUTHENTICATED, the stream's deadline) fails
+    every pending and later query.
 
     Leaving the block half-closes the stream and waits for the answers still
     in flight; leaving it with an exception cancels them.
@@ -225,37 +232,72 @@ class DistanceStream:
         self._client = client
         self._model_id = model_id
         self._dispatcher = StreamDispatcher()
-        self._requests: queue.SimpleQueue[rndf_service_pb2.StreamDistanceRequest | None] = queue.SimpleQueue()
-        self._closed = False
-        self._call = stub.StreamDistance(self._request_iterator(), timeout=timeout, metadata=client._metadata)
+        self._deadline = None if timeout is None else time.monotonic() + timeout
+        self._lock = threading.Lock()  # a query is registered and queued as one step, never amid a reopen
+        self._closed = False  # half-closed: no more queries
+        self._cancelled = threading.Event()
+        self._call, self._requests = self._open(stub, [])
         self._reader = threading.Thread(target=self._read, name="rndf-stream-reader", daemon=True)
         self._reader.start()
 
-    def _request_iterator(self) -> Iterator[rndf_service_pb2.StreamDistanceRequest]:
-        while (request := self._requests.get()) is not None:
-            yield request
+    def _open(
+        self, stub: rndf_service_pb2_grpc.RndfServiceStub, resend: list[rndf_service_pb2.StreamDistanceRequest]
+    ) -> tuple[Any, queue.SimpleQueue]:
+        """A new call whose request queue starts with ``resend`` (half-closed after them if
+        the stream is closed already)."""
+        requests: queue.SimpleQueue[rndf_service_pb2.StreamDistanceRequest | None] = queue.SimpleQueue()
+        for request in resend:
+            requests.put(request)
+        if self._closed:
+            requests.put(None)
+        timeout = None if self._deadline is None else max(0.0, self._deadline - time.monotonic())
+        call = stub.StreamDistance(_drain(requests), timeout=timeout, metadata=self._client._metadata)
+        return call, requests
 
     def _read(self) -> None:
-        """Reader thread: resolve futures as answers arrive; fail the rest when the call ends."""
-        try:
-            for response in self._call:
-                if not self._dispatcher.resolve(response):
-                    logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
-        except grpc.RpcError as exc:
-            self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))  # bind: `exc` is unset after the block
-        else:
-            self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
-        finally:
-            self._requests.put(None)  # lets gRPC's request-sending thread finish
+        """Reader thread: resolve futures as answers arrive; reopen the call after an
+        UNAVAILABLE while retries allow, else fail what is pending when the call ends."""
+        attempt, answered = 1, 0
+        while True:
+            call, requests = self._call, self._requests
+            try:
+                for response in call:
+                    if not self._dispatcher.resolve(response):
+                        logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
+            except grpc.RpcError as exc:
+                requests.put(None)  # lets gRPC's request-sending thread of that call finish
+                if self._dispatcher.answered > answered:  # the call worked: a fresh count of tries
+                    attempt, answered = 1, self._dispatcher.answered
+                wait = None if self._cancelled.is_set() else self._client._retry_wait(exc, attempt, self._deadline)
+                if wait is None:
+                    self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))  # bind: `exc` is unset after the block
+                    return
+                logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
+                            exc.code().name, wait, self._dispatcher.pending)
+                if self._cancelled.wait(wait):
+                    self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
+                    return
+                attempt += 1
+                with self._lock:
+                    resend = self._dispatcher.unanswered()
+                    if self._closed and not resend:  # nothing left to ask
+                        self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
+                        return
+                    self._call, self._requests = self._open(self._client._next_stub(), resend)
+            else:
+                requests.put(None)
+                self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
+                return
 
     def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> Future[Any]:
-        if self._closed:
-            raise RuntimeError("the stream is closed")
         future: Future[Any] = Future()
         future.set_running_or_notify_cancel()  # cannot be cancelled once sent
-        request_id = self._dispatcher.add(future, kind, parse)
-        if request_id is not None:  # else the stream is over and the future failed already
-            self._requests.put(rndf_service_pb2.StreamDistanceRequest(request_id=request_id, **{kind: query}))
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the stream is closed")
+            request = self._dispatcher.add(future, kind, query, parse)
+            if request is not None:  # else the stream is over and the future failed already
+                self._requests.put(request)
         return future
 
     def distance(
@@ -318,17 +360,21 @@ class DistanceStream:
 
         Queries still unanswered after ``timeout`` are cancelled.
         """
-        if not self._closed:
-            self._closed = True
-            self._requests.put(None)
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._requests.put(None)
         self._reader.join(timeout)
         if self._reader.is_alive():
             self.cancel()
 
     def cancel(self) -> None:
         """End the call now; pending queries fail with `Cancelled`."""
-        self._closed = True
-        self._call.cancel()
+        with self._lock:
+            self._closed = True
+            self._cancelled.set()
+            call = self._call
+        call.cancel()
         self._reader.join()
 
     def __enter__(self) -> DistanceStream:
@@ -341,3 +387,9 @@ class DistanceStream:
             self.close()
         else:
             self.cancel()
+
+
+def _drain(requests: queue.SimpleQueue) -> Iterator[Any]:
+    """A call's request iterator: the queue's requests until its None."""
+    while (request := requests.get()) is not None:
+        yield request

@@ -170,6 +170,7 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         self.stream_window = stream_window
         self.calls: list[CallRecord] = []
         self._failures: deque[_Failure] = deque()
+        self._stream_cuts: deque[tuple[int, grpc.StatusCode, str]] = deque()
         self._lock = threading.Lock()
 
     # --- test controls ------------------------------------------------------------------------
@@ -186,6 +187,18 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         with self._lock:
             self._failures.extend(_Failure(code, details, method) for _ in range(times))
 
+    def cut_stream(
+        self,
+        after_queries: int,
+        code: grpc.StatusCode = grpc.StatusCode.UNAVAILABLE,
+        details: str = "max connection age",
+    ) -> None:
+        """End the next StreamDistance call with ``code`` when its query number
+        ``after_queries + 1`` arrives, as a server closing an old connection does:
+        that query, and any the answer window still holds, stay unanswered."""
+        with self._lock:
+            self._stream_cuts.append((after_queries, code, details))
+
     def count(self, method: str) -> int:
         """How many calls of ``method`` arrived (failed ones included)."""
         with self._lock:
@@ -196,6 +209,7 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         with self._lock:
             self.calls.clear()
             self._failures.clear()
+            self._stream_cuts.clear()
         self.delay_s = 0.0
         self.stream_window = 1
 
@@ -336,8 +350,12 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         self, request_iterator: Iterable[rndf_service_pb2.StreamDistanceRequest], context
     ) -> Iterator[rndf_service_pb2.StreamDistanceResponse]:
         self._enter("StreamDistance", context)
+        with self._lock:
+            cut = self._stream_cuts.popleft() if self._stream_cuts else None
         window: list[rndf_service_pb2.StreamDistanceRequest] = []
-        for request in request_iterator:
+        for received, request in enumerate(request_iterator):
+            if cut is not None and received >= cut[0]:
+                context.abort(cut[1], cut[2])
             window.append(request)
             if len(window) >= self.stream_window:
                 yield from reversed([self._answer(r) for r in window])

@@ -134,3 +134,38 @@ def test_32_concurrent_sdk_clients_get_their_own_answers(served):
         if jacobian:
             scale = np.linalg.norm(want_j, axis=-1, keepdims=True)
             assert np.all(np.abs(result.jacobian - want_j) <= 1e-5 * np.maximum(scale, 1e-3))
+
+
+def test_streams_outlive_the_servers_connection_age(tmp_path):
+    """The server closes every connection after max_connection_age (here 1 s, 0.5 s of
+    grace): open streams reopen on a new connection and their queries all come back."""
+    import time
+
+    make_checkpoint(tmp_path / "arm.safetensors", model_id="arm")
+    config = ServerConfig(
+        address="127.0.0.1:0", model_dir=tmp_path, torch_threads=1, max_connection_age_s=1.0, grace_s=0.5
+    )
+    q, points = np.zeros((1, 7)), np.zeros((2, 3))
+
+    def use_for(seconds, stream):
+        futures, end = [], time.monotonic() + seconds
+        while time.monotonic() < end:
+            futures.append(stream.distance(q, points))
+            time.sleep(0.02)
+        return futures
+
+    async def use_async(address):
+        async with AsyncDistanceClient(address) as client, client.stream() as stream:
+            futures, end = [], time.monotonic() + 3.0
+            while time.monotonic() < end:
+                futures.append(stream.distance(q, points))
+                await asyncio.sleep(0.02)
+            return await asyncio.gather(*futures)
+
+    with run_server(config) as server:
+        with DistanceClient(server.address) as client, client.stream() as stream:
+            futures = use_for(3.0, stream)
+            results = [f.result(timeout=10) for f in futures]
+        async_results = asyncio.run(use_async(server.address))
+    assert len(results) > 50 and all(r.d.shape == (1, 2, 8) for r in results)
+    assert len(async_results) > 50 and all(r.d.shape == (1, 2, 8) for r in async_results)

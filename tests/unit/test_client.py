@@ -525,6 +525,31 @@ def test_a_failed_stream_fails_its_queries(client, service):
             stream.distance(np.zeros(3), np.zeros(3)).result(timeout=5)
 
 
+def test_a_stream_cut_by_the_server_reopens_and_sends_the_unanswered_queries_again(client, service):
+    """UNAVAILABLE ends the call (a server closing an old connection): the stream opens
+    a new one and nothing is lost, twice in a row and with queries in flight."""
+    service.stream_window = 2  # answers in pairs: a cut drops one still held
+    service.cut_stream(3)
+    service.cut_stream(2)
+    inputs = [random_inputs(1, 2, seed=s) for s in range(9)]
+    with client.stream() as stream:  # the last answer of an odd window comes at the half-close
+        futures = [stream.distance(q, p) for q, p in inputs]
+    results = [f.result(timeout=10) for f in futures]
+    for (q, p), result in zip(inputs, results, strict=True):
+        np.testing.assert_allclose(result.d, reference(service, q, p, "cloud")[0], rtol=1e-5, atol=1e-6)
+    assert service.count("StreamDistance") == 3
+
+
+def test_a_stream_that_cannot_reopen_fails_after_the_retry_policy(client, service):
+    for _ in range(FAST_RETRY.max_attempts):
+        service.cut_stream(0)  # every call ends at its first query, never answering
+    with client.stream() as stream:
+        future = stream.distance(np.zeros(3), np.zeros(3))
+        with pytest.raises(rndf_client.Unavailable, match="max connection age"):
+            future.result(timeout=10)
+    assert service.count("StreamDistance") == FAST_RETRY.max_attempts
+
+
 def test_stream_cancel_fails_pending_queries(client, service):
     service.stream_window = 100  # the fake holds every answer until the client half-closes
     stream = client.stream()

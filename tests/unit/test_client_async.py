@@ -141,10 +141,29 @@ def test_stream_matches_out_of_order_answers(server, service):
         np.testing.assert_allclose(result.d, d, rtol=1e-5, atol=1e-6)
 
 
+def test_a_stream_cut_by_the_server_reopens_and_sends_the_unanswered_queries_again(server, service):
+    service.stream_window = 2
+    service.cut_stream(3)
+    service.cut_stream(2)
+    batches = [inputs(1, 2, seed=s) for s in range(9)]
+
+    async def main():
+        async with AsyncDistanceClient(server.address, retry=FAST_RETRY) as client:
+            async with client.stream() as stream:
+                futures = [stream.distance(q, p) for q, p in batches]
+            return await asyncio.gather(*futures)
+
+    for (q, p), result in zip(batches, run(main()), strict=True):
+        d = service.robot.evaluate(np.float32(q), np.float32(p), "cloud")[0]
+        np.testing.assert_allclose(result.d, d, rtol=1e-5, atol=1e-6)
+    assert service.count("StreamDistance") == 3
+
+
 def test_failed_and_cancelled_streams_fail_their_queries(server, service):
     async def main():
         async with AsyncDistanceClient(server.address) as client:
-            service.fail(grpc.StatusCode.UNAVAILABLE, "draining", method="StreamDistance")
+            # UNAVAILABLE on every try the retry policy allows (3): the stream gives up
+            service.fail(grpc.StatusCode.UNAVAILABLE, "draining", method="StreamDistance", times=3)
             async with client.stream() as stream:
                 # grpc.aio loses the server's status if it arrives while a query is being written
                 # (grpc/grpc#36066); the client then says so rather than report a bare INTERNAL.
