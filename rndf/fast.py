@@ -87,9 +87,11 @@ A pool of one-thread workers (the default) against OpenMP inside each op (``work
 could not be told apart under that load, except that OpenMP teams sometimes stall on
 every op (300 us per sample and more) while the workers never did; on an idle machine the
 workers avoid a barrier per op and the ops too small to be split (the backbone's and the
-heads' tails), so they should scale at least as well. Reduced precision is not used: on a
-trained K=64 model bf16 (autocast) differs from float32 by up to 21 mm and the tanh GELU
-approximation (5e-4 off the exact GELU) by up to 1.3 mm, against the 1e-5 m asked.
+heads' tails), so they should scale at least as well. The torch path uses no reduced
+precision: on a trained K=64 model bf16 (autocast) differs from float32 by up to 21 mm and
+the tanh GELU approximation (5e-4 off the exact GELU) by up to 1.3 mm, against the 1e-5 m
+asked. (The C kernel's values pass does use bf16 matrix units, with every operand split
+into three parts: as exact as float32, see ``rndf.native``.)
 
 Pure torch (no CPU-only ops): runs on CUDA as on CPU (one chunk per 2^20 rows, no worker
 pool). The weights are copied at construction: rebuild the evaluator after changing the
@@ -300,6 +302,8 @@ class FastRNDF(_Evaluator):
         native: values and derivatives by the compiled C kernel (``rndf.native``; float32
             on CPU): None = where it can be built (else the torch path below, silently),
             True = required (NativeUnavailable if not), False = never.
+        amx: the kernel's values pass on the AMX tile unit where there is one (bf16 parts,
+            as exact as float32; see ``rndf.native``): None = unless ``RNDF_AMX=0``.
 
     Shapes: q (B, m) rad, p (B, 3) m -> d (B, L) m, dd_dq (B, L, m), dd_dp (B, L, 3).
     Agrees with the eager network to float32 rounding (about 1e-6 m; tests ask 1e-5 m) and
@@ -314,6 +318,7 @@ class FastRNDF(_Evaluator):
         jacobian_chunk_samples: int = 0,
         workers: int = 0,
         native: bool | None = None,
+        amx: bool | None = None,
     ) -> None:
         if not isinstance(network, RNDF):
             raise TypeError(f"FastRNDF needs an RNDF network, got {type(network).__name__}")
@@ -350,18 +355,18 @@ class FastRNDF(_Evaluator):
         if workers < 0:
             raise ValueError(f"workers must be >= 0, got {workers}")
         self.workers = 1 if self.device.type != "cpu" else (workers or torch.get_num_threads())
-        self._native = self._native_kernel(network, native)
+        self._native = self._native_kernel(network, native, amx)
         # the torch path's threads (the native kernel has its own)
         self._pool = _WorkerPool.get(self.workers) if self.workers > 1 and self._native is None else None
 
-    def _native_kernel(self, network: RNDF, native: bool | None) -> NativeForward | None:
+    def _native_kernel(self, network: RNDF, native: bool | None, amx: bool | None) -> NativeForward | None:
         if native is False:
             return None
         try:
             if self.device.type != "cpu" or self.dtype != torch.float32:
                 raise NativeUnavailable(f"the native kernel is for float32 on the CPU, not "
                                         f"{self.dtype} on {self.device}")
-            return NativeForward(network)
+            return NativeForward(network, amx=amx)
         except NativeUnavailable as e:
             if native:
                 raise
@@ -373,6 +378,11 @@ class FastRNDF(_Evaluator):
         """What computes values and derivatives: "native" (the C kernel, rndf.native) or
         "torch"."""
         return "native" if self._native is not None else "torch"
+
+    @property
+    def values_amx(self) -> bool:
+        """Whether the native kernel's values pass uses the AMX tile unit (rndf.native)."""
+        return self._native is not None and self._native.amx
 
     # ------------------------------------------------------------------ public
     @property

@@ -35,17 +35,18 @@ the source, the compiler and the CPU (``$RNDF_NATIVE_CACHE``, default
 ``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. Without a compiler,
 ``NativeUnavailable`` says why and callers (``rndf.fast``) fall back to the torch path.
 
-Reduced precision, measured and not used (``scripts/reduced_precision.py``): this CPU
-has AMX bf16 matrix units (about 1,250 GMAC/s per core at peak, 16x its float32 FMAs),
-but products of operands split into bf16 parts reach the 1e-5 m bound on values only
-with three parts each and six products (bf16x3: 3.2e-5 m, bf16x5: 2.3e-5 m, bf16x6:
-1.9e-6 m on the bundled K=64 model), and six products leave little of the gain: a
-throwaway AMX kernel for a 64 x 64 layer over a block of 64 rows ran 2.3x faster than
-this kernel's float32 tiles before splitting the activations into parts and 1.4x with
-it; with GELU, the narrow layers and the separate epilogue unchanged, about 1.2-1.3x on
-the whole values pass. For derivatives (bound 1e-4 of their norm) bf16x4 in the reverse
-pass gave 5.9e-5 and bf16x3 7e-5 to 1.2e-4 depending on the samples: too close to the
-bound to ship.
+Reduced precision, on the values pass only (``scripts/reduced_precision.py`` measured the
+candidates): this CPU has AMX bf16 matrix units (about 1,250 GMAC/s per core at peak, 16x
+its float32 FMAs). Products of operands split into bf16 parts reach the 1e-5 m bound on
+values only with three parts each and six products (bf16x3: 3.2e-5 m, bf16x5: 2.3e-5 m,
+bf16x6: 1.9e-6 m on the bundled K=64 model). The kernel does that for the layers wide
+enough to gain (see "AMX values" in rndf_forward.c): the input's parts by truncation (exact,
+one word permute per 32 values), the weights' prepared here (``_amx_tiles``), the bias,
+residual and GELU on the vector units as before. Where the CPU, the compiler or Linux does
+not offer AMX, or with ``RNDF_AMX=0``, the values take the float32 FMA path. For
+derivatives (bound 1e-4 of their norm) bf16x4 in the reverse pass gave 5.9e-5 and bf16x3
+7e-5 to 1.2e-4 depending on the samples: too close to the bound, so derivatives and
+training stay float32.
 
 Threads: a call's rows are cut into blocks that the calling thread and up to ``threads - 1``
 of the kernel's own pool threads (started on first use, asleep between calls) take from one
@@ -78,7 +79,7 @@ logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
-_ABI_VERSION = 6
+_ABI_VERSION = 7
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
@@ -100,6 +101,7 @@ class _Dense(ctypes.Structure):
         ("w", ctypes.c_void_p),
         ("b", ctypes.c_void_p),
         ("wt", ctypes.c_void_p),
+        ("wb", ctypes.c_void_p),
     ]
 
 
@@ -115,6 +117,7 @@ class _Net(ctypes.Structure):
         ("fc_in", _Dense),
         ("n_tail", ctypes.c_int),
         ("tail", _Dense * _MAX_LAYERS),
+        ("amx", ctypes.c_int),
     ]
 
 
@@ -132,9 +135,18 @@ class _Grads(ctypes.Structure):
     ]
 
 
+def _env_on(name: str) -> bool:
+    return os.environ.get(name, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
 def native_enabled() -> bool:
     """False when ``RNDF_NATIVE`` is 0, false, no or off."""
-    return os.environ.get("RNDF_NATIVE", "1").strip().lower() not in ("0", "false", "no", "off")
+    return _env_on("RNDF_NATIVE")
+
+
+def amx_wanted() -> bool:
+    """False when ``RNDF_AMX`` is 0, false, no or off: the values pass keeps to float32 FMAs."""
+    return _env_on("RNDF_AMX")
 
 
 def _cpu_id() -> str:
@@ -204,7 +216,22 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
         ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
         ctypes.c_void_p, ctypes.POINTER(_Grads), ctypes.POINTER(ctypes.c_double), ctypes.c_int]
     lib.rndf_train_gradients.restype = ctypes.c_int
+    lib.rndf_amx_enable.restype = ctypes.c_int
+    lib.rndf_amx_enable.argtypes = []
     return lib
+
+
+_amx_granted: dict[int, bool] = {}
+
+
+def _amx_available(lib: ctypes.CDLL) -> bool:
+    """Whether ``lib`` was built with AMX and Linux grants this process the tile state
+    (asked once per library)."""
+    key = id(lib)
+    with _lock:
+        if key not in _amx_granted:
+            _amx_granted[key] = bool(lib.rndf_amx_enable())
+        return _amx_granted[key]
 
 
 def _build(cc: str, target: Path, flags: list[str]) -> None:
@@ -239,10 +266,12 @@ class NativeForward:
     """The C kernel bound to a snapshot of one RNDF network's weights (float32, CPU).
 
     Raises NativeUnavailable if the kernel cannot be built here or does not take this
-    network (more than 8 backbone or tail layers, or wider than 1,024).
+    network (more than 8 backbone or tail layers, or wider than 1,024). ``amx``: let the
+    values pass use the AMX tile unit where the CPU and the build have it (None: unless
+    ``RNDF_AMX=0``; training passes False, since it refreshes the weights every step).
     """
 
-    def __init__(self, network: RNDF, library: ctypes.CDLL | None = None) -> None:
+    def __init__(self, network: RNDF, library: ctypes.CDLL | None = None, *, amx: bool | None = None) -> None:
         if not isinstance(network, RNDF):
             raise NativeUnavailable(f"the native kernel takes RNDF networks, not {type(network).__name__}")
         sd = {k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()}
@@ -282,7 +311,18 @@ class NativeForward:
         net.n_tail = n_tail
         for i in range(n_tail):
             net.tail[i] = head("tail", f"rest.{2 * i}", i)
+        net.amx = 0
         self._net = net
+        # AMX (see rndf_forward.c, "AMX values"): the values pass of the layers wide enough
+        # to gain, n_in >= 30 and n_out >= 32 (a narrower one spends more on splitting its
+        # input into bf16 parts than the tile unit saves); W's parts in tile layout, by layer
+        self.amx = (amx_wanted() if amx is None else amx) and _amx_available(self._lib)
+        self._amx_parts: dict[tuple[str, int | None], Tensor] = {}
+        if self.amx:
+            net.amx = 1
+            for field, index, _, w, _, _ in self.layers:
+                if w.shape[1] >= _AMX_MIN_IN and w.shape[2] >= _AMX_MIN_OUT:
+                    self._amx_parts[(field, index)] = torch.empty(0, dtype=torch.bfloat16)
         self._load(sd)
 
     def refresh(self, network: RNDF) -> None:
@@ -298,6 +338,12 @@ class NativeForward:
             w[:, :, :n_out] = weight.transpose(1, 2)
             wt[:, :, :n_in] = weight
             b[:, :n_out] = torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes])
+        for (field, index, _, w, _, _) in self.layers:
+            if (field, index) in self._amx_parts:
+                parts = _amx_tiles(w)
+                self._amx_parts[(field, index)] = parts  # keeps the memory the struct points into
+                dense = getattr(self._net, field)
+                (dense if index is None else dense[index]).wb = parts.data_ptr()
 
     def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None, threads: int = 1) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
@@ -389,6 +435,30 @@ def kernel_rows(q: Tensor) -> Tensor:
     if unit_columns and (rows <= 1 or q.stride(0) in (0, m)):  # one row: its stride is never used
         return q
     return q.contiguous()
+
+
+_AMX_MIN_IN, _AMX_MIN_OUT = 30, 32
+_AMX_K, _AMX_N = 32, 16  # a tile row's bf16 inputs, its float32 outputs
+
+
+def _amx_tiles(w: Tensor) -> Tensor:
+    """W (heads, n_in, n_pad) float32 as the AMX kernel reads it: three bf16 parts, W = W0 + W1
+    + W2 (each the rounding to nearest of what the parts before it left), inputs zero-padded
+    to a multiple of 32, laid out [head][part][kc][ct][i][n][t] = part[32 kc + 2 i + t][16 ct + n]
+    (the VNNI pairs of TDPBF16PS)."""
+    heads, n_in, n_pad = w.shape
+    kp = -(-n_in // _AMX_K) * _AMX_K
+    rest = torch.zeros((heads, kp, n_pad))
+    rest[:, :n_in] = w
+    parts = []
+    for _ in range(3):
+        part = rest.bfloat16()
+        parts.append(part)
+        rest = rest - part.float()
+    stacked = torch.stack(parts, 1)  # (heads, 3, kp, n_pad)
+    n_kc, n_ct = kp // _AMX_K, n_pad // _AMX_N
+    tiles = stacked.view(heads, 3, n_kc, _AMX_K // 2, 2, n_ct, _AMX_N)  # (h, j, kc, i, t, ct, n)
+    return tiles.permute(0, 1, 2, 5, 3, 6, 4).contiguous()  # (h, j, kc, ct, i, n, t)
 
 
 def _threads(threads: int) -> int:

@@ -45,7 +45,7 @@
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 6
+#define RNDF_ABI_VERSION 7
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -55,6 +55,8 @@ struct rndf_dense {
     const float *w;     /* (n_in, n_pad) row-major; for heads: L such matrices back to back */
     const float *b;     /* (n_pad); for heads: (L, n_pad) */
     const float *wt;    /* W transposed, (n_out, n_in_pad); for heads: L back to back */
+    const uint16_t *wb; /* NULL, or W as three bfloat16 parts in AMX tiles (see dense_amx);
+                           for heads: L such sets back to back */
 };
 
 struct rndf_net {
@@ -66,6 +68,7 @@ struct rndf_net {
     struct rndf_dense res1, res2, fc_in;   /* per head: K -> K/2 -> K, K -> H */
     int n_tail;
     struct rndf_dense tail[MAX_LAYERS];    /* per head: H -> ... -> 1, last without GELU */
+    int amx;            /* values through AMX for the layers with wb (rndf_amx_enable said yes) */
 };
 
 int rndf_abi_version(void) { return RNDF_ABI_VERSION; }
@@ -384,6 +387,205 @@ static void layer_rev(const struct rndf_dense *d, int l, const float *g_out, int
           d->n_in_pad, add, in_grad, ep, dg);
 }
 
+/* ---------------------------------------------------------------- AMX values (bf16 x 6)
+ * Where the CPU has AMX-BF16 (and the kernel is built for it), the values pass can take
+ * its wider layers' products from the tile unit: 16 x 16 x 32 multiply-adds an
+ * instruction, 16 times the float32 FMA rate. bfloat16 alone (8 bits of mantissa) would be
+ * millimetres off, so each operand is split into three bf16 parts, x = x0 + x1 + x2 and
+ * W = W0 + W1 + W2 (x's parts by truncation, exact, see amx_split; W's each the rounding
+ * of what the parts before it left), and six products are summed in float32: x0 W0 +
+ * x1 W0 + x2 W0 + x0 W1 + x1 W1 + x0 W2 (the dropped terms are below 2^-24 relative,
+ * float32's own rounding). On the bundled models the values stay within 1.1e-6 m of the
+ * eager network (the float32 FMA path: 9.5e-7), against the 1e-5 m asked.
+ *
+ * Only the values pass uses it (derivatives and training keep float32 FMAs), and only for
+ * layers with n_in >= 30 and n_out >= 32 (rndf/native.py picks them): a narrower layer
+ * spends more on splitting its input than the tile unit saves. Measured on this 2-core
+ * Xeon (K=64, 16,384 rows, idle): 0.75 against 1.06 us/sample on 2 threads, 1.41 against
+ * 2.01 on one.
+ *
+ * Layouts. A layer's input, per 16-row tile: three bf16 arrays (16 rows x kp, kp = n_in
+ * rounded up to 32, zero beyond n_in). W's parts, per copy (head): [part][kc][ct][16][32]
+ * bf16, kc the 32-row chunk of W's inputs and ct the 16-column tile of its outputs; a
+ * [16][32] tile is the VNNI pair layout TDPBF16PS reads: element (i, 2 n + t) is
+ * W[32 kc + 2 i + t][16 ct + n]. Tiles: 0-3 accumulate up to four output tiles, 4-6 hold
+ * the input's parts, 7 the weight part being multiplied. The bias, residual, GELU and
+ * store then run on the AVX-512 units over the accumulators stored back to memory.
+ */
+#if defined(GELU_TABLES) && defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
+#define HAVE_AMX 1
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#define AMX_ROWS 16  /* rows of a tile */
+#define AMX_K 32     /* bf16 inputs of a tile row */
+#define AMX_N 16     /* float32 outputs of a tile row */
+
+/* Ask Linux for the tile data state (once per process, before any tile is used). */
+int rndf_amx_enable(void) {
+    const long arch_req_xcomp_perm = 0x1023, xfeature_xtiledata = 18;
+    return syscall(SYS_arch_prctl, arch_req_xcomp_perm, xfeature_xtiledata) == 0 ? 1 : 0;
+}
+
+struct tile_config {
+    uint8_t palette, start_row, reserved[14];
+    uint16_t colsb[16];
+    uint8_t rows[16];
+};
+
+static void amx_begin(void) { /* every tile 16 rows x 64 bytes, in the calling thread */
+    struct tile_config config;
+    memset(&config, 0, sizeof config);
+    config.palette = 1;
+    for (int t = 0; t < 8; t++) config.colsb[t] = 64, config.rows[t] = AMX_ROWS;
+    _tile_loadconfig(&config);
+}
+
+static void amx_end(void) { _tile_release(); }
+
+static int amx_kp(int n_in) { return (n_in + AMX_K - 1) / AMX_K * AMX_K; }
+
+/* The input's parts by truncation, x = x0 + x1 + x2 exactly (for finite normal x): x0 is x
+   with the low 16 bits cleared, x1 the same of x - x0, and x2 = x - x0 - x1 has at most 8
+   significant bits, so each part is the high half of a float32 and three halves carry all
+   24 bits. The high halves of 32 floats (two vectors) become one row of 32 bf16 by one
+   two-register word permute. */
+static inline __m512i high_halves(__m512 a, __m512 b) {
+    const __m512i odd_words = _mm512_set_epi16(63, 61, 59, 57, 55, 53, 51, 49, 47, 45, 43, 41, 39, 37, 35, 33,
+                                               31, 29, 27, 25, 23, 21, 19, 17, 15, 13, 11, 9, 7, 5, 3, 1);
+    return _mm512_permutex2var_epi16(_mm512_castps_si512(a), odd_words, _mm512_castps_si512(b));
+}
+
+static inline __m512 clear_low_halves(__m512 x) {
+    return _mm512_castsi512_ps(_mm512_and_si512(_mm512_castps_si512(x), _mm512_set1_epi32((int)0xFFFF0000u)));
+}
+
+static inline __mmask16 first_lanes(int n) { return n >= VW ? 0xFFFF : n > 0 ? (__mmask16)((1u << n) - 1) : 0; }
+
+/* rows [r0, r0 + 16) of in (row stride ld, n_in columns; rows from `rows` on and columns
+   from n_in on as zeros) as three bf16 parts: parts + j * part_stride, row stride kp */
+static void amx_split(const float *in, int r0, int rows, int ld, int n_in, int kp, uint16_t *parts,
+                      size_t part_stride) {
+    for (int r = 0; r < AMX_ROWS; r++) {
+        const float *row = in + (size_t)(r0 + r) * ld;
+        for (int c = 0; c < kp; c += 2 * VW) {
+            int left = r0 + r < rows ? n_in - c : 0;
+            __m512 a = _mm512_maskz_loadu_ps(first_lanes(left), row + c);
+            __m512 b = _mm512_maskz_loadu_ps(first_lanes(left - VW), row + c + VW);
+            uint16_t *at = parts + (size_t)r * kp + c;
+            _mm512_storeu_si512(at, high_halves(a, b));
+            a = _mm512_sub_ps(a, clear_low_halves(a));
+            b = _mm512_sub_ps(b, clear_low_halves(b));
+            _mm512_storeu_si512(at + part_stride, high_halves(a, b));
+            a = _mm512_sub_ps(a, clear_low_halves(a));
+            b = _mm512_sub_ps(b, clear_low_halves(b));
+            _mm512_storeu_si512(at + 2 * part_stride, high_halves(a, b));
+        }
+    }
+}
+
+/* accumulator tile T += the six part products for output tile ct (inputs in tiles 4-6) */
+#define AMX_PRODUCTS(T)                                                                       \
+    do {                                                                                      \
+        const uint16_t *w_kc = wb + ((size_t)kc * n_ct + ct0 + (T)) * (AMX_ROWS * AMX_K);     \
+        _tile_loadd(7, w_kc, 64);                       /* W0 */                              \
+        _tile_dpbf16ps(T, 4, 7);                                                              \
+        _tile_dpbf16ps(T, 5, 7);                                                              \
+        _tile_dpbf16ps(T, 6, 7);                                                              \
+        _tile_loadd(7, w_kc + part_stride_w, 64);       /* W1 */                              \
+        _tile_dpbf16ps(T, 4, 7);                                                              \
+        _tile_dpbf16ps(T, 5, 7);                                                              \
+        _tile_loadd(7, w_kc + 2 * part_stride_w, 64);   /* W2 */                              \
+        _tile_dpbf16ps(T, 4, 7);                                                              \
+    } while (0)
+
+/* y[r, :n_pad] = in[r, :n_in] W + b (+ add[r]), then EP_GELU or EP_LINEAR into out, as
+   dense() for the values pass. in_parts: the input already split (part stride
+   parts_stride, rows at kp bf16, row r0 of this call at in_parts + r0 * kp), or NULL to
+   split each row tile here into scratch (3 x 16 x kp bf16); acc: 16 x n_pad floats. */
+static void dense_amx(const float *in, int rows, int ld, const uint16_t *wb, const float *b, int n_in,
+                      int n_pad, const float *add, float *out, int ep, const uint16_t *in_parts,
+                      size_t parts_stride, uint16_t *scratch, float *acc) {
+    const int kp = amx_kp(n_in), n_kc = kp / AMX_K, n_ct = n_pad / AMX_N;
+    const size_t part_stride_w = (size_t)n_kc * n_ct * AMX_ROWS * AMX_K;
+    for (int r0 = 0; r0 < rows; r0 += AMX_ROWS) {
+        const uint16_t *parts;
+        size_t stride;
+        if (in_parts) {
+            parts = in_parts + (size_t)r0 * kp, stride = parts_stride;
+        } else {
+            amx_split(in, r0, rows, ld, n_in, kp, scratch, (size_t)AMX_ROWS * kp);
+            parts = scratch, stride = (size_t)AMX_ROWS * kp;
+        }
+        for (int ct0 = 0; ct0 < n_ct; ct0 += 4) {
+            const int group = n_ct - ct0 < 4 ? n_ct - ct0 : 4;
+            _tile_zero(0);
+            _tile_zero(1);
+            _tile_zero(2);
+            _tile_zero(3);
+            for (int kc = 0; kc < n_kc; kc++) {
+                _tile_loadd(4, parts + kc * AMX_K, kp * 2);
+                _tile_loadd(5, parts + stride + kc * AMX_K, kp * 2);
+                _tile_loadd(6, parts + 2 * stride + kc * AMX_K, kp * 2);
+                AMX_PRODUCTS(0);
+                if (group > 1) AMX_PRODUCTS(1);
+                if (group > 2) AMX_PRODUCTS(2);
+                if (group > 3) AMX_PRODUCTS(3);
+            }
+            const int row_bytes = n_pad * (int)sizeof(float);
+            _tile_stored(0, acc + ct0 * AMX_N, row_bytes);
+            if (group > 1) _tile_stored(1, acc + (ct0 + 1) * AMX_N, row_bytes);
+            if (group > 2) _tile_stored(2, acc + (ct0 + 2) * AMX_N, row_bytes);
+            if (group > 3) _tile_stored(3, acc + (ct0 + 3) * AMX_N, row_bytes);
+        }
+        const int tr = rows - r0 < AMX_ROWS ? rows - r0 : AMX_ROWS;
+        for (int r = 0; r < tr; r++) {
+            size_t at = (size_t)(r0 + r) * ld;
+            for (int c = 0; c < n_pad; c += VW) {
+                vf y = load(acc + (size_t)r * n_pad + c) + load(b + c);
+                if (add) y += load(add + at + c);
+                if (ep == EP_GELU) y = gelu(y);
+                store(out + at + c, y);
+            }
+        }
+    }
+}
+
+/* a thread's AMX buffers, after its activations in the work area */
+struct amx_scratch {
+    uint16_t *f_parts;    /* the feature f of a block, split once for every head's res1 */
+    size_t f_stride;      /* bf16 values between f's parts */
+    uint16_t *tile_parts; /* one row tile's input, split */
+    float *acc;           /* one row tile's accumulators */
+};
+
+static size_t amx_scratch_floats(int ld) {
+    const size_t kp = (size_t)amx_kp(ld);
+    return (3 * BLOCK_ROWS * kp + 3 * AMX_ROWS * kp) / 2 + (size_t)AMX_ROWS * ld + 64;
+}
+
+static struct amx_scratch amx_scratch_at(float *base, int ld) {
+    const size_t kp = (size_t)amx_kp(ld);
+    struct amx_scratch a;
+    a.f_parts = (uint16_t *)base;
+    a.f_stride = BLOCK_ROWS * kp;
+    a.tile_parts = a.f_parts + 3 * a.f_stride;
+    a.acc = (float *)(((uintptr_t)(a.tile_parts + 3 * AMX_ROWS * kp) + 63) & ~(uintptr_t)63);
+    return a;
+}
+
+/* one layer (head l's copy) of the values pass through AMX; in_parts as dense_amx */
+static void layer_amx(const struct rndf_dense *d, int l, const float *in, int rows, int ld, const float *add,
+                      float *out, int ep, const uint16_t *in_parts, const struct amx_scratch *a) {
+    const size_t copy = (size_t)3 * (amx_kp(d->n_in) / AMX_K) * (d->n_pad / AMX_N) * AMX_ROWS * AMX_K;
+    dense_amx(in, rows, ld, d->wb + l * copy, d->b + (size_t)l * d->n_pad, d->n_in, d->n_pad, add, out, ep,
+              in_parts, a->f_stride, a->tile_parts, a->acc);
+}
+#else
+int rndf_amx_enable(void) { return 0; } /* built without AMX: the float32 FMA path only */
+struct amx_scratch { int unused; };
+#endif
+
 /* out[r, :n] = a[r, :n] * b[r, :n] (n a multiple of VW); a_row: b's row 0 for every row */
 static void mul_rows(const float *a, int a_row, const float *b, int rows, int ld, int n, float *out) {
     for (int r = 0; r < rows; r++)
@@ -463,7 +665,8 @@ static int tail_out(const struct layout *o, int l, int t) {
 /* One block of rows through the whole network: d (rows, L); with derivatives (save),
    every GELU's derivative is kept in the saved buffers. */
 static void forward_block(const struct rndf_net *net, const float *q, long q_stride, const float *p, int rows,
-                          float *d_out, float *work, int ld, const struct layout *lay, int save) {
+                          float *d_out, float *work, int ld, const struct layout *lay, int save,
+                          const struct amx_scratch *amx) {
     const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
     const int n_enc = 3 * n, k_bb = k - n_enc;
     float *feat = BUF(B_FEAT);
@@ -472,24 +675,45 @@ static void forward_block(const struct rndf_net *net, const float *q, long q_str
     float *enc = feat + k_bb;
     encode(q, q_stride, p, m, rows, enc, ld);
     const float *src = enc;
+#ifdef HAVE_AMX
+    /* the values pass (amx: not saving derivatives) takes the layers with bf16 parts to AMX */
+#define LAYER(d, l, in, add, out, ep, dg, in_parts)                                               \
+    do {                                                                                          \
+        if (amx && (d)->wb) layer_amx(d, l, in, rows, ld, add, out, ep, in_parts, amx);           \
+        else layer_fwd(d, l, in, rows, ld, add, out, ep, dg);                                     \
+    } while (0)
+#else
+#define LAYER(d, l, in, add, out, ep, dg, in_parts) layer_fwd(d, l, in, rows, ld, add, out, ep, dg)
+#endif
     for (int i = 0; i < net->n_backbone; i++) {
         float *dst = BUF(bb_out(lay, i));
-        layer_fwd(&net->backbone[i], 0, src, rows, ld, NULL, dst, save ? EP_SAVE : EP_GELU,
-                  save ? BUF(lay->bb_dg + i) : NULL);
+        LAYER(&net->backbone[i], 0, src, NULL, dst, save ? EP_SAVE : EP_GELU, save ? BUF(lay->bb_dg + i) : NULL,
+              NULL);
         src = dst;
     }
     for (int r = 0; r < rows; r++) memcpy(feat + (size_t)r * ld, src + (size_t)r * ld, k_bb * sizeof(float));
 
+    const uint16_t *f_parts = NULL; /* f split once for every head's first layer */
+#ifdef HAVE_AMX
+    if (amx && net->res1.wb) {
+        const int kp = amx_kp(k);
+        for (int r0 = 0; r0 < rows; r0 += AMX_ROWS)
+            amx_split(feat, r0, rows, ld, k, kp, amx->f_parts + (size_t)r0 * kp, amx->f_stride);
+        f_parts = amx->f_parts;
+    }
+#else
+    (void)amx;
+    (void)f_parts;
+#endif
     const int h = net->fc_in.n_pad;
     for (int l = 0; l < n_links; l++) {
         int saved = lay->head_dg + l * lay->per_head;
         int ep = save ? EP_SAVE : EP_GELU;
-        layer_fwd(&net->res1, l, feat, rows, ld, NULL, BUF(res_a(lay, l)), ep, save ? BUF(saved) : NULL);
-        layer_fwd(&net->res2, l, BUF(res_a(lay, l)), rows, ld, feat, BUF(res_r(lay, l)), ep,
-                  save ? BUF(saved + 1) : NULL);
+        LAYER(&net->res1, l, feat, NULL, BUF(res_a(lay, l)), ep, save ? BUF(saved) : NULL, f_parts);
+        LAYER(&net->res2, l, BUF(res_a(lay, l)), feat, BUF(res_r(lay, l)), ep, save ? BUF(saved + 1) : NULL, NULL);
         /* H_l = H_(l-1) + h_l: kept per head when training, else summed in place */
         float *h_l = BUF(l == 0 || lay->train ? h_sum(lay, l) : B_HEAD);
-        layer_fwd(&net->fc_in, l, BUF(res_r(lay, l)), rows, ld, NULL, h_l, ep, save ? BUF(saved + 2) : NULL);
+        LAYER(&net->fc_in, l, BUF(res_r(lay, l)), NULL, h_l, ep, save ? BUF(saved + 2) : NULL, NULL);
         if (l > 0) {
             if (lay->train) add_rows(h_l, BUF(h_sum(lay, l - 1)), rows, ld, h);
             else add_rows(BUF(B_HSUM), h_l, rows, ld, h);
@@ -498,12 +722,13 @@ static void forward_block(const struct rndf_net *net, const float *q, long q_str
         for (int t = 0; t < net->n_tail; t++) {
             int last = t == net->n_tail - 1;
             float *dst = BUF(tail_out(lay, l, t));
-            layer_fwd(&net->tail[t], l, src, rows, ld, NULL, dst, last ? EP_LINEAR : ep,
-                      save && !last ? BUF(saved + 3 + t) : NULL);
+            LAYER(&net->tail[t], l, src, NULL, dst, last ? EP_LINEAR : ep, save && !last ? BUF(saved + 3 + t) : NULL,
+                  NULL);
             src = dst;
         }
         for (int r = 0; r < rows; r++) d_out[(size_t)r * n_links + l] = src[(size_t)r * ld];
     }
+#undef LAYER
 }
 
 /* The reverse pass of a block after forward_block(save = 1): dq (rows, L, m) and dp
@@ -860,12 +1085,27 @@ static void run_blocks(struct job *job) {
     struct layout layout = make_layout(net, block, ld, job->mode);
     size_t activations = (size_t)layout.count * layout.size;
     size_t gradients = job->mode == MODE_TRAIN ? grads_view(net, NULL, NULL) : 0;
-    float *work = work_area(activations + gradients);
+#ifdef HAVE_AMX
+    const int use_amx = net->amx && job->mode == MODE_VALUES;
+    size_t amx_floats = use_amx ? amx_scratch_floats(ld) : 0;
+#else
+    size_t amx_floats = 0;
+#endif
+    float *work = work_area(activations + gradients + amx_floats);
     if (!work) {
         int none = 0;
         atomic_compare_exchange_strong(&job->status, &none, -2);
         return;
     }
+    const struct amx_scratch *amx = NULL;
+#ifdef HAVE_AMX
+    struct amx_scratch scratch;
+    if (use_amx) {
+        scratch = amx_scratch_at(work + activations + gradients, ld);
+        amx = &scratch;
+        amx_begin();
+    }
+#endif
     struct rndf_grads mine;
     if (gradients) {
         grads_view(net, work + activations, &mine);
@@ -878,7 +1118,7 @@ static void run_blocks(struct job *job) {
         int br = job->rows - r0 < block ? (int)(job->rows - r0) : block;
         float *d = job->d + r0 * n_links;
         forward_block(net, job->q + r0 * job->q_stride, job->q_stride, job->p + r0 * 3, br, d, work, ld, &layout,
-                      job->mode != MODE_VALUES);
+                      job->mode != MODE_VALUES, amx);
         if (job->mode == MODE_JACOBIAN)
             reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
                           job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout);
@@ -886,6 +1126,9 @@ static void run_blocks(struct job *job) {
             sse += train_reverse_block(net, br, d, job->y + r0 * n_links, &mine, work, ld, &layout);
         taken++;
     }
+#ifdef HAVE_AMX
+    if (use_amx) amx_end();
+#endif
     if (gradients && taken) {
         pthread_mutex_lock(&job->lock);
         grads_add(net, job->grads, &mine);

@@ -188,6 +188,43 @@ def test_one_configuration_broadcast_to_every_row_is_read_without_a_copy(n):
     assert torch.equal(fast.distance(one, p), fast.distance(rows, p))
 
 
+def _amx_granted() -> bool:
+    return HAVE_NATIVE and native._amx_available(native.load_library())
+
+
+@needs_native
+@pytest.mark.skipif(not _amx_granted(), reason="no AMX-BF16 here (or not built for it)")
+@pytest.mark.parametrize("k, gain", [(64, 2.0), (128, 1.5), (96, 2.0)])
+@pytest.mark.parametrize("n", [1, 15, 16, 17, 64, 65, 1000])
+def test_amx_values_match_the_float32_path_and_the_eager_network(k, gain, n, monkeypatch):
+    """bf16 x 6 products on the tile unit (every tile boundary: 16-row tiles, 64-row
+    blocks): within 1e-5 of the eager network, and of the FMA path; RNDF_AMX=0 and
+    amx=False keep to float32."""
+    net = rndf(k, gain)
+    q, p = inputs(n)
+    with_amx = NativeForward(net)
+    assert with_amx.amx and with_amx._amx_parts
+    assert not NativeForward(net, amx=False).amx
+    monkeypatch.setenv("RNDF_AMX", "0")
+    fma = NativeForward(net)
+    assert not fma.amx
+    got, want = with_amx(q, p, threads=2), eager(net, q, p)
+    assert error(got, want) <= 1e-5 and error(got, fma(q, p)) <= 1e-5
+    assert torch.equal(with_amx(q, p, threads=1), got)  # rows do not depend on their neighbours
+    q2, p2 = inputs(3 * n + 5)
+    assert torch.equal(with_amx(q2, p2)[:n], with_amx(q2[:n], p2[:n]))
+
+
+@needs_native
+@pytest.mark.skipif(not _amx_granted(), reason="no AMX-BF16 here (or not built for it)")
+def test_amx_parts_follow_refreshed_weights():
+    net, other = rndf(64, 2.0), rndf(64, 1.0)
+    kernel = NativeForward(net)
+    q, p = inputs(50)
+    kernel.refresh(other)
+    assert error(kernel(q, p), eager(other, q, p)) <= 1e-5
+
+
 @needs_native
 def test_empty_batch():
     assert NativeForward(rndf(64, 2.0))(*inputs(0)).shape == (0, L)

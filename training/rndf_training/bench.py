@@ -206,7 +206,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
     import torch
 
     from rndf.checkpoint import load_checkpoint
-    from rndf.fast import EagerEvaluator, fast_evaluator
+    from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
     from rndf.networks import distance_and_jacobian
 
     timing, acc, agreement, models = [], [], [], []
@@ -262,6 +262,10 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                 [("eager", "values"), ("fast", "values"), ("fast", "values+jacobian")],
                 [("eager", "values+jacobian")],
             ]
+            if getattr(fast, "values_amx", False):  # and what AMX gains, in the same runs
+                fast_fp32 = FastRNDF(net, workers=settings.fast_workers, amx=False)
+                methods[("fast-fp32", "values")] = fast_fp32.distance
+                groups[0].insert(2, ("fast-fp32", "values"))
             rows: dict[tuple[str, str, int], dict] = {}
             for batch in settings.batches:
                 if batch > n_samples:
@@ -332,6 +336,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                     "device": device_name,
                     "fast_path": type(fast).__name__,
                     "values_kernel": getattr(fast, "values_kernel", "torch"),
+                    "values_amx": bool(getattr(fast, "values_amx", False)),
                     "workers": getattr(fast, "workers", 1),
                     "values_max_abs_diff_m": float(np.abs(d_fast - d_eager).max()),
                     # max over samples of |J_fast - J_autograd| / |J_autograd|, norms over all
@@ -912,7 +917,9 @@ def write_markdown(results: dict, path: Path) -> None:
             "## RNDF in process: microseconds per (q, p) sample, all links",
             "",
             "eager values: the network called on the whole batch; eager values+jacobian: "
-            "`distance_and_jacobian` in chunks of 2,048 (the server's eager path); fast: `rndf.fast`.",
+            "`distance_and_jacobian` in chunks of 2,048 (the server's eager path); fast: `rndf.fast`; "
+            "fast-fp32 (where the fast values use AMX): the same kernel with its values on float32 FMAs "
+            "(`RNDF_AMX=0`), timed beside it.",
             "",
             "| model | device | method | output | " + " | ".join(f"{b:,}" for b in batches) + " |",
             "|---" * (4 + len(batches)) + "|",
@@ -952,7 +959,8 @@ def write_markdown(results: dict, path: Path) -> None:
         for a in agreement:
             lines.append(
                 f"| {a['model']} | {a['device']} | {a['fast_path']} "
-                f"(kernel: {a.get('values_kernel', 'torch')}, {a.get('workers', 1)} workers) | "
+                f"(kernel: {a.get('values_kernel', 'torch')}{', AMX values' if a.get('values_amx') else ''}, "
+                f"{a.get('workers', 1)} workers) | "
                 f"{a['values_max_abs_diff_m']:.2e} | {a['dd_dq_max_rel_diff']:.2e} | "
                 f"{a['dd_dp_max_rel_diff']:.2e} | {a['dd_dq_max_rel_diff_per_link']:.2e} | "
                 f"{a['autograd_fp32_vs_fp64_dd_dq_max_rel_diff_per_link']:.2e} |"
@@ -1087,7 +1095,7 @@ def write_plot(results: dict, path: Path) -> None:
         ax.plot(
             [r["batch"] for r in rows],
             [r["us_per_sample"] for r in rows],
-            "-" if key[2] == "fast" else "--",
+            {"fast": "-", "fast-fp32": ":"}.get(key[2], "--"),
             marker="o" if key[3] == "values" else "s",
             color=palette[groups.index((key[0], key[1])) % len(palette)],
             label=f"{key[0]} {key[1]} {key[2]} {key[3]}",

@@ -33,7 +33,7 @@ class NativeLoss:
     def __init__(self, network: RNDF, threads: int = 1) -> None:
         self.network = network
         self.threads = threads
-        self.kernel = NativeForward(network)
+        self.kernel = NativeForward(network, amx=False)  # gradients: float32 only; no bf16 parts per step
         params = dict(network.named_parameters())
         # per kernel layer: the padded gradient buffers, and per copy (head) its parameters
         self._buffers = [(torch.zeros_like(w), torch.zeros_like(b)) for *_, w, _, b in self.kernel.layers]
