@@ -35,18 +35,18 @@ the source, the compiler and the CPU (``$RNDF_NATIVE_CACHE``, default
 ``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. Without a compiler,
 ``NativeUnavailable`` says why and callers (``rndf.fast``) fall back to the torch path.
 
-Reduced precision, on the values pass only (``scripts/reduced_precision.py`` measured the
+Reduced precision, as exact as float32 (``scripts/reduced_precision.py`` measured the
 candidates): this CPU has AMX bf16 matrix units (about 1,250 GMAC/s per core at peak, 16x
 its float32 FMAs). Products of operands split into bf16 parts reach the 1e-5 m bound on
 values only with three parts each and six products (bf16x3: 3.2e-5 m, bf16x5: 2.3e-5 m,
-bf16x6: 1.9e-6 m on the bundled K=64 model). The kernel does that for the layers wide
-enough to gain (see "AMX values" in rndf_forward.c): the input's parts by truncation (exact,
-one word permute per 32 values), the weights' prepared here (``_amx_tiles``), the bias,
-residual and GELU on the vector units as before. Where the CPU, the compiler or Linux does
-not offer AMX, or with ``RNDF_AMX=0``, the values take the float32 FMA path. For
-derivatives (bound 1e-4 of their norm) bf16x4 in the reverse pass gave 5.9e-5 and bf16x3
-7e-5 to 1.2e-4 depending on the samples: too close to the bound, so derivatives and
-training stay float32.
+bf16x6: 1.9e-6 m on the bundled K=64 model; for derivatives, bound 1e-4 of their norm,
+bf16x4 in the reverse pass gave 5.9e-5 and bf16x3 7e-5 to 1.2e-4). The kernel does bf16x6
+for the products wide enough to gain (see "AMX products" in rndf_forward.c), forward and
+reverse: the input's parts by truncation (exact, one word permute per 32 values), the
+weights' prepared here (``_amx_tiles``), the bias, residual and GELU on the vector units as
+before; values 1.25-1.4x faster, derivatives about 1.1x. Training stays float32. Where the
+CPU, the compiler or Linux does not offer AMX, or with ``RNDF_AMX=0``, every product takes
+the float32 FMA path.
 
 Threads: a call's rows are cut into blocks that the calling thread and up to ``threads - 1``
 of the kernel's own pool threads (started on first use, asleep between calls) take from one
@@ -102,6 +102,7 @@ class _Dense(ctypes.Structure):
         ("b", ctypes.c_void_p),
         ("wt", ctypes.c_void_p),
         ("wb", ctypes.c_void_p),
+        ("wtb", ctypes.c_void_p),
     ]
 
 
@@ -145,7 +146,7 @@ def native_enabled() -> bool:
 
 
 def amx_wanted() -> bool:
-    """False when ``RNDF_AMX`` is 0, false, no or off: the values pass keeps to float32 FMAs."""
+    """False when ``RNDF_AMX`` is 0, false, no or off: every product keeps to float32 FMAs."""
     return _env_on("RNDF_AMX")
 
 
@@ -267,8 +268,9 @@ class NativeForward:
 
     Raises NativeUnavailable if the kernel cannot be built here or does not take this
     network (more than 8 backbone or tail layers, or wider than 1,024). ``amx``: let the
-    values pass use the AMX tile unit where the CPU and the build have it (None: unless
-    ``RNDF_AMX=0``; training passes False, since it refreshes the weights every step).
+    values and derivatives passes use the AMX tile unit where the CPU and the build have it
+    (None: unless ``RNDF_AMX=0``; training passes False, since it refreshes the weights every
+    step and its own pass is float32 throughout).
     """
 
     def __init__(self, network: RNDF, library: ctypes.CDLL | None = None, *, amx: bool | None = None) -> None:
@@ -313,16 +315,18 @@ class NativeForward:
             net.tail[i] = head("tail", f"rest.{2 * i}", i)
         net.amx = 0
         self._net = net
-        # AMX (see rndf_forward.c, "AMX values"): the values pass of the layers wide enough
-        # to gain, n_in >= 30 and n_out >= 32 (a narrower one spends more on splitting its
-        # input into bf16 parts than the tile unit saves); W's parts in tile layout, by layer
+        # AMX (see rndf_forward.c, "AMX products"): the products wide enough to gain, at
+        # least 30 inputs and 32 outputs (a narrower one spends more on splitting its input
+        # into bf16 parts than the tile unit saves): W's parts in tile layout for the forward
+        # ("wb"), W^T's for the reverse ("wtb"), by layer
         self.amx = (amx_wanted() if amx is None else amx) and _amx_available(self._lib)
-        self._amx_parts: dict[tuple[str, int | None], Tensor] = {}
+        self._amx_parts: dict[tuple[str, int | None, str], Tensor] = {}
         if self.amx:
             net.amx = 1
-            for field, index, _, w, _, _ in self.layers:
-                if w.shape[1] >= _AMX_MIN_IN and w.shape[2] >= _AMX_MIN_OUT:
-                    self._amx_parts[(field, index)] = torch.empty(0, dtype=torch.bfloat16)
+            for field, index, _, w, wt, _ in self.layers:
+                for name, matrix in (("wb", w), ("wtb", wt)):
+                    if matrix.shape[1] >= _AMX_MIN_IN and matrix.shape[2] >= _AMX_MIN_OUT:
+                        self._amx_parts[(field, index, name)] = torch.empty(0, dtype=torch.bfloat16)
         self._load(sd)
 
     def refresh(self, network: RNDF) -> None:
@@ -338,12 +342,13 @@ class NativeForward:
             w[:, :, :n_out] = weight.transpose(1, 2)
             wt[:, :, :n_in] = weight
             b[:, :n_out] = torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes])
-        for (field, index, _, w, _, _) in self.layers:
-            if (field, index) in self._amx_parts:
-                parts = _amx_tiles(w)
-                self._amx_parts[(field, index)] = parts  # keeps the memory the struct points into
-                dense = getattr(self._net, field)
-                (dense if index is None else dense[index]).wb = parts.data_ptr()
+        for (field, index, _, w, wt, _) in self.layers:
+            for name, matrix in (("wb", w), ("wtb", wt)):
+                if (field, index, name) in self._amx_parts:
+                    parts = _amx_tiles(matrix)
+                    self._amx_parts[(field, index, name)] = parts  # keeps the memory the struct points into
+                    dense = getattr(self._net, field)
+                    setattr(dense if index is None else dense[index], name, parts.data_ptr())
 
     def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None, threads: int = 1) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
@@ -442,10 +447,11 @@ _AMX_K, _AMX_N = 32, 16  # a tile row's bf16 inputs, its float32 outputs
 
 
 def _amx_tiles(w: Tensor) -> Tensor:
-    """W (heads, n_in, n_pad) float32 as the AMX kernel reads it: three bf16 parts, W = W0 + W1
-    + W2 (each the rounding to nearest of what the parts before it left), inputs zero-padded
-    to a multiple of 32, laid out [head][part][kc][ct][i][n][t] = part[32 kc + 2 i + t][16 ct + n]
-    (the VNNI pairs of TDPBF16PS)."""
+    """W (heads, n_in, n_pad) float32 (or W^T, (heads, n_out, n_in_pad)) as the AMX kernel
+    reads it: three bf16 parts, W = W0 + W1 + W2 (each the rounding to nearest of what the
+    parts before it left), inputs zero-padded to a multiple of 32, laid out
+    [head][part][kc][ct][i][n][t] = part[32 kc + 2 i + t][16 ct + n] (the VNNI pairs of
+    TDPBF16PS)."""
     heads, n_in, n_pad = w.shape
     kp = -(-n_in // _AMX_K) * _AMX_K
     rest = torch.zeros((heads, kp, n_pad))

@@ -57,6 +57,7 @@ struct rndf_dense {
     const float *wt;    /* W transposed, (n_out, n_in_pad); for heads: L back to back */
     const uint16_t *wb; /* NULL, or W as three bfloat16 parts in AMX tiles (see dense_amx);
                            for heads: L such sets back to back */
+    const uint16_t *wtb; /* NULL, or W^T (wt) likewise, for the reverse pass */
 };
 
 struct rndf_net {
@@ -387,9 +388,9 @@ static void layer_rev(const struct rndf_dense *d, int l, const float *g_out, int
           d->n_in_pad, add, in_grad, ep, dg);
 }
 
-/* ---------------------------------------------------------------- AMX values (bf16 x 6)
- * Where the CPU has AMX-BF16 (and the kernel is built for it), the values pass can take
- * its wider layers' products from the tile unit: 16 x 16 x 32 multiply-adds an
+/* ---------------------------------------------------------------- AMX products (bf16 x 6)
+ * Where the CPU has AMX-BF16 (and the kernel is built for it), the values and derivatives
+ * passes can take their wider products from the tile unit: 16 x 16 x 32 multiply-adds an
  * instruction, 16 times the float32 FMA rate. bfloat16 alone (8 bits of mantissa) would be
  * millimetres off, so each operand is split into three bf16 parts, x = x0 + x1 + x2 and
  * W = W0 + W1 + W2 (x's parts by truncation, exact, see amx_split; W's each the rounding
@@ -398,19 +399,23 @@ static void layer_rev(const struct rndf_dense *d, int l, const float *g_out, int
  * float32's own rounding). On the bundled models the values stay within 1.1e-6 m of the
  * eager network (the float32 FMA path: 9.5e-7), against the 1e-5 m asked.
  *
- * Only the values pass uses it (derivatives and training keep float32 FMAs), and only for
- * layers with n_in >= 30 and n_out >= 32 (rndf/native.py picks them): a narrower layer
- * spends more on splitting its input than the tile unit saves. Measured on this 2-core
- * Xeon (K=64, 16,384 rows, idle): 0.75 against 1.06 us/sample on 2 threads, 1.41 against
- * 2.01 on one.
+ * Used for products with at least 30 inputs and 32 outputs (rndf/native.py picks them,
+ * forward W and reverse W^T apart): a narrower one spends more on splitting its input than
+ * the tile unit saves. Training keeps float32 FMAs (its weights change every step). Measured
+ * on this 2-core Xeon, K=64, 16,384 rows, side by side with the FMA path in one process
+ * (the VM is noisy: 1.25-1.4x between runs): values 0.73 against 0.91 us/sample on 2
+ * threads, 1.39 against 1.75 on one; the derivatives' pass gains less (about 1.1x): its
+ * time is more in the saved arrays' traffic, the GELU derivatives and the narrow layers.
+ * Jacobians stay within 7e-6 of autograd's norm (FMA: 6e-6), against the 1e-4 asked.
  *
  * Layouts. A layer's input, per 16-row tile: three bf16 arrays (16 rows x kp, kp = n_in
  * rounded up to 32, zero beyond n_in). W's parts, per copy (head): [part][kc][ct][16][32]
  * bf16, kc the 32-row chunk of W's inputs and ct the 16-column tile of its outputs; a
  * [16][32] tile is the VNNI pair layout TDPBF16PS reads: element (i, 2 n + t) is
  * W[32 kc + 2 i + t][16 ct + n]. Tiles: 0-3 accumulate up to four output tiles, 4-6 hold
- * the input's parts, 7 the weight part being multiplied. The bias, residual, GELU and
- * store then run on the AVX-512 units over the accumulators stored back to memory.
+ * the input's parts, 7 the weight part being multiplied (see AMX_PRODUCTS). The bias,
+ * residual, GELU (and its derivative) and store then run on the AVX-512 units over the
+ * accumulators stored back to memory.
  */
 #if defined(GELU_TABLES) && defined(__AMX_TILE__) && defined(__AMX_BF16__) && defined(__AVX512BF16__)
 #define HAVE_AMX 1
@@ -484,27 +489,32 @@ static void amx_split(const float *in, int r0, int rows, int ld, int n_in, int k
     }
 }
 
-/* accumulator tile T += the six part products for output tile ct (inputs in tiles 4-6) */
+/* accumulator tile T += the six part products of one 32-input chunk kc for output tile
+   ct0 + T: x0 W0 + x1 W0 + x2 W0 + x0 W1 + x1 W1 + x0 W2, the input's parts in tiles 4-6
+   and each weight part loaded into tile 7 in turn. (Measured: spreading consecutive
+   products over the four accumulators, at the price of loading each weight part once per
+   product instead of once per part, was 7 % slower; alternating two weight tiles over
+   three accumulators made no difference.) */
+#define AMX_W(c, j) (w_kc + (size_t)(j) * part_stride_w + (size_t)(c) * AMX_ROWS * AMX_K)
 #define AMX_PRODUCTS(T)                                                                       \
     do {                                                                                      \
-        const uint16_t *w_kc = wb + ((size_t)kc * n_ct + ct0 + (T)) * (AMX_ROWS * AMX_K);     \
-        _tile_loadd(7, w_kc, 64);                       /* W0 */                              \
+        _tile_loadd(7, AMX_W(T, 0), 64);                                                      \
         _tile_dpbf16ps(T, 4, 7);                                                              \
         _tile_dpbf16ps(T, 5, 7);                                                              \
         _tile_dpbf16ps(T, 6, 7);                                                              \
-        _tile_loadd(7, w_kc + part_stride_w, 64);       /* W1 */                              \
+        _tile_loadd(7, AMX_W(T, 1), 64);                                                      \
         _tile_dpbf16ps(T, 4, 7);                                                              \
         _tile_dpbf16ps(T, 5, 7);                                                              \
-        _tile_loadd(7, w_kc + 2 * part_stride_w, 64);   /* W2 */                              \
+        _tile_loadd(7, AMX_W(T, 2), 64);                                                      \
         _tile_dpbf16ps(T, 4, 7);                                                              \
     } while (0)
 
-/* y[r, :n_pad] = in[r, :n_in] W + b (+ add[r]), then EP_GELU or EP_LINEAR into out, as
-   dense() for the values pass. in_parts: the input already split (part stride
-   parts_stride, rows at kp bf16, row r0 of this call at in_parts + r0 * kp), or NULL to
-   split each row tile here into scratch (3 x 16 x kp bf16); acc: 16 x n_pad floats. */
+/* y[r, :n_pad] = in[r, :n_in] W + b (+ add[r]), then the epilogue into out (and dg), as
+   dense(). in_parts: the input already split (part stride parts_stride, rows at kp bf16,
+   row r0 of this call at in_parts + r0 * kp), or NULL to split each row tile here into
+   scratch (3 x 16 x kp bf16); acc: 16 x n_pad floats. */
 static void dense_amx(const float *in, int rows, int ld, const uint16_t *wb, const float *b, int n_in,
-                      int n_pad, const float *add, float *out, int ep, const uint16_t *in_parts,
+                      int n_pad, const float *add, float *out, int ep, float *dg, const uint16_t *in_parts,
                       size_t parts_stride, uint16_t *scratch, float *acc) {
     const int kp = amx_kp(n_in), n_kc = kp / AMX_K, n_ct = n_pad / AMX_N;
     const size_t part_stride_w = (size_t)n_kc * n_ct * AMX_ROWS * AMX_K;
@@ -524,6 +534,7 @@ static void dense_amx(const float *in, int rows, int ld, const uint16_t *wb, con
             _tile_zero(2);
             _tile_zero(3);
             for (int kc = 0; kc < n_kc; kc++) {
+                const uint16_t *w_kc = wb + ((size_t)kc * n_ct + ct0) * (AMX_ROWS * AMX_K);
                 _tile_loadd(4, parts + kc * AMX_K, kp * 2);
                 _tile_loadd(5, parts + stride + kc * AMX_K, kp * 2);
                 _tile_loadd(6, parts + 2 * stride + kc * AMX_K, kp * 2);
@@ -545,6 +556,11 @@ static void dense_amx(const float *in, int rows, int ld, const uint16_t *wb, con
                 vf y = load(acc + (size_t)r * n_pad + c) + load(b + c);
                 if (add) y += load(add + at + c);
                 if (ep == EP_GELU) y = gelu(y);
+                else if (ep == EP_SAVE) {
+                    vf d;
+                    y = gelu_d(y, &d);
+                    store(dg + at + c, d);
+                } else if (ep == EP_MUL) y *= load(dg + at + c);
                 store(out + at + c, y);
             }
         }
@@ -574,12 +590,22 @@ static struct amx_scratch amx_scratch_at(float *base, int ld) {
     return a;
 }
 
-/* one layer (head l's copy) of the values pass through AMX; in_parts as dense_amx */
+static size_t amx_copy(int n_in, int n_pad) { /* bf16 values of one copy's three parts */
+    return (size_t)3 * (amx_kp(n_in) / AMX_K) * (n_pad / AMX_N) * AMX_ROWS * AMX_K;
+}
+
+/* one layer (head l's copy) forward through AMX; in_parts as dense_amx */
 static void layer_amx(const struct rndf_dense *d, int l, const float *in, int rows, int ld, const float *add,
-                      float *out, int ep, const uint16_t *in_parts, const struct amx_scratch *a) {
-    const size_t copy = (size_t)3 * (amx_kp(d->n_in) / AMX_K) * (d->n_pad / AMX_N) * AMX_ROWS * AMX_K;
-    dense_amx(in, rows, ld, d->wb + l * copy, d->b + (size_t)l * d->n_pad, d->n_in, d->n_pad, add, out, ep,
-              in_parts, a->f_stride, a->tile_parts, a->acc);
+                      float *out, int ep, float *dg, const uint16_t *in_parts, const struct amx_scratch *a) {
+    dense_amx(in, rows, ld, d->wb + l * amx_copy(d->n_in, d->n_pad), d->b + (size_t)l * d->n_pad, d->n_in,
+              d->n_pad, add, out, ep, dg, in_parts, a->f_stride, a->tile_parts, a->acc);
+}
+
+/* the reverse product of layer_rev through AMX */
+static void layer_rev_amx(const struct rndf_dense *d, int l, const float *g_out, int rows, int ld,
+                          const float *add, float *in_grad, int ep, float *dg, const struct amx_scratch *a) {
+    dense_amx(g_out, rows, ld, d->wtb + l * amx_copy(d->n_out, d->n_in_pad), zeros, d->n_out, d->n_in_pad,
+              add, in_grad, ep, dg, NULL, 0, a->tile_parts, a->acc);
 }
 #else
 int rndf_amx_enable(void) { return 0; } /* built without AMX: the float32 FMA path only */
@@ -679,7 +705,7 @@ static void forward_block(const struct rndf_net *net, const float *q, long q_str
     /* the values pass (amx: not saving derivatives) takes the layers with bf16 parts to AMX */
 #define LAYER(d, l, in, add, out, ep, dg, in_parts)                                               \
     do {                                                                                          \
-        if (amx && (d)->wb) layer_amx(d, l, in, rows, ld, add, out, ep, in_parts, amx);           \
+        if (amx && (d)->wb) layer_amx(d, l, in, rows, ld, add, out, ep, dg, in_parts, amx);       \
         else layer_fwd(d, l, in, rows, ld, add, out, ep, dg);                                     \
     } while (0)
 #else
@@ -734,7 +760,17 @@ static void forward_block(const struct rndf_net *net, const float *q, long q_str
 /* The reverse pass of a block after forward_block(save = 1): dq (rows, L, m) and dp
    (rows, L, 3), either may be NULL. */
 static void reverse_block(const struct rndf_net *net, int rows, float *dq, float *dp, float *work,
-                          int ld, const struct layout *lay) {
+                          int ld, const struct layout *lay, const struct amx_scratch *amx) {
+#ifdef HAVE_AMX
+#define REV(d, l, g_out, add, in_grad, ep, dg)                                                    \
+    do {                                                                                          \
+        if (amx && (d)->wtb) layer_rev_amx(d, l, g_out, rows, ld, add, in_grad, ep, dg, amx);     \
+        else layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg);                              \
+    } while (0)
+#else
+#define REV(d, l, g_out, add, in_grad, ep, dg) layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg)
+    (void)amx;
+#endif
     const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
     const int n_enc = 3 * n, k_bb = k - n_enc, nt = net->n_tail, nb = net->n_backbone;
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
@@ -753,8 +789,8 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
         mul_rows(w_last, 1, BUF(saved + 3 + nt - 2), rows, ld, last->n_in_pad, rev[0]);
         int cur = 0;
         for (int t = nt - 2; t >= 1; t--, cur ^= 1)
-            layer_rev(&net->tail[t], l, rev[cur], rows, ld, NULL, rev[cur ^ 1], EP_MUL, BUF(saved + 3 + t - 1));
-        layer_rev(&net->tail[0], l, rev[cur], rows, ld, NULL, g_h, EP_LINEAR, NULL);
+            REV(&net->tail[t], l, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(saved + 3 + t - 1));
+        REV(&net->tail[0], l, rev[cur], NULL, g_h, EP_LINEAR, NULL);
     }
 
     /* heads' residual blocks and first layers: head j takes outputs j..L-1 to dd_l / df */
@@ -765,10 +801,10 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
         for (int l = j; l < n_links; l++) {
             float *g_f = BUF(lay->g_f + l);
             mul_rows(BUF(lay->g_h + l), 0, BUF(saved + 2), rows, ld, net->fc_in.n_pad, rev[0]);
-            layer_rev(&net->fc_in, j, rev[0], rows, ld, NULL, rev[1], EP_MUL, BUF(saved + 1)); /* at z2 */
+            REV(&net->fc_in, j, rev[0], NULL, rev[1], EP_MUL, BUF(saved + 1)); /* at z2 */
             add_rows(g_f, rev[1], rows, ld, kp); /* the residual's identity path */
-            layer_rev(&net->res2, j, rev[1], rows, ld, NULL, BUF(B_REV_C), EP_MUL, BUF(saved)); /* at z1 */
-            layer_rev(&net->res1, j, BUF(B_REV_C), rows, ld, g_f, g_f, EP_LINEAR, NULL);
+            REV(&net->res2, j, rev[1], NULL, BUF(B_REV_C), EP_MUL, BUF(saved)); /* at z1 */
+            REV(&net->res1, j, BUF(B_REV_C), g_f, g_f, EP_LINEAR, NULL);
         }
     }
 
@@ -780,9 +816,9 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
         mul_rows(g_f, 0, BUF(lay->bb_dg + nb - 1), rows, ld, net->backbone[nb - 1].n_pad, rev[0]);
         int cur = 0;
         for (int i = nb - 1; i >= 1; i--, cur ^= 1)
-            layer_rev(&net->backbone[i], 0, rev[cur], rows, ld, NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
+            REV(&net->backbone[i], 0, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
         float *g_enc = BUF(B_REV_C);
-        layer_rev(&net->backbone[0], 0, rev[cur], rows, ld, NULL, g_enc, EP_LINEAR, NULL);
+        REV(&net->backbone[0], 0, rev[cur], NULL, g_enc, EP_LINEAR, NULL);
         for (int r = 0; r < rows; r++) {
             const float *ge = g_enc + (size_t)r * ld, *skip = g_f + (size_t)r * ld + k_bb;
             const float *e = feat + (size_t)r * ld + k_bb; /* [x, sin x, cos x] */
@@ -797,6 +833,7 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
             }
         }
     }
+#undef REV
 }
 
 /* ---------------------------------------------------------------- training gradients
@@ -1086,7 +1123,7 @@ static void run_blocks(struct job *job) {
     size_t activations = (size_t)layout.count * layout.size;
     size_t gradients = job->mode == MODE_TRAIN ? grads_view(net, NULL, NULL) : 0;
 #ifdef HAVE_AMX
-    const int use_amx = net->amx && job->mode == MODE_VALUES;
+    const int use_amx = net->amx && job->mode != MODE_TRAIN; /* training: float32 FMAs */
     size_t amx_floats = use_amx ? amx_scratch_floats(ld) : 0;
 #else
     size_t amx_floats = 0;
@@ -1121,7 +1158,7 @@ static void run_blocks(struct job *job) {
                       job->mode != MODE_VALUES, amx);
         if (job->mode == MODE_JACOBIAN)
             reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
-                          job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout);
+                          job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout, amx);
         else if (job->mode == MODE_TRAIN)
             sse += train_reverse_block(net, br, d, job->y + r0 * n_links, &mine, work, ld, &layout);
         taken++;

@@ -197,7 +197,7 @@ def _amx_granted() -> bool:
 @pytest.mark.parametrize("k, gain", [(64, 2.0), (128, 1.5), (96, 2.0)])
 @pytest.mark.parametrize("n", [1, 15, 16, 17, 64, 65, 1000])
 def test_amx_values_match_the_float32_path_and_the_eager_network(k, gain, n, monkeypatch):
-    """bf16 x 6 products on the tile unit (every tile boundary: 16-row tiles, 64-row
+    """bf16 x 6 values on the tile unit (every tile boundary: 16-row tiles, 64-row
     blocks): within 1e-5 of the eager network, and of the FMA path; RNDF_AMX=0 and
     amx=False keep to float32."""
     net = rndf(k, gain)
@@ -213,6 +213,25 @@ def test_amx_values_match_the_float32_path_and_the_eager_network(k, gain, n, mon
     assert torch.equal(with_amx(q, p, threads=1), got)  # rows do not depend on their neighbours
     q2, p2 = inputs(3 * n + 5)
     assert torch.equal(with_amx(q2, p2)[:n], with_amx(q2[:n], p2[:n]))
+
+
+@needs_native
+@pytest.mark.skipif(not _amx_granted(), reason="no AMX-BF16 here (or not built for it)")
+@pytest.mark.parametrize("k, gain, n_joints, n_links", [(64, 2.0, M, L), (128, 1.5, M, L), (64, 2.0, 16, 21)])
+@pytest.mark.parametrize("n", [1, 31, 33, 100])
+def test_amx_jacobians_match_autograd(k, gain, n_joints, n_links, n):
+    from rndf.networks import distance_and_jacobian
+
+    net = rndf(k, gain, n_joints=n_joints, n_links=n_links)
+    q, p = inputs(n, n_joints)
+    with torch.no_grad():
+        want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
+    kernel = NativeForward(net)
+    assert kernel.amx and any(name == "wtb" for *_, name in kernel._amx_parts)
+    d, dq, dp = torch.empty(n, n_links), torch.empty(n, n_links, n_joints), torch.empty(n, n_links, 3)
+    kernel.jacobian(q, p, d, dq, dp, threads=2)
+    assert error(d, want.d) <= 1e-5
+    assert relative(dq, want.dd_dq) <= 1e-4 and relative(dp, want.dd_dp) <= 1e-4
 
 
 @needs_native
