@@ -380,8 +380,8 @@ class FastRNDF(_Evaluator):
         return "native" if self._native is not None else "torch"
 
     @property
-    def values_amx(self) -> bool:
-        """Whether the native kernel's values pass uses the AMX tile unit (rndf.native)."""
+    def uses_amx(self) -> bool:
+        """Whether the native kernel takes its wider products from the AMX tile unit (rndf.native)."""
         return self._native is not None and self._native.amx
 
     # ------------------------------------------------------------------ public

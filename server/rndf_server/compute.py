@@ -108,8 +108,8 @@ class Evaluator:
         self.compute_path = "fast" if isinstance(self.impl, FastRNDF) else "eager"  # what runs
         # what computes values on the fast path: "native" (rndf.native's C kernel) or "torch"
         self.values_kernel = getattr(self.impl, "values_kernel", "torch")
-        if getattr(self.impl, "values_amx", False):
-            self.values_kernel += " (values on AMX)"
+        if getattr(self.impl, "uses_amx", False):
+            self.values_kernel += " (AMX)"
         self.workers = getattr(self.impl, "workers", 1)  # threads running chunks side by side
         self.chunk_samples = self.impl.chunk_samples
         self.jacobian_chunk_samples = self.impl.jacobian_chunk_samples

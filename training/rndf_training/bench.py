@@ -262,7 +262,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                 [("eager", "values"), ("fast", "values"), ("fast", "values+jacobian")],
                 [("eager", "values+jacobian")],
             ]
-            if getattr(fast, "values_amx", False):  # and what AMX gains, in the same runs
+            if getattr(fast, "uses_amx", False):  # and what AMX gains, in the same runs
                 fast_fp32 = FastRNDF(net, workers=settings.fast_workers, amx=False)
                 methods[("fast-fp32", "values")] = fast_fp32.distance
                 groups[0].insert(2, ("fast-fp32", "values"))
@@ -336,7 +336,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                     "device": device_name,
                     "fast_path": type(fast).__name__,
                     "values_kernel": getattr(fast, "values_kernel", "torch"),
-                    "values_amx": bool(getattr(fast, "values_amx", False)),
+                    "uses_amx": bool(getattr(fast, "uses_amx", False)),
                     "workers": getattr(fast, "workers", 1),
                     "values_max_abs_diff_m": float(np.abs(d_fast - d_eager).max()),
                     # max over samples of |J_fast - J_autograd| / |J_autograd|, norms over all
@@ -959,7 +959,7 @@ def write_markdown(results: dict, path: Path) -> None:
         for a in agreement:
             lines.append(
                 f"| {a['model']} | {a['device']} | {a['fast_path']} "
-                f"(kernel: {a.get('values_kernel', 'torch')}{', AMX values' if a.get('values_amx') else ''}, "
+                f"(kernel: {a.get('values_kernel', 'torch')}{', AMX' if a.get('uses_amx') else ''}, "
                 f"{a.get('workers', 1)} workers) | "
                 f"{a['values_max_abs_diff_m']:.2e} | {a['dd_dq_max_rel_diff']:.2e} | "
                 f"{a['dd_dp_max_rel_diff']:.2e} | {a['dd_dq_max_rel_diff_per_link']:.2e} | "
