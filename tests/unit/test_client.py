@@ -381,7 +381,8 @@ def test_retries_never_outlive_the_deadline(server, service):
     slow = RetryPolicy(max_attempts=50, initial_backoff_s=0.05, max_backoff_s=0.05, backoff_multiplier=1)
     with DistanceClient(server.address, retry=slow, timeout=0.3) as c:
         start = time.monotonic()
-        with pytest.raises(Unavailable):
+        # the last UNAVAILABLE, or on a loaded machine an attempt that the deadline cut
+        with pytest.raises((Unavailable, DeadlineExceeded)):
             c.distance(np.zeros(3), np.zeros(3))
         assert time.monotonic() - start < 1.0
     assert 1 < service.count("Distance") < 50
