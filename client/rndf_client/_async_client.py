@@ -169,7 +169,9 @@ class AsyncDistanceStream:
         self._reader = self._loop.create_task(self._read())
 
     def _open(
-        self, stub: rndf_service_pb2_grpc.RndfServiceStub, resend: list[rndf_service_pb2.StreamDistanceRequest]
+        self,
+        stub: rndf_service_pb2_grpc.RndfServiceStub,
+        resend: list[rndf_service_pb2.StreamDistanceRequest],
     ) -> tuple[Any, asyncio.Queue]:
         """A new call whose request queue starts with ``resend`` (half-closed after them if
         the stream is closed already)."""
@@ -191,7 +193,9 @@ class AsyncDistanceStream:
             try:
                 async for response in call:
                     if not self._dispatcher.resolve(response):
-                        logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
+                        logger.warning(
+                            "ignored a stream answer for unknown request_id %r", response.request_id
+                        )
             except grpc.RpcError as exc:
                 requests.put_nowait(None)  # lets gRPC's request-sending task of that call finish
                 if self._dispatcher.answered > answered:  # the call worked: a fresh count of tries
@@ -201,7 +205,8 @@ class AsyncDistanceStream:
                 wait = None if self._cancelled.is_set() else self._client._retry_wait(
                     exc, attempt, self._deadline, retryable=lost)
                 if wait is None:
-                    self._dispatcher.fail_all(lambda e=exc: _stream_error(e))  # bind: `exc` is unset after the block
+                    # bind: `exc` is unset after the block
+                    self._dispatcher.fail_all(lambda e=exc: _stream_error(e))
                     return
                 logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
                             exc.code().name, wait, self._dispatcher.pending)
@@ -222,7 +227,9 @@ class AsyncDistanceStream:
                 raise
             else:
                 requests.put_nowait(None)
-                self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
+                self._dispatcher.fail_all(
+                    lambda: ProtocolError("the stream ended before answering this query")
+                )
                 return
 
     def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> asyncio.Future[Any]:

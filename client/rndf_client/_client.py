@@ -241,7 +241,9 @@ class DistanceStream:
         self._reader.start()
 
     def _open(
-        self, stub: rndf_service_pb2_grpc.RndfServiceStub, resend: list[rndf_service_pb2.StreamDistanceRequest]
+        self,
+        stub: rndf_service_pb2_grpc.RndfServiceStub,
+        resend: list[rndf_service_pb2.StreamDistanceRequest],
     ) -> tuple[Any, queue.SimpleQueue]:
         """A new call whose request queue starts with ``resend`` (half-closed after them if
         the stream is closed already)."""
@@ -263,14 +265,21 @@ class DistanceStream:
             try:
                 for response in call:
                     if not self._dispatcher.resolve(response):
-                        logger.warning("ignored a stream answer for unknown request_id %r", response.request_id)
+                        logger.warning(
+                            "ignored a stream answer for unknown request_id %r", response.request_id
+                        )
             except grpc.RpcError as exc:
                 requests.put(None)  # lets gRPC's request-sending thread of that call finish
                 if self._dispatcher.answered > answered:  # the call worked: a fresh count of tries
                     attempt, answered = 1, self._dispatcher.answered
-                wait = None if self._cancelled.is_set() else self._client._retry_wait(exc, attempt, self._deadline)
+                wait = (
+                    None
+                    if self._cancelled.is_set()
+                    else self._client._retry_wait(exc, attempt, self._deadline)
+                )
                 if wait is None:
-                    self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))  # bind: `exc` is unset after the block
+                    # bind: `exc` is unset after the block
+                    self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))
                     return
                 logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
                             exc.code().name, wait, self._dispatcher.pending)
@@ -286,7 +295,9 @@ class DistanceStream:
                     self._call, self._requests = self._open(self._client._next_stub(), resend)
             else:
                 requests.put(None)
-                self._dispatcher.fail_all(lambda: ProtocolError("the stream ended before answering this query"))
+                self._dispatcher.fail_all(
+                    lambda: ProtocolError("the stream ended before answering this query")
+                )
                 return
 
     def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> Future[Any]:

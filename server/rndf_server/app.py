@@ -122,7 +122,9 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
     device = resolve_device(config.device)
-    registry = ModelRegistry.load(config.resolved_model_dir, device=device, default_id=config.resolved_default_model)
+    registry = ModelRegistry.load(
+        config.resolved_model_dir, device=device, default_id=config.resolved_default_model
+    )
     if config.require_models and not registry:
         raise StartupError(f"no model loaded from {config.resolved_model_dir} and require_models is set")
 
