@@ -9,7 +9,6 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
-import time
 from collections.abc import AsyncIterator, Callable
 from types import TracebackType
 from typing import Any
@@ -19,7 +18,7 @@ import grpc.aio
 import numpy.typing as npt
 
 from rndf_client import _messages
-from rndf_client._base import BaseClient, StreamDispatcher
+from rndf_client._base import BaseClient, StreamDispatcher, StreamReopening
 from rndf_client._errors import Cancelled, Internal, ProtocolError, RndfError, error_from_rpc
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
@@ -161,7 +160,7 @@ class AsyncDistanceStream:
         self._client = client
         self._model_id = model_id
         self._dispatcher = StreamDispatcher()
-        self._deadline = None if timeout is None else time.monotonic() + timeout
+        self._reopening = StreamReopening(client, self._dispatcher, timeout)
         self._closed = False
         self._cancelled = asyncio.Event()
         self._loop = asyncio.get_running_loop()
@@ -180,14 +179,13 @@ class AsyncDistanceStream:
             requests.put_nowait(request)
         if self._closed:
             requests.put_nowait(None)
-        timeout = None if self._deadline is None else max(0.0, self._deadline - time.monotonic())
+        timeout = self._reopening.call_timeout()
         call = stub.StreamDistance(_drain(requests), timeout=timeout, metadata=self._client._metadata)
         return call, requests
 
     async def _read(self) -> None:
         """Reader task: resolve futures as answers arrive; reopen the call after an
         UNAVAILABLE while retries allow, else fail what is pending when the call ends."""
-        attempt, answered = 1, 0
         while True:
             call, requests = self._call, self._requests
             try:
@@ -198,25 +196,19 @@ class AsyncDistanceStream:
                         )
             except grpc.RpcError as exc:
                 requests.put_nowait(None)  # lets gRPC's request-sending task of that call finish
-                if self._dispatcher.answered > answered:  # the call worked: a fresh count of tries
-                    attempt, answered = 1, self._dispatcher.answered
                 # a status grpc.aio lost (see _stream_error) may well have been UNAVAILABLE
                 lost = _lost_status(exc)
-                wait = None if self._cancelled.is_set() else self._client._retry_wait(
-                    exc, attempt, self._deadline, retryable=lost)
+                wait = None if self._cancelled.is_set() else self._reopening.wait(exc, retryable=lost)
                 if wait is None:
                     # bind: `exc` is unset after the block
                     self._dispatcher.fail_all(lambda e=exc: _stream_error(e))
                     return
-                logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
-                            exc.code().name, wait, self._dispatcher.pending)
                 try:
                     await asyncio.wait_for(self._cancelled.wait(), wait)
                     self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
                     return
                 except asyncio.TimeoutError:  # waited the backoff out: reopen
                     pass
-                attempt += 1
                 resend = self._dispatcher.unanswered()
                 if self._closed and not resend:  # nothing left to ask
                     self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))

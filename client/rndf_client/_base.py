@@ -7,6 +7,7 @@ how a retry waits.
 from __future__ import annotations
 
 import itertools
+import logging
 import random
 import threading
 import time
@@ -21,6 +22,8 @@ from rndf_client._errors import DeadlineExceeded, ProtocolError, RndfError, erro
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._options import DEFAULT_MAX_MESSAGE_BYTES, Keepalive, RetryPolicy, TlsConfig
 from rndf_client._results import PointMode
+
+logger = logging.getLogger("rndf_client")
 
 ChannelT = TypeVar("ChannelT")
 T = TypeVar("T")
@@ -272,3 +275,31 @@ class StreamDispatcher:
     def pending(self) -> int:
         """Queries sent and not yet answered."""
         return len(self._pending)
+
+
+class StreamReopening:
+    """Whether a stream whose call failed opens a new one, and when: the client's retry
+    policy with its attempts counted since the stream's last answer (a call that worked a
+    while and then aged out starts afresh), within the stream's deadline. Shared by the
+    sync and async streams; they do the waiting and the reopening."""
+
+    def __init__(self, client: BaseClient, dispatcher: StreamDispatcher, timeout: float | None) -> None:
+        self._client, self._dispatcher = client, dispatcher
+        self.deadline = None if timeout is None else time.monotonic() + timeout
+        self._attempt, self._answered = 1, 0
+
+    def call_timeout(self) -> float | None:
+        """The timeout of a new call: what is left of the stream's deadline."""
+        return None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
+
+    def wait(self, exc: grpc.RpcError, *, retryable: bool = False) -> float | None:
+        """Seconds to wait before reopening after the call failed with ``exc``; None: give
+        up. ``retryable`` as for ``BaseClient._retry_wait``."""
+        if self._dispatcher.answered > self._answered:  # the call worked: a fresh count of tries
+            self._attempt, self._answered = 1, self._dispatcher.answered
+        wait = self._client._retry_wait(exc, self._attempt, self.deadline, retryable=retryable)
+        if wait is not None:
+            self._attempt += 1
+            logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
+                        exc.code().name, wait, self._dispatcher.pending)
+        return wait

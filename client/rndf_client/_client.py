@@ -16,7 +16,7 @@ import grpc
 import numpy.typing as npt
 
 from rndf_client import _messages
-from rndf_client._base import BaseClient, StreamDispatcher
+from rndf_client._base import BaseClient, StreamDispatcher, StreamReopening
 from rndf_client._errors import Cancelled, ProtocolError, error_from_rpc
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
@@ -232,7 +232,7 @@ class DistanceStream:
         self._client = client
         self._model_id = model_id
         self._dispatcher = StreamDispatcher()
-        self._deadline = None if timeout is None else time.monotonic() + timeout
+        self._reopening = StreamReopening(client, self._dispatcher, timeout)
         self._lock = threading.Lock()  # a query is registered and queued as one step, never amid a reopen
         self._closed = False  # half-closed: no more queries
         self._cancelled = threading.Event()
@@ -252,14 +252,13 @@ class DistanceStream:
             requests.put(request)
         if self._closed:
             requests.put(None)
-        timeout = None if self._deadline is None else max(0.0, self._deadline - time.monotonic())
+        timeout = self._reopening.call_timeout()
         call = stub.StreamDistance(_drain(requests), timeout=timeout, metadata=self._client._metadata)
         return call, requests
 
     def _read(self) -> None:
         """Reader thread: resolve futures as answers arrive; reopen the call after an
         UNAVAILABLE while retries allow, else fail what is pending when the call ends."""
-        attempt, answered = 1, 0
         while True:
             call, requests = self._call, self._requests
             try:
@@ -270,23 +269,14 @@ class DistanceStream:
                         )
             except grpc.RpcError as exc:
                 requests.put(None)  # lets gRPC's request-sending thread of that call finish
-                if self._dispatcher.answered > answered:  # the call worked: a fresh count of tries
-                    attempt, answered = 1, self._dispatcher.answered
-                wait = (
-                    None
-                    if self._cancelled.is_set()
-                    else self._client._retry_wait(exc, attempt, self._deadline)
-                )
+                wait = None if self._cancelled.is_set() else self._reopening.wait(exc)
                 if wait is None:
                     # bind: `exc` is unset after the block
                     self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))
                     return
-                logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
-                            exc.code().name, wait, self._dispatcher.pending)
                 if self._cancelled.wait(wait):
                     self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
                     return
-                attempt += 1
                 with self._lock:
                     resend = self._dispatcher.unanswered()
                     if self._closed and not resend:  # nothing left to ask

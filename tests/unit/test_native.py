@@ -19,6 +19,8 @@ try:
 except NativeUnavailable:  # no C compiler here: the torch path is what runs
     HAVE_NATIVE = False
 needs_native = pytest.mark.skipif(not HAVE_NATIVE, reason="the native kernel cannot be built here")
+HAVE_AMX = HAVE_NATIVE and native._amx_available(native.load_library())
+needs_amx = pytest.mark.skipif(not HAVE_AMX, reason="no AMX-BF16 here (or the kernel is not built for it)")
 
 
 def eager(net, q, p):
@@ -188,12 +190,7 @@ def test_one_configuration_broadcast_to_every_row_is_read_without_a_copy(n):
     assert torch.equal(fast.distance(one, p), fast.distance(rows, p))
 
 
-def _amx_granted() -> bool:
-    return HAVE_NATIVE and native._amx_available(native.load_library())
-
-
-@needs_native
-@pytest.mark.skipif(not _amx_granted(), reason="no AMX-BF16 here (or not built for it)")
+@needs_amx
 @pytest.mark.parametrize("k, gain", [(64, 2.0), (128, 1.5), (96, 2.0)])
 @pytest.mark.parametrize("n", [1, 15, 16, 17, 64, 65, 1000])
 def test_amx_values_match_the_float32_path_and_the_eager_network(k, gain, n, monkeypatch):
@@ -215,27 +212,7 @@ def test_amx_values_match_the_float32_path_and_the_eager_network(k, gain, n, mon
     assert torch.equal(with_amx(q2, p2)[:n], with_amx(q2[:n], p2[:n]))
 
 
-@needs_native
-@pytest.mark.skipif(not _amx_granted(), reason="no AMX-BF16 here (or not built for it)")
-@pytest.mark.parametrize("k, gain, n_joints, n_links", [(64, 2.0, M, L), (128, 1.5, M, L), (64, 2.0, 16, 21)])
-@pytest.mark.parametrize("n", [1, 31, 33, 100])
-def test_amx_jacobians_match_autograd(k, gain, n_joints, n_links, n):
-    from rndf.networks import distance_and_jacobian
-
-    net = rndf(k, gain, n_joints=n_joints, n_links=n_links)
-    q, p = inputs(n, n_joints)
-    with torch.no_grad():
-        want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
-    kernel = NativeForward(net)
-    assert kernel.amx and any(name == "wtb" for *_, name in kernel._amx_parts)
-    d, dq, dp = torch.empty(n, n_links), torch.empty(n, n_links, n_joints), torch.empty(n, n_links, 3)
-    kernel.jacobian(q, p, d, dq, dp, threads=2)
-    assert error(d, want.d) <= 1e-5
-    assert relative(dq, want.dd_dq) <= 1e-4 and relative(dp, want.dd_dp) <= 1e-4
-
-
-@needs_native
-@pytest.mark.skipif(not _amx_granted(), reason="no AMX-BF16 here (or not built for it)")
+@needs_amx
 def test_amx_parts_follow_refreshed_weights():
     net, other = rndf(64, 2.0), rndf(64, 1.0)
     kernel = NativeForward(net)
@@ -255,16 +232,18 @@ def test_empty_batch():
 @pytest.mark.parametrize("k, gain, n_joints, n_links", [(64, 2.0, M, L), (128, 1.5, M, L), (96, 2.0, M, L),
                                                        (64, 2.0, 16, 21), (24, 2.0, 4, 3)])
 @pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
-def test_jacobians_match_autograd(k, gain, n_joints, n_links, n):
+@pytest.mark.parametrize("amx", [False, pytest.param(True, marks=needs_amx)])  # float32 FMAs, bf16 x 6 tiles
+def test_jacobians_match_autograd(k, gain, n_joints, n_links, n, amx):
     from rndf.networks import distance_and_jacobian
 
     net = rndf(k, gain, n_joints=n_joints, n_links=n_links)
     q, p = inputs(n, n_joints)
     with torch.no_grad():
         want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
-    kernel = NativeForward(net)
+    kernel = NativeForward(net, amx=amx)
+    assert kernel.amx == amx and (not amx or any(name == "wtb" for *_, name in kernel._amx_parts))
     d, dq, dp = torch.empty(n, n_links), torch.empty(n, n_links, n_joints), torch.empty(n, n_links, 3)
-    kernel.jacobian(q, p, d, dq, dp)
+    kernel.jacobian(q, p, d, dq, dp, threads=2)
     assert error(d, want.d) <= 1e-5
     assert relative(dq, want.dd_dq) <= 1e-4 and relative(dp, want.dd_dp) <= 1e-4
     only_q = torch.full_like(dq, float("nan"))
