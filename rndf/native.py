@@ -313,20 +313,14 @@ class NativeForward:
         net.n_tail = n_tail
         for i in range(n_tail):
             net.tail[i] = head("tail", f"rest.{2 * i}", i)
-        net.amx = 0
         self._net = net
         # AMX (see rndf_forward.c, "AMX products"): the products wide enough to gain, at
         # least 30 inputs and 32 outputs (a narrower one spends more on splitting its input
         # into bf16 parts than the tile unit saves): W's parts in tile layout for the forward
         # ("wb"), W^T's for the reverse ("wtb"), by layer
         self.amx = (amx_wanted() if amx is None else amx) and _amx_available(self._lib)
-        self._amx_parts: dict[tuple[str, int | None, str], Tensor] = {}
-        if self.amx:
-            net.amx = 1
-            for field, index, _, w, wt, _ in self.layers:
-                for name, matrix in (("wb", w), ("wtb", wt)):
-                    if matrix.shape[1] >= _AMX_MIN_IN and matrix.shape[2] >= _AMX_MIN_OUT:
-                        self._amx_parts[(field, index, name)] = torch.empty(0, dtype=torch.bfloat16)
+        net.amx = int(self.amx)
+        self._amx_parts: dict[tuple[str, int | None, str], Tensor] = {}  # made by _load
         self._load(sd)
 
     def refresh(self, network: RNDF) -> None:
@@ -342,9 +336,11 @@ class NativeForward:
             w[:, :, :n_out] = weight.transpose(1, 2)
             wt[:, :, :n_in] = weight
             b[:, :n_out] = torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes])
-        for (field, index, _, w, wt, _) in self.layers:
+        if not self.amx:
+            return
+        for field, index, _, w, wt, _ in self.layers:  # the bf16 parts of the products wide enough
             for name, matrix in (("wb", w), ("wtb", wt)):
-                if (field, index, name) in self._amx_parts:
+                if matrix.shape[1] >= _AMX_MIN_IN and matrix.shape[2] >= _AMX_MIN_OUT:
                     parts = _amx_tiles(matrix)
                     self._amx_parts[(field, index, name)] = parts  # keeps the memory the struct points into
                     dense = getattr(self._net, field)

@@ -77,15 +77,15 @@ def _array(tensor: tensor_pb2.Tensor, name: str, shape: tuple) -> np.ndarray:
 
 
 def _check_finite(array: np.ndarray, name: str) -> None:
-    if np.isfinite(array).all():
+    finite = np.isfinite(array)
+    if finite.all():
         return
-    bad = ~np.isfinite(array)
-    if bad.any():
-        where = tuple(int(i) for i in np.argwhere(bad)[0])
-        raise InvalidArgument(
-            f"{name}: element {list(where)} is {array[where]}; every value must be finite "
-            f"({int(bad.sum())} of {array.size} are not)"
-        )
+    bad = ~finite
+    where = tuple(int(i) for i in np.argwhere(bad)[0])
+    raise InvalidArgument(
+        f"{name}: element {list(where)} is {array[where]}; every value must be finite "
+        f"({int(bad.sum())} of {array.size} are not)"
+    )
 
 
 def _check_limits(q: np.ndarray, model: ServedModel, name: str) -> None:
