@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from rndf_training.evaluate import (
+    BAND_EDGES_MM,
     DistanceAccumulator,
     EvalConfig,
     distance_metrics,
@@ -101,6 +102,27 @@ def test_batching_does_not_change_the_result():
     for a, b in zip(streamed["per_link"], whole["per_link"]):
         assert a == pytest.approx(b)
     assert streamed["pooled"] == pytest.approx(whole["pooled"])
+
+
+def test_rmse_by_band_of_true_distance():
+    # one link; true distances on both sides of every band edge (mm): a band's edge is its own
+    true_mm = np.array([-50.0, -30.0, -29.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0, 30.0, 60.0, 100.0, 250.0])
+    err_mm = np.arange(1.0, len(true_mm) + 1)
+    true = (true_mm / 1e3)[:, None]
+    bands = distance_metrics(true + (err_mm / 1e3)[:, None], true)["by_band"]
+    assert bands["edges_mm"] == list(BAND_EDGES_MM)
+    assert bands["labels"][0] == "<= -30" and bands["labels"][-1] == "> 100"
+    expected_members = [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9], [10, 11], [12]]
+    link = bands["per_link"][0]
+    assert link["n"] == [len(m) for m in expected_members] == bands["pooled"]["n"]
+    for got, members in zip(link["rmse_mm"], expected_members):
+        assert got == pytest.approx(float(np.sqrt(np.mean(err_mm[members] ** 2))))
+    # a band without samples is None, and pooled is one RMSE over the links' pairs of the band
+    m = distance_metrics(PRED, TRUE)["by_band"]
+    assert m["per_link"][0]["rmse_mm"][0] is None and m["pooled"]["n"][0] == 1  # link 1's -0.03
+    assert m["pooled"]["rmse_mm"][0] == pytest.approx(2.0)
+    close = (np.abs(TRUE) <= 0.1) & (TRUE > 0.03)
+    assert m["pooled"]["rmse_mm"][5] == pytest.approx(_rmse_mm(ERR[close]))
 
 
 def test_a_link_without_close_points_is_none_and_skipped_in_the_mean():
@@ -208,3 +230,7 @@ def test_report_markdown_handles_missing_sections():
     text = report_markdown(results)
     assert "| a | 3 |" in text and "**pooled**" in text and "THE TRAINING SET" in text
     assert "Jacobian" not in text and "Isosurface" not in text
+    # the band table: link a has no sample at d <= -30 mm
+    assert "### RMSE by true distance" in text and "| a | n/a | 2.00 |" in text
+    del results["distance"]["by_band"]  # a report written before the band table
+    assert "RMSE by true distance" not in report_markdown(results)

@@ -12,7 +12,9 @@ What is computed (all distances in metres inside, reported in mm):
    taken to be) and ``pooled`` (one RMSE over every (sample, link) pair of the class).
    The *min over links* (the robot's distance, what a planner checks) gets its own
    accuracy and close RMSE. The ratio worst-link / first-link close RMSE is the
-   project's uniformity target (<= 1.5).
+   project's uniformity target (<= 1.5). The RMSE is also broken down by bands of true
+   distance (``BAND_EDGES_MM``: deep inside, inside, at the surface, near, close, far), to
+   show where a model errs (the surface, a link's interior, or far away).
 2. **Jacobian agreement** dd/dq on a seeded subset of samples: the model's Jacobian
    (:func:`rndf.networks.distance_and_jacobian`) against central finite differences of
    the exact signed distance (float64), per (sample, link) pair with
@@ -38,6 +40,7 @@ import os
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
+from itertools import pairwise
 from pathlib import Path
 from typing import Any, NamedTuple, Protocol
 
@@ -51,6 +54,7 @@ from rndf.robot import RobotDescription
 from rndf_training.dataset import Dataset, DatasetError
 
 __all__ = [
+    "BAND_EDGES_MM",
     "PAPER_TABLE_I",
     "DistanceAccumulator",
     "EvalConfig",
@@ -78,6 +82,9 @@ CLOSE_M = 0.1  # "close": |d_true| <= 100 mm (the paper's split)
 COLLIDE_M = 0.03  # "collided": d < 30 mm (the paper's accuracy)
 RATIO_TARGET = 1.5  # project target: worst-link close RMSE <= 1.5 x the first link's
 STATIC_JACOBIAN = 1e-6  # m/rad: an exact Jacobian below this norm means the link does not move
+# edges (mm) of the bands of true distance that the error is also broken down by: deep inside,
+# inside, at the surface from either side, near, close and far (band i: edges[i-1] < d <= edges[i])
+BAND_EDGES_MM = (-30.0, -10.0, 0.0, 10.0, 30.0, 100.0)
 
 # The paper's Table I (KUKA iiwa, 8 links; FACTS.md section 1), keyed by (arch, K or None).
 # Its test set is not ours: a like-for-like reference, not a pass mark.
@@ -187,6 +194,10 @@ class DistanceAccumulator:
         # min over links
         self.min_n_close, self.min_sq_close = 0, 0.0
         self.min_true_collided, self.min_false_free, self.min_false_collided = 0, 0, 0
+        # squared errors and counts per (band of true distance, link): (len(BAND_EDGES_MM) + 1, L)
+        self.band_edges_m = np.asarray(BAND_EDGES_MM, np.float64) / 1e3
+        self.sq_band = np.zeros((len(BAND_EDGES_MM) + 1, n_links), np.float64)
+        self.n_band = np.zeros((len(BAND_EDGES_MM) + 1, n_links), np.int64)
 
     def update(self, pred: np.ndarray, true: np.ndarray) -> None:
         """pred, true: (N, L) signed distances in metres for the same N samples."""
@@ -206,6 +217,10 @@ class DistanceAccumulator:
         self.n_close += close.sum(0)
         self.n_far += (~close).sum(0)
         self.err_sum += err.sum(0)
+        band = np.digitize(true, self.band_edges_m, right=True)  # (N, L) band index of each pair
+        for i in range(self.n_links):
+            self.sq_band[:, i] += np.bincount(band[:, i], weights=sq[:, i], minlength=len(self.sq_band))
+            self.n_band[:, i] += np.bincount(band[:, i], minlength=len(self.n_band))
         abs_err = np.abs(err)
         self.max_abs = np.fmax(self.max_abs, abs_err.max(0))
         self.max_abs_close = np.fmax(self.max_abs_close, np.where(close, abs_err, 0.0).max(0))
@@ -235,7 +250,10 @@ class DistanceAccumulator:
         max_abs_error_mm: the largest over links;
         min_over_links: the same for min_l d (the robot's distance): n, n_close,
             rmse_close_mm, accuracy, collided_true, false_free, false_collided;
-        close_rmse_ratio: worst-link close RMSE / first-link close RMSE, with the target.
+        close_rmse_ratio: worst-link close RMSE / first-link close RMSE, with the target;
+        by_band: the RMSE in bands of true distance (edges_mm, BAND_EDGES_MM; band i holds
+            edges[i-1] < d <= edges[i], the first and last open): labels, per_link (n and
+            rmse_mm per band) and pooled over links.
         """
         L = self.n_links
         names = list(link_names) if link_names is not None else [f"link_{i}" for i in range(L)]
@@ -307,6 +325,21 @@ class DistanceAccumulator:
             "max_abs_error_mm": _f(np.nanmax(max_abs)) if n and np.isfinite(max_abs).any() else None,
             "min_over_links": min_over_links,
             "close_rmse_ratio": ratio,
+            "by_band": self._band_result(names),
+        }
+
+    def _band_result(self, names: Sequence[str]) -> dict[str, Any]:
+        edges = [float(e) for e in BAND_EDGES_MM]
+        labels = ([f"<= {edges[0]:g}"] + [f"({lo:g}, {hi:g}]" for lo, hi in pairwise(edges)]
+                  + [f"> {edges[-1]:g}"])
+        rmse = _rmse_mm(self.sq_band, self.n_band)  # (bands, L)
+        pooled = _rmse_mm(self.sq_band.sum(1), self.n_band.sum(1))
+        return {
+            "edges_mm": edges,
+            "labels": labels,
+            "per_link": [{"link": name, "n": [int(c) for c in self.n_band[:, i]],
+                          "rmse_mm": [_f(r) for r in rmse[:, i]]} for i, name in enumerate(names)],
+            "pooled": {"n": [int(c) for c in self.n_band.sum(1)], "rmse_mm": [_f(r) for r in pooled]},
         }
 
 
@@ -860,6 +893,15 @@ def report_markdown(results: dict[str, Any]) -> str:
                      f"{ratio['value']:.2f} (target <= {ratio['target']:g}: {verdict})")
     else:
         lines.append("\nWorst / first link close RMSE: n/a (no close points on the first link)")
+    bands = dist.get("by_band")
+    if bands:
+        lines += ["", "### RMSE by true distance (mm)", "",
+                  "| link | " + " | ".join(f"d {b}" for b in bands["labels"]) + " |",
+                  "|---|" + "---|" * len(bands["labels"])]
+        for r in bands["per_link"] + [{"link": "**pooled**", **bands["pooled"]}]:
+            lines.append(f"| {r['link']} | " + " | ".join(_fmt(x) for x in r["rmse_mm"]) + " |")
+        lines.append("\nBands of the true signed distance d (mm, negative inside); "
+                     "the samples per band are in report.json.")
     paper = results.get("paper_table_i")
     if paper:
         lines.append(f"\nThe paper's Table I for this architecture (its own test set): avg RMSE close / far "
