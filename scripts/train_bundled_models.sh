@@ -26,7 +26,7 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
     local resume=()
     [ -f "$out/state.pt" ] && resume=(--resume)
     stage=$((stage + 1))
-    [ $stage = $# ] && version=1.3.0  # the last stage is the bundled 1.3.0
+    [ $stage = $# ] && version=1.4.0  # the last stage is the bundled 1.4.0
     # --patience 1000: a warm restart makes the validation error worse for a while
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
       --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 --patience 1000 \
@@ -38,9 +38,12 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
   "$BIN/rndf-train" eval --model "rndf/models/iiwa-rndf-k$k.safetensors" --data data/iiwa-test \
     --out "docs/models/iiwa-rndf-k$k" --threads "$THREADS" --record
 }
-# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), to 320 and
-# to 450 (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 -> 450, see docs/models/README.md)
-train 64 0 50 70 110 185 320 450
+# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), to 320, to 450
+# (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 -> 450) and to 693 (1.4.0; the bundled
+# run went 450 -> 760 -> 680 -> 720 and stopped at 693 with --epochs 693, to fit a
+# session; see docs/models/README.md)
+train 64 0 50 70 110 185 320 450 693
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
-# 50 (1.1.0), to 92 (1.2.0), then to 160 (1.3.0)
-train 128 85 36 50 92 160
+# 50 (1.1.0), to 92 (1.2.0), to 160 (1.3.0), then to 275 (1.4.0; the bundled run went
+# 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs)
+train 128 85 36 50 92 160 275
