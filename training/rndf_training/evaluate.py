@@ -217,10 +217,12 @@ class DistanceAccumulator:
         self.n_close += close.sum(0)
         self.n_far += (~close).sum(0)
         self.err_sum += err.sum(0)
-        band = np.digitize(true, self.band_edges_m, right=True)  # (N, L) band index of each pair
-        for i in range(self.n_links):
-            self.sq_band[:, i] += np.bincount(band[:, i], weights=sq[:, i], minlength=len(self.sq_band))
-            self.n_band[:, i] += np.bincount(band[:, i], minlength=len(self.n_band))
+        # each (sample, link) pair's cell of the (band, link) table, flattened: band * L + link
+        band = np.digitize(true, self.band_edges_m, right=True)  # (N, L)
+        cell = (band * self.n_links + np.arange(self.n_links)).ravel()
+        shape, size = self.sq_band.shape, self.sq_band.size
+        self.sq_band += np.bincount(cell, weights=sq.ravel(), minlength=size).reshape(shape)
+        self.n_band += np.bincount(cell, minlength=size).reshape(shape)
         abs_err = np.abs(err)
         self.max_abs = np.fmax(self.max_abs, abs_err.max(0))
         self.max_abs_close = np.fmax(self.max_abs_close, np.where(close, abs_err, 0.0).max(0))
