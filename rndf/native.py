@@ -79,7 +79,7 @@ logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
-_ABI_VERSION = 7
+_ABI_VERSION = 8
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
 _VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
@@ -214,8 +214,8 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
                                   ctypes.c_int]
     lib.rndf_jacobian.restype = ctypes.c_int
     lib.rndf_train_gradients.argtypes = [
-        ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long,
-        ctypes.c_void_p, ctypes.POINTER(_Grads), ctypes.POINTER(ctypes.c_double), ctypes.c_int]
+        ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
+        ctypes.c_long, ctypes.c_void_p, ctypes.POINTER(_Grads), ctypes.POINTER(ctypes.c_double), ctypes.c_int]
     lib.rndf_train_gradients.restype = ctypes.c_int
     lib.rndf_amx_enable.restype = ctypes.c_int
     lib.rndf_amx_enable.argtypes = []
@@ -389,15 +389,18 @@ class NativeForward:
             threads))
 
     def train_gradients(self, q: Tensor, p: Tensor, y: Tensor, d: Tensor, grads: list[tuple[Tensor, Tensor]],
-                        threads: int = 1) -> float:
-        """d (B, L) as the values, and the gradient of sum((d - y)^2) / 2 with respect to the
-        weights added into ``grads``: per entry of ``layers``, (dW like its W^T (heads, in,
-        n_pad), db like its b (heads, n_pad)), contiguous float32; returns sum((d - y)^2).
-        q, p, y, d as for ``jacobian`` (y (B, L) targets). See rndf_training.native_step."""
+                        threads: int = 1, weights: Tensor | None = None) -> float:
+        """d (B, L) as the values, and the gradient of sum(w (d - y)^2) / 2 with respect to the
+        network's weights added into ``grads``: per entry of ``layers``, (dW like its W^T (heads,
+        in, n_pad), db like its b (heads, n_pad)), contiguous float32; returns sum(w (d - y)^2).
+        q, p, y, d as for ``jacobian`` (y (B, L) targets); ``weights`` (B, L) the loss weight
+        w of each output, None for all 1. See rndf_training.native_step."""
         q, p = self._inputs(q, p)
         q = q.contiguous()  # the training entry point reads q's rows m floats apart
         _check_output("y", y, (q.shape[0], self.n_links))
         _check_output("d", d, (q.shape[0], self.n_links))
+        if weights is not None:
+            _check_output("weights", weights, (q.shape[0], self.n_links))
         g = _Grads()
         for (field, index, _, w, _, b), (dw, db) in zip(self.layers, grads, strict=True):
             _check_output("dW", dw, tuple(w.shape))
@@ -409,7 +412,8 @@ class NativeForward:
                 getattr(g, field)[index] = entry
         sse = ctypes.c_double(0.0)
         _raise_for(self._lib.rndf_train_gradients(
-            ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), y.data_ptr(), q.shape[0], d.data_ptr(),
+            ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), y.data_ptr(),
+            None if weights is None else weights.data_ptr(), q.shape[0], d.data_ptr(),
             ctypes.byref(g), ctypes.byref(sse), _threads(threads)))
         return sse.value
 

@@ -45,7 +45,7 @@
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 7
+#define RNDF_ABI_VERSION 8
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -837,9 +837,10 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
 }
 
 /* ---------------------------------------------------------------- training gradients
- * The gradient of sum over rows and links of (d - y)^2 / 2 with respect to every weight and
- * bias (the caller scales it to its loss: RMSE's is this over B L RMSE). One cotangent,
- * d - y, goes back through each head's tail; head j's feature takes the sum of those of
+ * The gradient of sum over rows and links of w (d - y)^2 / 2 with respect to every weight and
+ * bias (w: per-output loss weights, 1 where none are given; the caller scales it to its
+ * loss: RMSE's is this over sum(w) RMSE). One cotangent, w (d - y), goes back through each
+ * head's tail; head j's feature takes the sum of those of
  * the outputs j..L-1 (feature passing), the backbone the sum over heads. Each layer's
  * weights take in^T g (g: the cotangent at its pre-activation) and its bias sum_rows g.
  * The layout of a gradient is its weights' (struct rndf_dense: w (heads, n_in, n_pad),
@@ -913,23 +914,25 @@ static void layer_wgrad(const struct rndf_dense *d, const struct rndf_grad *gr, 
 }
 
 /* After forward_block (MODE_TRAIN layout, save = 1) of a block with outputs d (rows, L) and
-   targets y (rows, L): accumulate the weights' gradients into *gr; returns sum (d - y)^2. */
+   targets y (rows, L) and loss weights w (rows, L; NULL: all 1): accumulate the weights'
+   gradients into *gr; returns sum w (d - y)^2. */
 static double train_reverse_block(const struct rndf_net *net, int rows, const float *d, const float *y,
-                                  const struct rndf_grads *gr, float *work, int ld, const struct layout *lay) {
+                                  const float *w, const struct rndf_grads *gr, float *work, int ld, const struct layout *lay) {
     const int m = net->n_joints, k = net->k, n_links = net->n_links;
     const int k_bb = k - 3 * (m + 3), nt = net->n_tail, nb = net->n_backbone, kp = pad(k);
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
     double sse = 0.0;
 
-    /* each head's tail, from the cotangent d - y at its output to the one at H_l (g_h) */
+    /* each head's tail, from the cotangent w (d - y) at its output to the one at H_l (g_h) */
     for (int l = 0; l < n_links; l++) {
         int saved = lay->head_dg + l * lay->per_head;
         float *g = rev[0];
         for (int r = 0; r < rows; r++) {
-            float e = d[(size_t)r * n_links + l] - y[(size_t)r * n_links + l];
-            sse += (double)e * e;
+            size_t at = (size_t)r * n_links + l;
+            float e = d[at] - y[at], we = w ? w[at] * e : e;
+            sse += (double)we * e;
             memset(g + (size_t)r * ld, 0, VW * sizeof(float));
-            g[(size_t)r * ld] = e;
+            g[(size_t)r * ld] = we;
         }
         int cur = 0;
         for (int t = nt - 1; t >= 0; t--, cur ^= 1) {
@@ -1050,9 +1053,9 @@ struct job {
     long n_blocks;
     atomic_long next_block;      /* the next block to take */
     atomic_int status;           /* 0, or the first error */
-    /* MODE_TRAIN: targets (rows, L); each thread sums its blocks' gradients in its own work
+    /* MODE_TRAIN: targets and loss weights (rows, L; w may be NULL); each thread sums its blocks' gradients in its own work
        area, then adds them and its squared errors to these under the lock */
-    const float *y;
+    const float *y, *w;
     const struct rndf_grads *grads;
     double sse;
     pthread_mutex_t lock;
@@ -1160,7 +1163,8 @@ static void run_blocks(struct job *job) {
             reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
                           job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout, amx);
         else if (job->mode == MODE_TRAIN)
-            sse += train_reverse_block(net, br, d, job->y + r0 * n_links, &mine, work, ld, &layout);
+            sse += train_reverse_block(net, br, d, job->y + r0 * n_links, job->w ? job->w + r0 * n_links : NULL,
+                                       &mine, work, ld, &layout);
         taken++;
     }
 #ifdef HAVE_AMX
@@ -1279,14 +1283,16 @@ int rndf_jacobian(const struct rndf_net *net, const float *q, long q_stride, con
     return post(&job, n_threads);
 }
 
-/* Training: d (rows, L) as rndf_forward, and the gradient of sum (d - y)^2 / 2 over rows
-   and links (y: targets (rows, L)) added into *grads (the caller zeroes it; laid out as
-   the weights, see struct rndf_grads); *sse = sum (d - y)^2. Threads and return value as
-   rndf_forward; the sums over threads make the last float bits depend on their number. */
-int rndf_train_gradients(const struct rndf_net *net, const float *q, const float *p, const float *y, long rows,
-                         float *d, const struct rndf_grads *grads, double *sse, int n_threads) {
+/* Training: d (rows, L) as rndf_forward, and the gradient of sum w (d - y)^2 / 2 over rows
+   and links (y: targets (rows, L); w: loss weights (rows, L), or NULL for all 1) added into
+   *grads (the caller zeroes it; laid out as the weights, see struct rndf_grads); *sse =
+   sum w (d - y)^2. Threads and return value as rndf_forward; the sums over threads make
+   the last float bits depend on their number. */
+int rndf_train_gradients(const struct rndf_net *net, const float *q, const float *p, const float *y,
+                         const float *w, long rows, float *d, const struct rndf_grads *grads, double *sse,
+                         int n_threads) {
     struct job job = {.net = net, .q = q, .q_stride = net->n_joints, .p = p, .d = d, .rows = rows, .mode = MODE_TRAIN, .y = y,
-                      .grads = grads, .sse = 0.0};
+                      .w = w, .grads = grads, .sse = 0.0};
     pthread_mutex_init(&job.lock, NULL);
     int status = post(&job, n_threads);
     pthread_mutex_destroy(&job.lock);

@@ -102,3 +102,32 @@ def test_fit_native_on_refuses_what_it_cannot_train(tiny_data, tmp_path, capsys)
     assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / "r"), "--epochs", "1",
                  "--arch", "njsdf", "--native", "on", *FIT]) == 2
     assert "cannot train here" in capsys.readouterr().err
+
+
+def test_close_weight_trains_the_weighted_objective(tiny_data, tmp_path, capsys):
+    """--close-weight: the C kernel and autograd train the same weighted RMSE; the log keeps
+    the plain validation RMSE beside the objective; a resumed run may change the weight and
+    then chooses its best checkpoint by the new objective."""
+    runs = {}
+    for name, native in (("c", "on"), ("torch", "off")):
+        assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / name), "--epochs", "3",
+                     "--k", "32", "--native", native, "--close-weight", "5", *FIT]) == 0
+        runs[name] = _rows(tmp_path / name / "log.csv")
+    objective = {name: [float(r["val_objective_mm"]) for r in rows] for name, rows in runs.items()}
+    assert objective["c"] == pytest.approx(objective["torch"], rel=1e-3)
+    for r in runs["c"]:  # weighted toward the close outputs, whose errors differ from the far ones'
+        assert float(r["val_objective_mm"]) != pytest.approx(float(r["val_rmse_mm"]), rel=1e-4)
+    plain = tmp_path / "plain"
+    assert main(["fit", "--data", str(tiny_data), "--out", str(plain), "--epochs", "2", *FIT]) == 0
+    rows = _rows(plain / "log.csv")
+    assert [r["val_objective_mm"] for r in rows] == [r["val_rmse_mm"] for r in rows]
+    # resume with another weight: allowed; the best is chosen anew, so epoch 3 is saved
+    assert main(["fit", "--data", str(tiny_data), "--out", str(plain), "--epochs", "3", "--resume",
+                 "--close-weight", "5", *FIT]) == 0
+    ckpt = load_checkpoint(plain / "best.safetensors")
+    assert ckpt.training["epochs_done"] == 3 and ckpt.training["config"]["close_weight"] == 5.0
+    assert "close outputs weighted 5" in capsys.readouterr().out
+    for bad in ("0", "-1", "nan"):
+        assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / "bad"), "--epochs", "1",
+                     "--close-weight", bad, *FIT]) == 2
+        assert "close_weight must be a positive number" in capsys.readouterr().err

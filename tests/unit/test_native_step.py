@@ -23,10 +23,12 @@ def targets(n: int, n_links: int = L, seed: int = 2) -> torch.Tensor:
     return torch.rand(n, n_links, generator=torch.Generator().manual_seed(seed)) * 0.4 - 0.1
 
 
-def autograd_loss(net, q, p, y):
-    """The trainer's loss, in float64: RMSE over all samples and links, and its gradients."""
+def autograd_loss(net, q, p, y, w=None):
+    """The trainer's loss, in float64: RMSE over all samples and links (weighted by w (B, L)
+    where given: sqrt(sum w e^2 / sum w)), and its gradients."""
     net64 = _copy(net).double()
-    loss = torch.sqrt(torch.mean((net64(q.double(), p.double()) - y.double()) ** 2))
+    sq_err = (net64(q.double(), p.double()) - y.double()) ** 2
+    loss = torch.sqrt(torch.mean(sq_err) if w is None else (w.double() * sq_err).sum() / w.double().sum())
     grads = torch.autograd.grad(loss, list(net64.parameters()))
     return loss.item(), dict(zip([name for name, _ in net64.named_parameters()], grads, strict=True))
 
@@ -62,6 +64,41 @@ def test_gradients_match_autograd(k, n_joints, n_links, n):
     loss = NativeLoss(net)(q, p, y)
     assert loss.item() == pytest.approx(want_loss, rel=1e-5)
     check_gradients(net, want)
+
+
+@pytest.mark.parametrize("n, threads", [(1, 1), (33, 1), (100, 1), (1000, 3)])
+def test_weighted_gradients_match_autograd(n, threads):
+    """--close-weight's loss: the kernel's cotangent w (d - y) and sum(w) scaling."""
+    from rndf_training.native_step import NativeLoss
+    from rndf_training.train import loss_weights
+
+    net = rndf(64, 2.0).train()
+    q, p = inputs(n)
+    y = targets(n)  # -0.1 .. 0.3 m: close and far outputs both
+    w = loss_weights(y, 4.0)
+    assert set(w.unique().tolist()) <= {1.0, 4.0}
+    want_loss, want = autograd_loss(net, q, p, y, w)
+    loss = NativeLoss(net, threads=threads)(q, p, y, w)
+    assert loss.item() == pytest.approx(want_loss, rel=1e-5)
+    check_gradients(net, want)
+
+
+def test_weights_equal_repeated_samples():
+    """An integer weight on every output of a row is the row repeated that many times."""
+    from rndf_training.native_step import NativeLoss
+
+    net = rndf(32, 2.0).train()
+    q, p = inputs(40)
+    y = targets(40)
+    repeats = torch.arange(40) % 3 + 1
+    w = repeats[:, None].float().expand(-1, L).contiguous()
+    weighted = NativeLoss(net)(q, p, y, w).item()
+    weighted_grads = [param.grad.clone() for param in net.parameters()]
+    repeated = NativeLoss(net)(q.repeat_interleave(repeats, 0), p.repeat_interleave(repeats, 0),
+                               y.repeat_interleave(repeats, 0)).item()
+    assert weighted == pytest.approx(repeated, rel=1e-5)
+    for a, param in zip(weighted_grads, net.parameters(), strict=True):
+        assert (a - param.grad).norm().item() <= 1e-5 * max(param.grad.norm().item(), 1e-12)
 
 
 @pytest.mark.parametrize("threads", [2, 3, 8])
@@ -106,3 +143,7 @@ def test_bad_batches_are_refused():
         step(q, p, targets(9))
     with pytest.raises(ValueError, match="float32"):
         step(q.double(), p.double(), targets(10))
+    with pytest.raises(ValueError, match="weights must be"):
+        step(q, p, targets(10), torch.ones(9, L))
+    with pytest.raises(ValueError, match="positive sum"):
+        step(q, p, targets(10), torch.zeros(10, L))

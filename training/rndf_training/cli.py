@@ -106,14 +106,17 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     config = TrainConfig(
         arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
-        weight_decay=args.weight_decay, epoch_samples=args.epoch_samples,
+        weight_decay=args.weight_decay, close_weight=args.close_weight, epoch_samples=args.epoch_samples,
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
         model_id=args.model_id or "", model_version=args.model_version, compile=args.compile,
         native=args.native,
     )
     summary = fit(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
-    print(f"{summary['model_id']}: best validation RMSE {summary['best_val_rmse_mm']:.3f} mm at epoch "
+    objective = "RMSE"
+    if config.close_weight != 1.0:
+        objective += f" (close outputs weighted {config.close_weight:g})"
+    print(f"{summary['model_id']}: best validation {objective} {summary['best_val_rmse_mm']:.3f} mm at epoch "
           f"{summary['best_epoch']} of {summary['epochs_done']} ({summary['stop_reason']}); "
           f"{summary['train_seconds'] / 60:.1f} min on {summary['hardware']}")
     print(f"checkpoint: {args.out}/best.safetensors")
@@ -215,6 +218,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--final-lr-ratio", type=float, default=0.01)
     fit.add_argument("--warmup-steps", type=int, default=500)
     fit.add_argument("--weight-decay", type=float, default=0.0)
+    fit.add_argument("--close-weight", type=float, default=1.0, metavar="W",
+                     help="loss weight of the outputs whose true distance is within 100 mm (the others: "
+                          "1); 1 is the paper's plain RMSE (default). May change on --resume")
     fit.add_argument("--epoch-samples", type=int, default=0,
                      help="samples per epoch (default: the whole training split)")
     fit.add_argument("--val-fraction", type=float, default=0.02)

@@ -2,12 +2,14 @@
 
     step = NativeLoss(network, threads=1)
     loss = step(q, p, y)        # sets every parameter's .grad, as loss.backward() would
+    loss = step(q, p, y, w)     # the weighted RMSE sqrt(sum w (d - y)^2 / sum w)
     optimizer.step()
 
 ``rndf.native``'s ``train_gradients`` runs one forward pass keeping every layer's input and
-GELU derivative and one reverse pass with the single cotangent d - y, per block of 32 rows
-in cache, accumulating the weights' gradients; this module scales them to the RMSE loss
-(d RMSE / d theta = sum (d - y) dd/dtheta / (B L RMSE)) and moves them from the kernel's
+GELU derivative and one reverse pass with the single cotangent w (d - y), per block of 32
+rows in cache, accumulating the weights' gradients; this module scales them to the RMSE
+loss (d RMSE / d theta = sum w (d - y) dd/dtheta / (sum(w) RMSE); sum(w) = B L unweighted)
+and moves them from the kernel's
 padded layouts into the parameters' ``.grad``. The kernel's weights are refreshed from the
 network before every call, so the optimiser can be any torch optimiser on the network's
 parameters. Its gradients equal autograd's to float32 rounding (tests/unit/test_native_step.py).
@@ -40,9 +42,10 @@ class NativeLoss:
         self._params = [[(params[f"{prefix}.weight"], params[f"{prefix}.bias"]) for prefix in prefixes]
                         for _, _, prefixes, *_ in self.kernel.layers]
 
-    def __call__(self, q: Tensor, p: Tensor, y: Tensor) -> Tensor:
-        """q (B, m), p (B, 3), y (B, L) float32 CPU -> the RMSE (a 0-d tensor, no graph);
-        every parameter's ``.grad`` is set to its gradient."""
+    def __call__(self, q: Tensor, p: Tensor, y: Tensor, weights: Tensor | None = None) -> Tensor:
+        """q (B, m), p (B, 3), y (B, L) float32 CPU, optional loss weights (B, L) -> the RMSE,
+        weighted where weights are given (a 0-d tensor, no graph); every parameter's ``.grad``
+        is set to its gradient."""
         if q.shape[0] == 0:
             raise ValueError("a training batch needs at least one sample")
         self.kernel.refresh(self.network)
@@ -50,17 +53,21 @@ class NativeLoss:
             dw.zero_()
             db.zero_()
         d = torch.empty_like(y)
-        sse = self.kernel.train_gradients(q, p, y, d, self._buffers, self.threads)
-        count = y.numel()
+        if weights is not None:
+            weights = weights.contiguous()
+        sse = self.kernel.train_gradients(q, p, y, d, self._buffers, self.threads, weights)
+        count = y.numel() if weights is None else float(weights.sum(dtype=torch.float64))
+        if not count > 0:
+            raise ValueError("the loss weights must have a positive sum")
         rmse = math.sqrt(sse / count)
         scale = 1.0 / (count * rmse) if rmse > 0 else 0.0
         with torch.no_grad():
             for (dw, db), copies in zip(self._buffers, self._params, strict=True):
                 n_out = copies[0][0].shape[0]
                 # dW (heads, in, n_pad) -> (heads, out, in); the padded columns are not gradients
-                weights = (dw[:, :, :n_out].transpose(1, 2) * scale).unbind(0)
-                biases = (db[:, :n_out] * scale).unbind(0)
-                for (weight, bias), gw, gb in zip(copies, weights, biases, strict=True):
+                weight_grads = (dw[:, :, :n_out].transpose(1, 2) * scale).unbind(0)
+                bias_grads = (db[:, :n_out] * scale).unbind(0)
+                for (weight, bias), gw, gb in zip(copies, weight_grads, bias_grads, strict=True):
                     _set_grad(weight, gw)
                     _set_grad(bias, gb)
         return torch.tensor(rmse, dtype=torch.float32)

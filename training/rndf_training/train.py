@@ -2,6 +2,13 @@
 
     rndf-train fit --data data/iiwa-train --arch rndf --k 64 --out runs/iiwa-rndf-k64
 
+The loss is the paper's RMSE over every (sample, link) output. ``--close-weight W`` makes it
+a weighted RMSE, sqrt(sum w e^2 / sum w), with w = W for the outputs whose true distance is
+within 100 mm (the "close" points of the paper's table) and 1 for the others: most of a
+link's outputs are far from it (about 80 % here), so the plain RMSE spends most of its
+gradient where the errors are smallest. The validation RMSE in the log stays unweighted;
+the best checkpoint is chosen by the weighted one (the objective, ``val_objective_mm``).
+
 Validation runs every epoch on configurations held out from training (so the
 validation q were never seen); the best model by validation RMSE is kept as
 ``OUT/best.safetensors`` (a full checkpoint), the full training state as
@@ -50,6 +57,7 @@ class TrainConfig:
     final_lr_ratio: float = 0.01
     warmup_steps: int = 500  # linear warm-up from 0
     weight_decay: float = 0.0
+    close_weight: float = 1.0  # loss weight of outputs with |d| <= 100 mm (others 1); 1 = plain RMSE
     epoch_samples: int = 0  # samples per epoch; 0 = the whole training split
     val_fraction: float = 0.02  # of configurations, held out for validation
     val_max_samples: int = 400_000  # cap on validation samples per evaluation
@@ -113,10 +121,19 @@ class TrainingData:
         return self.q[index // self.P], self.points[index], self.sdf[index]
 
 
+def loss_weights(d: torch.Tensor, close_weight: float) -> torch.Tensor | None:
+    """The loss weight of each output, d (B, L) true distances -> (B, L): close_weight where
+    |d| <= 100 mm, 1 elsewhere; None where close_weight is 1 (the plain RMSE)."""
+    if close_weight == 1.0:
+        return None
+    return torch.where(d.abs() <= CLOSE_M, close_weight, 1.0).to(d.dtype)
+
+
 @torch.no_grad()
 def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Tensor,
-                  batch_size: int = 16384) -> dict:
-    """RMSE (mm) over all links, close (|d| <= 100 mm) and far points, and per link."""
+                  batch_size: int = 16384, close_weight: float = 1.0) -> dict:
+    """RMSE (mm) over all links, close (|d| <= 100 mm) and far points, and per link; and the
+    training objective, the RMSE weighted by close_weight on the close outputs."""
     was_training = network.training
     network.eval()
     L = data.sdf.shape[1]
@@ -133,8 +150,12 @@ def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Ten
     n = len(index)
     n_far = n - n_close
     per_link = torch.sqrt(sq_sum / n) * 1e3
+    rmse_mm = float(torch.sqrt(sq_sum.sum() / (n * L)) * 1e3)
+    weighted = close_weight * sq_close.sum() + (sq_sum - sq_close).sum()
+    weight_total = close_weight * n_close.sum() + n_far.sum()
     return {
-        "rmse_mm": float(torch.sqrt(sq_sum.sum() / (n * L)) * 1e3),
+        "objective_mm": rmse_mm if close_weight == 1.0 else float(torch.sqrt(weighted / weight_total) * 1e3),
+        "rmse_mm": rmse_mm,
         "rmse_close_mm": float(torch.sqrt(sq_close.sum() / n_close.sum().clamp(min=1)) * 1e3),
         "rmse_far_mm": float(torch.sqrt((sq_sum - sq_close).sum() / n_far.sum().clamp(min=1)) * 1e3),
         "per_link_rmse_mm": [float(x) for x in per_link],
@@ -173,6 +194,8 @@ def fit(
                          "or choose another --out")
     if resume and not state_path.exists():
         raise ValueError(f"--resume: {state_path} does not exist")
+    if not (config.close_weight > 0 and math.isfinite(config.close_weight)):
+        raise ValueError(f"close_weight must be a positive number, got {config.close_weight}")
     if config.threads:
         torch.set_num_threads(config.threads)
     device = select_device(config.device)
@@ -210,13 +233,13 @@ def fit(
     epoch, best_rmse, best_epoch, train_seconds = 0, math.inf, -1, 0.0
     if resume:
         state = torch.load(state_path, map_location=device, weights_only=False)
-        if state["config"] != config.to_dict():
-            changed = sorted(k for k, v in config.to_dict().items() if state["config"].get(k) != v)
-            allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
-                       "model_version"}
-            if set(changed) - allowed:
-                raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
-                                 "may change")
+        saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
+        changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
+        allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
+                   "model_version", "close_weight"}
+        if set(changed) - allowed:
+            raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
+                             "may change")
         trained_on = state.get("dataset_sha256")
         if trained_on is not None and trained_on != dataset.manifest_sha256:
             raise ValueError(f"--resume: {data_dir} is not the dataset this run was trained on "
@@ -232,6 +255,10 @@ def fit(
         epoch, best_rmse, best_epoch = state["epoch"], state["best_rmse"], state["best_epoch"]
         history, train_seconds = state["history"], state["train_seconds"]
         logger.info("resumed %s at epoch %d (best %.3f mm)", out, epoch, best_rmse)
+        if "close_weight" in changed:  # another objective: its best starts afresh
+            logger.info("close weight %g -> %g: the best checkpoint is chosen anew",
+                        saved["close_weight"], config.close_weight)
+            best_rmse, best_epoch = math.inf, -1
     out.mkdir(parents=True, exist_ok=True)
 
     model_id = config.model_id or (f"{robot.name}-{config.arch}"
@@ -247,8 +274,11 @@ def fit(
     writer = _tensorboard(out / "tb")
     log_path = out / "log.csv"
     fields = ["epoch", "lr", "train_rmse_mm", "val_rmse_mm", "val_rmse_close_mm", "val_rmse_far_mm",
-              "seconds", "samples_per_s"]
-    if not log_path.exists():
+              "val_objective_mm", "seconds", "samples_per_s"]
+    if log_path.exists():  # a resumed run keeps its log's columns (older logs have fewer)
+        with open(log_path, newline="") as f:
+            fields = next(csv.reader(f), None) or fields
+    else:
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
 
@@ -275,11 +305,13 @@ def fit(
                    disable=not progress, leave=False, unit="step")
         for step in bar:
             q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
+            weights = loss_weights(d, config.close_weight)  # (B, L) or None
             if native_loss is not None:
-                mse = native_loss(q, p, d) ** 2  # sets the gradients of the RMSE
+                mse = native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
             else:
-                mse = torch.mean((train_forward(q, p) - d) ** 2)
-                loss = torch.sqrt(mse)  # RMSE, the paper's loss
+                sq_err = (train_forward(q, p) - d) ** 2
+                mse = torch.mean(sq_err) if weights is None else (weights * sq_err).sum() / weights.sum()
+                loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close-weight)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
             optimizer.step()
@@ -291,7 +323,7 @@ def fit(
         seconds = time.perf_counter() - t0
         train_seconds += seconds
         epoch += 1
-        val = evaluate_rmse(network, data, val_index)
+        val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight)
         row = {
             "epoch": epoch,
             "lr": scheduler.get_last_lr()[0],
@@ -299,6 +331,7 @@ def fit(
             "val_rmse_mm": val["rmse_mm"],
             "val_rmse_close_mm": val["rmse_close_mm"],
             "val_rmse_far_mm": val["rmse_far_mm"],
+            "val_objective_mm": val["objective_mm"],
             "seconds": seconds,
             "samples_per_s": n_seen / seconds,
         }
@@ -313,9 +346,9 @@ def fit(
             print(f"epoch {epoch}: train {row['train_rmse_mm']:.3f} mm, val {val['rmse_mm']:.3f} mm "
                   f"(close {val['rmse_close_mm']:.3f}, far {val['rmse_far_mm']:.3f}), "
                   f"{row['samples_per_s']:,.0f} samples/s", flush=True)
-        improved = val["rmse_mm"] < best_rmse
+        improved = val["objective_mm"] < best_rmse
         if improved:
-            best_rmse, best_epoch = val["rmse_mm"], epoch
+            best_rmse, best_epoch = val["objective_mm"], epoch
         training_record = {
             "config": config.to_dict(),
             "epochs_done": epoch,
