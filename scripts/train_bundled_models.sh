@@ -17,21 +17,23 @@ THREADS=${THREADS:-1}
 "$BIN/rndf-train" data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
 "$BIN/rndf-train" data --robot iiwa --configs 1000 --seed 1 --out data/iiwa-test
 
-train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each stage resumed
-  #          from the last with --epochs re-stretched (a warm restart), as the bundled runs were
+train() {  # train K MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine schedule per stage, each
+  #          stage resumed from the last with --epochs re-stretched (a warm restart), as the
+  #          bundled runs were; CLOSE_WEIGHT is the stage's --close-weight (default 1)
   local k=$1 minutes=$2 out=runs/iiwa-rndf-k$1
   shift 2
   local version=1.0.0 stage=0
-  for epochs in "$@"; do
-    local resume=()
+  for entry in "$@"; do
+    local epochs=${entry%%:*} weight=1 resume=()
+    [ "$entry" != "$epochs" ] && weight=${entry#*:}
     [ -f "$out/state.pt" ] && resume=(--resume)
     stage=$((stage + 1))
-    [ $stage = $# ] && version=1.4.0  # the last stage is the bundled 1.4.0
+    [ $stage = $# ] && version=1.5.0  # the last stage is the bundled 1.5.0
     # --patience 1000: a warm restart makes the validation error worse for a while
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
       --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 --patience 1000 \
       --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" --model-version "$version" \
-      --max-minutes "$minutes" "${resume[@]}"
+      --close-weight "$weight" --max-minutes "$minutes" "${resume[@]}"
     minutes=0
   done
   cp "$out/best.safetensors" "rndf/models/iiwa-rndf-k$k.safetensors"
@@ -41,9 +43,11 @@ train() {  # train K MAX_MINUTES EPOCHS... : one cosine schedule per stage, each
 # K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), to 320, to 450
 # (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 -> 450) and to 693 (1.4.0; the bundled
 # run went 450 -> 760 -> 680 -> 720 and stopped at 693 with --epochs 693, to fit a
-# session; see docs/models/README.md)
-train 64 0 50 70 110 185 320 450 693
+# session; see docs/models/README.md), then with the close outputs weighted 4 to 710 (the
+# bundled run: 17 epochs of a stage to 740, the close-weight experiment) and to 935 (1.5.0)
+train 64 0 50 70 110 185 320 450 693 710:4 935:4
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
 # 50 (1.1.0), to 92 (1.2.0), to 160 (1.3.0), then to 275 (1.4.0; the bundled run went
-# 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs)
-train 128 85 36 50 92 160 275
+# 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs), then with the close
+# outputs weighted 4 to 372 (1.5.0)
+train 128 85 36 50 92 160 275 372:4
