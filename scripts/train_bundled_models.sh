@@ -44,9 +44,9 @@ train() {  # train K MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine schedule 
 # (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 -> 450) and to 693 (1.4.0; the bundled
 # run went 450 -> 760 -> 680 -> 720 and stopped at 693 with --epochs 693, to fit a
 # session; see docs/models/README.md), then with the close outputs weighted 4 to 710 (the
-# bundled run: 17 epochs of a stage to 740, the close-weight experiment) and to 918 (1.5.0;
-# the bundled run went 710 -> 935, re-stretched to 918 after epoch 733)
-train 64 0 50 70 110 185 320 450 693 710:4 918:4
+# bundled run: 17 epochs of a stage to 740, the close-weight experiment) and to 890 (1.5.0;
+# the bundled run went 710 -> 935, re-stretched to 918 after epoch 733 and to 890 after 749)
+train 64 0 50 70 110 185 320 450 693 710:4 890:4
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
 # 50 (1.1.0), to 92 (1.2.0), to 160 (1.3.0), then to 275 (1.4.0; the bundled run went
 # 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs), then with the close
