@@ -917,7 +917,8 @@ static void layer_wgrad(const struct rndf_dense *d, const struct rndf_grad *gr, 
    targets y (rows, L) and loss weights w (rows, L; NULL: all 1): accumulate the weights'
    gradients into *gr; returns sum w (d - y)^2. */
 static double train_reverse_block(const struct rndf_net *net, int rows, const float *d, const float *y,
-                                  const float *w, const struct rndf_grads *gr, float *work, int ld, const struct layout *lay) {
+                                  const float *w, const struct rndf_grads *gr, float *work, int ld,
+                                  const struct layout *lay) {
     const int m = net->n_joints, k = net->k, n_links = net->n_links;
     const int k_bb = k - 3 * (m + 3), nt = net->n_tail, nb = net->n_backbone, kp = pad(k);
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
@@ -1053,8 +1054,9 @@ struct job {
     long n_blocks;
     atomic_long next_block;      /* the next block to take */
     atomic_int status;           /* 0, or the first error */
-    /* MODE_TRAIN: targets and loss weights (rows, L; w may be NULL); each thread sums its blocks' gradients in its own work
-       area, then adds them and its squared errors to these under the lock */
+    /* MODE_TRAIN: targets and loss weights (rows, L; w may be NULL); each thread sums its
+       blocks' gradients in its own work area, then adds them and its weighted squared errors
+       to these under the lock */
     const float *y, *w;
     const struct rndf_grads *grads;
     double sse;

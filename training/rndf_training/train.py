@@ -150,14 +150,18 @@ def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Ten
     n = len(index)
     n_far = n - n_close
     per_link = torch.sqrt(sq_sum / n) * 1e3
+    close_sq, far_sq = sq_close.sum(), (sq_sum - sq_close).sum()
     rmse_mm = float(torch.sqrt(sq_sum.sum() / (n * L)) * 1e3)
-    weighted = close_weight * sq_close.sum() + (sq_sum - sq_close).sum()
-    weight_total = close_weight * n_close.sum() + n_far.sum()
+    if close_weight == 1.0:
+        objective_mm = rmse_mm
+    else:
+        weight_total = close_weight * n_close.sum() + n_far.sum()
+        objective_mm = float(torch.sqrt((close_weight * close_sq + far_sq) / weight_total) * 1e3)
     return {
-        "objective_mm": rmse_mm if close_weight == 1.0 else float(torch.sqrt(weighted / weight_total) * 1e3),
+        "objective_mm": objective_mm,
         "rmse_mm": rmse_mm,
-        "rmse_close_mm": float(torch.sqrt(sq_close.sum() / n_close.sum().clamp(min=1)) * 1e3),
-        "rmse_far_mm": float(torch.sqrt((sq_sum - sq_close).sum() / n_far.sum().clamp(min=1)) * 1e3),
+        "rmse_close_mm": float(torch.sqrt(close_sq / n_close.sum().clamp(min=1)) * 1e3),
+        "rmse_far_mm": float(torch.sqrt(far_sq / n_far.sum().clamp(min=1)) * 1e3),
         "per_link_rmse_mm": [float(x) for x in per_link],
     }
 
