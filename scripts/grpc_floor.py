@@ -44,7 +44,7 @@ def cloud_response(points: int) -> rndf_service_pb2.DistanceResponse:
     if not points:
         return rndf_service_pb2.DistanceResponse()
     return rndf_service_pb2.DistanceResponse(
-        model_id="iiwa-rndf-k64", model_version="1.5.0", distance=encode(np.zeros((1, points, 8), np.float32))
+        model_id="iiwa-rndf-k64", model_version="1.6.0", distance=encode(np.zeros((1, points, 8), np.float32))
     )
 
 

@@ -17,18 +17,19 @@ THREADS=${THREADS:-1}
 "$BIN/rndf-train" data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
 "$BIN/rndf-train" data --robot iiwa --configs 1000 --seed 1 --out data/iiwa-test
 
-train() {  # train K MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine schedule per stage, each
-  #          stage resumed from the last with --epochs re-stretched (a warm restart), as the
-  #          bundled runs were; CLOSE_WEIGHT is the stage's --close-weight (default 1)
-  local k=$1 minutes=$2 out=runs/iiwa-rndf-k$1
-  shift 2
+train() {  # train K VERSION MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine schedule per
+  #          stage, each stage resumed from the last with --epochs re-stretched (a warm
+  #          restart), as the bundled runs were; CLOSE_WEIGHT is the stage's --close-weight
+  #          (default 1); the last stage writes the bundled VERSION
+  local k=$1 bundled_version=$2 minutes=$3 out=runs/iiwa-rndf-k$1
+  shift 3
   local version=1.0.0 stage=0
   for entry in "$@"; do
     local epochs=${entry%%:*} weight=1 resume=()
     [ "$entry" != "$epochs" ] && weight=${entry#*:}
     [ -f "$out/state.pt" ] && resume=(--resume)
     stage=$((stage + 1))
-    [ $stage = $# ] && version=1.5.0  # the last stage is the bundled 1.5.0
+    [ $stage = $# ] && version=$bundled_version
     # --patience 1000: a warm restart makes the validation error worse for a while
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
       --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 --patience 1000 \
@@ -46,10 +47,11 @@ train() {  # train K MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine schedule 
 # session; see docs/models/README.md), then with the close outputs weighted 4 to 710 (the
 # bundled run: 17 epochs of a stage to 740, the close-weight experiment) and to 890 (1.5.0;
 # the bundled run went 710 -> 935, re-stretched to 918 after epoch 733 and to 890 after 749)
-train 64 0 50 70 110 185 320 450 693 710:4 890:4
+# and to 1205 (1.6.0; the bundled run went 890 -> 1230, re-stretched to 1205 after 1121)
+train 64 1.6.0 0 50 70 110 185 320 450 693 710:4 890:4 1205:4
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
 # 50 (1.1.0), to 92 (1.2.0), to 160 (1.3.0), then to 275 (1.4.0; the bundled run went
 # 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs), then with the close
 # outputs weighted 4 to 364 (1.5.0; the bundled run went 275 -> 372, re-stretched to 364
 # after epoch 285)
-train 128 85 36 50 92 160 275 364:4
+train 128 1.5.0 85 36 50 92 160 275 364:4
