@@ -53,5 +53,6 @@ train 64 1.6.0 0 50 70 110 185 320 450 693 710:4 890:4 1205:4
 # 50 (1.1.0), to 92 (1.2.0), to 160 (1.3.0), then to 275 (1.4.0; the bundled run went
 # 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs), then with the close
 # outputs weighted 4 to 364 (1.5.0; the bundled run went 275 -> 372, re-stretched to 364
-# after epoch 285)
-train 128 1.5.0 85 36 50 92 160 275 364:4
+# after epoch 285) and to 400 (1.6.0; the bundled run was stopped by its time budget, as
+# --max-minutes 523, after epoch 396)
+train 128 1.6.0 85 36 50 92 160 275 364:4 400:4
