@@ -131,3 +131,23 @@ def test_close_weight_trains_the_weighted_objective(tiny_data, tmp_path, capsys)
         assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / "bad"), "--epochs", "1",
                      "--close-weight", bad, *FIT]) == 2
         assert "close_weight must be a positive number" in capsys.readouterr().err
+
+
+def test_time_budgets_stop_resumably(tiny_data, tmp_path):
+    """--max-minutes counts training time over every resumed part, --run-minutes this run's."""
+    run = tmp_path / "run"
+    fit = ["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "4", *FIT]
+
+    def epochs_and_reason():
+        summary = json.loads((run / "summary.json").read_text())
+        return [int(r["epoch"]) for r in _rows(run / "log.csv")], summary["stop_reason"]
+
+    # Any epoch takes longer than a microsecond: each budget allows exactly one more epoch.
+    assert main([*fit, "--max-minutes", "1e-8"]) == 0
+    assert epochs_and_reason() == ([1], "time budget")
+    assert main([*fit, "--resume", "--max-minutes", "1e-8"]) == 0  # the total is spent already
+    assert epochs_and_reason() == ([1], "time budget")
+    assert main([*fit, "--resume", "--run-minutes", "1e-8"]) == 0
+    assert epochs_and_reason() == ([1, 2], "time budget of this run")
+    assert main([*fit, "--resume"]) == 0
+    assert epochs_and_reason() == ([1, 2, 3, 4], "epochs")

@@ -109,6 +109,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         weight_decay=args.weight_decay, close_weight=args.close_weight, epoch_samples=args.epoch_samples,
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
+        run_minutes=args.run_minutes,
         model_id=args.model_id or "", model_version=args.model_version, compile=args.compile,
         native=args.native,
     )
@@ -229,7 +230,11 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     fit.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     fit.add_argument("--max-minutes", type=float, default=0.0,
-                     help="stop after this much training; continue later with --resume")
+                     help="stop once the run's training time, summed over every resumed part, "
+                          "reaches this; continue later with --resume (0: no limit)")
+    fit.add_argument("--run-minutes", type=float, default=0.0,
+                     help="stop after this much training in this invocation (for a session's "
+                          "share); continue later with --resume (0: no limit)")
     fit.add_argument("--model-id", default=None, help="default: ROBOT-ARCH[-kK]")
     fit.add_argument("--model-version", default="1.0.0")
     fit.add_argument("--compile", action="store_true", help="torch.compile the training forward")

@@ -65,7 +65,8 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     threads: int = 0  # torch CPU threads; 0 = torch's default
-    max_minutes: float = 0.0  # stop (resumably) after this much training time; 0 = no limit
+    max_minutes: float = 0.0  # stop (resumably) after this much training time in all runs; 0 = no limit
+    run_minutes: float = 0.0  # stop (resumably) after this much training time in this run; 0 = no limit
     compile: bool = False  # torch.compile the training forward (about 1.3x on CPU here)
     # RNDF on the CPU: loss and gradients by the C kernel (rndf_training.native_step); "auto"
     # where it builds, "on" fails where it does not, "off" is torch's autograd
@@ -240,7 +241,7 @@ def fit(
         saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
         changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
         allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
-                   "model_version", "close_weight"}
+                   "model_version", "close_weight", "run_minutes"}
         if set(changed) - allowed:
             raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                              "may change")
@@ -293,11 +294,15 @@ def fit(
     native_loss = _native_loss(network, device, config)
     gradients = "rndf C kernel" if native_loss is not None else "torch autograd"  # for the reports
     started = time.perf_counter()
+    seconds_before_this_run = train_seconds
     stop_reason = "epochs"
     network.train()
     while epoch < config.epochs:
         if config.max_minutes and train_seconds >= 60 * config.max_minutes:
             stop_reason = "time budget"
+            break
+        if config.run_minutes and train_seconds - seconds_before_this_run >= 60 * config.run_minutes:
+            stop_reason = "time budget of this run"
             break
         if epoch - best_epoch > config.patience and best_epoch >= 0:
             stop_reason = "early stop"
