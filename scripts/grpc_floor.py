@@ -43,6 +43,8 @@ def cloud_request(points: int) -> rndf_service_pb2.DistanceRequest:
 def cloud_response(points: int) -> rndf_service_pb2.DistanceResponse:
     if not points:
         return rndf_service_pb2.DistanceResponse()
+    # The id and version only give the message a real reply's size: they need not follow the
+    # bundled models' versions.
     return rndf_service_pb2.DistanceResponse(
         model_id="iiwa-rndf-k64", model_version="1.6.0", distance=encode(np.zeros((1, points, 8), np.float32))
     )
