@@ -20,8 +20,8 @@ import torch
 
 from rndf.checkpoint import load_checkpoint
 from rndf.fast import fast_evaluator
-from rndf.robot import RobotDescription
 from rndf_training.dataset import Dataset
+from rndf_training.evaluate import CLOSE_M, check_dataset_matches, load_robot_for
 
 LINK = 6
 RECESS_RADIUS_M = 0.025
@@ -44,23 +44,27 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
-    arrays = Dataset(args.data).load(("q", "points", "sdf"))
+    dataset = Dataset(args.data)
+    checkpoints = [load_checkpoint(path, expect_robot="iiwa") for path in args.models]
+    for checkpoint in checkpoints:  # the labels must be of the models' robot
+        check_dataset_matches(checkpoint, dataset)
+    arrays = dataset.load(("q", "points", "sdf"))
     q, points, sdf = arrays["q"], arrays["points"], arrays["sdf"]  # (C, 7), (C, N, 3), (C, N, L)
     n_points = points.shape[1]
-    pose = RobotDescription.load("iiwa").forward_kinematics(q.astype(np.float64)).numpy()[:, LINK]
+    robot = load_robot_for(checkpoints[0], dataset)
+    pose = robot.forward_kinematics(q.astype(np.float64)).numpy()[:, LINK]
     rotation, origin = pose[:, :3, :3], pose[:, :3, 3]  # (C, 3, 3), (C, 3)
     # each point in link 6's frame, R^T (p - t): (C, N, 3) -> (C * N, 3)
     local = np.einsum("cji,cnj->cni", rotation, points - origin[:, None, :]).reshape(-1, 3)
     axis_y = local[:, 1]
     radius = np.hypot(local[:, 0], local[:, 2])
     true = sdf.reshape(-1, sdf.shape[-1])[:, LINK]
-    close = np.abs(true) <= 0.1
+    close = np.abs(true) <= CLOSE_M
     recess = close & (radius <= RECESS_RADIUS_M) & (axis_y >= RECESS_Y_M[0]) & (axis_y <= RECESS_Y_M[1])
     q_rows = torch.from_numpy(np.repeat(q, n_points, axis=0))  # (C * N, 7)
     p_rows = torch.from_numpy(points.reshape(-1, 3))
 
-    for path in args.models:
-        checkpoint = load_checkpoint(path)
+    for checkpoint in checkpoints:
         with torch.no_grad():
             predicted = fast_evaluator(checkpoint.network, workers=1).distance(q_rows, p_rows).numpy()
         error_mm = (predicted[:, LINK] - true) * 1e3
