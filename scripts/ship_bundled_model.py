@@ -34,6 +34,17 @@ from rndf.checkpoint import CheckpointError, load_checkpoint
 from rndf_training.cli import main as rndf_train
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def _from_root(relative: str) -> Path:
+    """ROOT / relative, written relative to the working directory when under it, so that the
+    reports record the repository's paths (``rndf/models/...``), not this machine's."""
+    path = ROOT / relative
+    try:
+        return path.relative_to(Path.cwd())
+    except ValueError:
+        return path
+
 STATE_FILES = ("log.csv", "state.pt", "summary.json")
 
 
@@ -95,6 +106,7 @@ def figures(report: dict) -> dict:
         "min_link_accuracy": min(link["accuracy"] for link in per_link),
         "pooled_close_mm": distance["pooled"]["rmse_close_mm"],
         "pooled_far_mm": distance["pooled"]["rmse_far_mm"],
+        "pooled_mae_mm": distance["pooled"].get("mae_mm"),  # reports before MAE have none
         "max_error_mm": distance["max_abs_error_mm"],
         "ratio": ratio["value"],
         "worst_link": ratio["worst_link"],
@@ -131,9 +143,10 @@ def format_comparison(new: dict, old: dict | None) -> str:
         return f"  (was {old[key]:.3f}, {100 * (new[key] / old[key] - 1):+.1f} %)"
 
     lines = [f"model version {new['version']}" + (f" (was {old['version']})" if old else "")]
-    for key in ("close_mm", "far_mm", "pooled_close_mm", "pooled_far_mm", "accuracy",
+    for key in ("close_mm", "far_mm", "pooled_close_mm", "pooled_far_mm", "pooled_mae_mm", "accuracy",
                 "min_link_accuracy", "max_error_mm", "ratio", "worst_close_mm", "first_close_mm"):
-        lines.append(f"  {key:<22} {new[key]:.4f}{change(key)}")
+        if new[key] is not None:
+            lines.append(f"  {key:<22} {new[key]:.4f}{change(key)}")
     lines.append(f"  worst / first link     {new['worst_link']} / {new['first_link']}")
     if new["jacobian_cosine_median"] is not None:
         lines.append(f"  dd/dq cosine median    {new['jacobian_cosine_median']:.4f}")
@@ -163,16 +176,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("k", type=int, help="feature size of the bundled model (64 or 128)")
     parser.add_argument("--run", type=Path, help="training run (default: runs/iiwa-rndf-k<K>)")
-    parser.add_argument("--data", type=Path, default=ROOT / "data/iiwa-test", help="held-out set")
-    parser.add_argument("--models-dir", type=Path, default=ROOT / "rndf/models")
-    parser.add_argument("--reports-dir", type=Path, default=ROOT / "docs/models")
-    parser.add_argument("--state-dir", type=Path, default=ROOT / "training/runs")
+    parser.add_argument("--data", type=Path, default=_from_root("data/iiwa-test"), help="held-out set")
+    parser.add_argument("--models-dir", type=Path, default=_from_root("rndf/models"))
+    parser.add_argument("--reports-dir", type=Path, default=_from_root("docs/models"))
+    parser.add_argument("--state-dir", type=Path, default=_from_root("training/runs"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--eval-args", default="", help="more rndf-train eval options, one string")
     args = parser.parse_args(argv)
 
     model_id = f"iiwa-rndf-k{args.k}"
-    run = args.run or ROOT / "runs" / model_id
+    run = args.run or _from_root("runs") / model_id
     bundled = args.models_dir / f"{model_id}.safetensors"
     reports = args.reports_dir / model_id
     state = args.state_dir / model_id

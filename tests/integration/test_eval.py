@@ -191,6 +191,8 @@ def test_record_writes_served_accuracy(tiny_data, model, tmp_path):
     with run_server(config) as server, DistanceClient(f"127.0.0.1:{server.port}") as client:
         accuracy = client.get_model().accuracy
     assert accuracy.rmse == pytest.approx(evaluation["rmse_m"])
+    assert accuracy.mae == pytest.approx(report["distance"]["pooled"]["mae_mm"] * 1e-3)
+    assert 0 < accuracy.mae <= accuracy.rmse
     assert accuracy.num_samples == 12 * 32
     assert accuracy.extra["lbr_iiwa_link_7_rmse_close_m"] == pytest.approx(
         evaluation["lbr_iiwa_link_7_rmse_close_m"])

@@ -45,6 +45,8 @@ def test_close_far_split_and_averages():
     assert l1["rmse_far_mm"] == pytest.approx(4.0)
     assert l0["rmse_mm"] == pytest.approx(_rmse_mm(ERR[:, 0]))
     assert l0["bias_mm"] == pytest.approx(ERR[:, 0].mean() * 1e3)
+    assert l1["mae_mm"] == pytest.approx(np.abs(ERR[:, 1]).mean() * 1e3)
+    assert m["pooled"]["mae_mm"] == pytest.approx(np.abs(ERR).mean() * 1e3)
     # mean of per-link RMSEs vs one RMSE over all (sample, link) pairs: they differ here
     mean_close = (l0["rmse_close_mm"] + l1["rmse_close_mm"]) / 2
     assert m["mean_of_links"]["rmse_close_mm"] == pytest.approx(mean_close)

@@ -189,6 +189,7 @@ class DistanceAccumulator:
         self.n = 0
         self.sq_close, self.n_close, self.sq_far, self.n_far = z(), z(), z(), z()
         self.err_sum = z()
+        self.abs_err_sum = z()
         self.max_abs, self.max_abs_close = z(), z()
         self.true_collided, self.false_free, self.false_collided = z(), z(), z()
         # min over links
@@ -224,6 +225,7 @@ class DistanceAccumulator:
         self.sq_band += np.bincount(cell, weights=sq.ravel(), minlength=size).reshape(shape)
         self.n_band += np.bincount(cell, minlength=size).reshape(shape)
         abs_err = np.abs(err)
+        self.abs_err_sum += abs_err.sum(0)
         self.max_abs = np.fmax(self.max_abs, abs_err.max(0))
         self.max_abs_close = np.fmax(self.max_abs_close, np.where(close, abs_err, 0.0).max(0))
         t_col, p_col = true < self.collide_m, pred < self.collide_m
@@ -244,11 +246,12 @@ class DistanceAccumulator:
         """The metrics dict (JSON-safe; NaN becomes None). Keys:
 
         per_link: one dict per link: n, n_close, n_far, rmse_mm, rmse_close_mm, rmse_far_mm,
-            bias_mm, max_abs_error_mm, max_abs_error_close_mm, accuracy, collided_true,
+            mae_mm, bias_mm, max_abs_error_mm, max_abs_error_close_mm, accuracy, collided_true,
             false_free (collided but predicted free), false_collided;
         mean_of_links: the mean over links of the per-link figures (links without points
             of a class are skipped);
-        pooled: RMSE over every (sample, link) pair of the class, and accuracy over all pairs;
+        pooled: RMSE over every (sample, link) pair of the class, and MAE and accuracy over all
+            pairs;
         max_abs_error_mm: the largest over links;
         min_over_links: the same for min_l d (the robot's distance): n, n_close,
             rmse_close_mm, accuracy, collided_true, false_free, false_collided;
@@ -278,6 +281,7 @@ class DistanceAccumulator:
                 "rmse_mm": _f(rmse_all[i]),
                 "rmse_close_mm": _f(rmse_close[i]),
                 "rmse_far_mm": _f(rmse_far[i]),
+                "mae_mm": _f(self.abs_err_sum[i] / n * 1e3) if n else None,
                 "bias_mm": _f(self.err_sum[i] / n * 1e3) if n else None,
                 "max_abs_error_mm": _f(max_abs[i]),
                 "max_abs_error_close_mm": _f(self.max_abs_close[i] * 1e3) if self.n_close[i] else None,
@@ -293,6 +297,7 @@ class DistanceAccumulator:
             "rmse_mm": _f(_rmse_mm((self.sq_close + self.sq_far).sum(), pairs)),
             "rmse_close_mm": _f(_rmse_mm(self.sq_close.sum(), self.n_close.sum())),
             "rmse_far_mm": _f(_rmse_mm(self.sq_far.sum(), self.n_far.sum())),
+            "mae_mm": _f(self.abs_err_sum.sum() / pairs * 1e3) if pairs else None,
             "accuracy": _f(1.0 - wrong.sum() / pairs) if pairs else None,
         }
         mean_of_links = {
@@ -972,6 +977,7 @@ def checkpoint_record(results: dict[str, Any]) -> dict[str, Any]:
 
     record = {
         "rmse_m": metres(distance["pooled"]["rmse_mm"]),
+        "mae_m": metres(distance["pooled"]["mae_mm"]),
         "rmse_close_m": metres(distance["mean_of_links"]["rmse_close_mm"]),
         "rmse_far_m": metres(distance["mean_of_links"]["rmse_far_mm"]),
         "max_abs_error_m": metres(distance["max_abs_error_mm"]),
