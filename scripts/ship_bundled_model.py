@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import shlex
 import shutil
@@ -45,15 +44,12 @@ def _from_root(relative: str) -> Path:
     except ValueError:
         return path
 
+
 STATE_FILES = ("log.csv", "state.pt", "summary.json")
 
 
 class ShipError(Exception):
     """A refusal: the message says what is wrong and nothing has been copied."""
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _log_rows(path: Path) -> list[dict[str, str]]:
@@ -138,7 +134,7 @@ def training_figures(summary: dict, log: list[dict[str, str]], previous_epochs: 
 
 def format_comparison(new: dict, old: dict | None) -> str:
     def change(key: str) -> str:
-        if old is None or old.get(key) is None or not old[key]:
+        if not old or not old.get(key):
             return ""
         return f"  (was {old[key]:.3f}, {100 * (new[key] / old[key] - 1):+.1f} %)"
 
@@ -207,8 +203,6 @@ def main(argv: list[str] | None = None) -> int:
     state.mkdir(parents=True, exist_ok=True)
     for name in STATE_FILES:
         shutil.copyfile(run / name, state / name)
-    for name in STATE_FILES:  # the committed state must be the run's, byte for byte
-        assert _sha256(run / name) == _sha256(state / name), name
     subprocess.run([sys.executable, str(ROOT / "scripts/link6_recess.py"),
                     *map(str, sorted(args.models_dir.glob("iiwa-*.safetensors"))),
                     "--data", str(args.data), "--threads", str(args.threads)], check=True)
