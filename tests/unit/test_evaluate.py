@@ -108,13 +108,14 @@ def test_batching_does_not_change_the_result():
 
 def test_rmse_by_band_of_true_distance():
     # one link; true distances on both sides of every band edge (mm): a band's edge is its own
-    true_mm = np.array([-50.0, -30.0, -29.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0, 30.0, 60.0, 100.0, 250.0])
+    true_mm = np.array([-50.0, -30.0, -29.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0, 30.0, 60.0, 100.0, 250.0,
+                        300.0, 500.0, 800.0, 950.0])
     err_mm = np.arange(1.0, len(true_mm) + 1)
     true = (true_mm / 1e3)[:, None]
     bands = distance_metrics(true + (err_mm / 1e3)[:, None], true)["by_band"]
     assert bands["edges_mm"] == list(BAND_EDGES_MM)
-    assert bands["labels"][0] == "<= -30" and bands["labels"][-1] == "> 100"
-    expected_members = [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9], [10, 11], [12]]
+    assert bands["labels"][0] == "<= -30" and bands["labels"][-1] == "> 800"
+    expected_members = [[0, 1], [2, 3], [4, 5], [6, 7], [8, 9], [10, 11], [12, 13], [14, 15], [16]]
     link = bands["per_link"][0]
     assert link["n"] == [len(m) for m in expected_members] == bands["pooled"]["n"]
     for got, members in zip(link["rmse_mm"], expected_members):

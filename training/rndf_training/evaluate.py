@@ -13,8 +13,8 @@ What is computed (all distances in metres inside, reported in mm):
    The *min over links* (the robot's distance, what a planner checks) gets its own
    accuracy and close RMSE. The ratio worst-link / first-link close RMSE is the
    project's uniformity target (<= 1.5). The RMSE is also broken down by bands of true
-   distance (``BAND_EDGES_MM``: deep inside, inside, at the surface, near, close, far), to
-   show where a model errs (the surface, a link's interior, or far away).
+   distance (``BAND_EDGES_MM``: deep inside, inside, at the surface, near, close, and three
+   far bands), to show where a model errs (the surface, a link's interior, or far away).
 2. **Jacobian agreement** dd/dq on a seeded subset of samples: the model's Jacobian
    (:func:`rndf.networks.distance_and_jacobian`) against central finite differences of
    the exact signed distance (float64), per (sample, link) pair with
@@ -83,8 +83,10 @@ COLLIDE_M = 0.03  # "collided": d < 30 mm (the paper's accuracy)
 RATIO_TARGET = 1.5  # project target: worst-link close RMSE <= 1.5 x the first link's
 STATIC_JACOBIAN = 1e-6  # m/rad: an exact Jacobian below this norm means the link does not move
 # edges (mm) of the bands of true distance that the error is also broken down by: deep inside,
-# inside, at the surface from either side, near, close and far (band i: edges[i-1] < d <= edges[i])
-BAND_EDGES_MM = (-30.0, -10.0, 0.0, 10.0, 30.0, 100.0)
+# inside, at the surface from either side, near, close, and far split in three (100-300 mm,
+# 300-800 mm, beyond 800 mm), since far points are ~80 % of the pairs and the error of the
+# distal links grows with distance (band i: edges[i-1] < d <= edges[i])
+BAND_EDGES_MM = (-30.0, -10.0, 0.0, 10.0, 30.0, 100.0, 300.0, 800.0)
 
 # The paper's Table I (KUKA iiwa, 8 links; FACTS.md section 1), keyed by (arch, K or None).
 # Its test set is not ours: a like-for-like reference, not a pass mark.
