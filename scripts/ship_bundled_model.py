@@ -33,6 +33,7 @@ from rndf.checkpoint import CheckpointError, load_checkpoint
 from rndf_training.cli import main as rndf_train
 
 ROOT = Path(__file__).resolve().parent.parent
+STATE_FILES = ("log.csv", "state.pt", "summary.json")  # a run's training state, committed
 
 
 def _from_root(relative: str) -> Path:
@@ -43,9 +44,6 @@ def _from_root(relative: str) -> Path:
         return path.relative_to(Path.cwd())
     except ValueError:
         return path
-
-
-STATE_FILES = ("log.csv", "state.pt", "summary.json")
 
 
 class ShipError(Exception):
