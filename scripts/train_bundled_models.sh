@@ -59,6 +59,8 @@ train 64 1.6.0 0 50 70 110 185 320 450 693 710:4 890:4 1205:4
 # went 545 -> 690, re-stretched to 712 after epoch 552, and was stopped by --run-minutes 110
 # after 689) and to 835 (1.9.0; the bundled run went 689 -> 825, re-stretched to 835 after
 # epoch 758), to 995 (1.10.0), to 1160 (1.11.0), to 1320 (1.12.0), to 1479 (1.13.0; the
-# bundled run was scheduled to 1480 and stopped by --run-minutes 115 after 1479) and to 1629
-# (1.14.0; scheduled to 1640 and stopped by --run-minutes 110 after 1629)
-train 128 1.14.0 85 36 50 92 160 275 364:4 400:4 545:4 689:4 835:4 995:4 1160:4 1320:4 1479:4 1629:4
+# bundled run was scheduled to 1480 and stopped by --run-minutes 115 after 1479), to 1629
+# (1.14.0; scheduled to 1640 and stopped by --run-minutes 110 after 1629) and to 1784 (1.15.0;
+# scheduled to 1790 and stopped by --run-minutes 110 after 1784)
+train 128 1.15.0 85 36 50 92 160 275 364:4 400:4 545:4 689:4 835:4 995:4 1160:4 1320:4 \
+    1479:4 1629:4 1784:4
