@@ -133,6 +133,39 @@ def test_close_weight_trains_the_weighted_objective(tiny_data, tmp_path, capsys)
         assert "close_weight must be a positive number" in capsys.readouterr().err
 
 
+def test_link_weights_train_the_weighted_objective(tiny_data, tmp_path, capsys):
+    """--link-weights: the C kernel and autograd train the same objective, weighted per link;
+    a resumed run may change them and then chooses its best checkpoint anew; a weight list
+    of the wrong length or with a non-positive weight is refused by name."""
+    weights = "1,1,1,1,1,3,4,4"
+    runs = {}
+    for name, native in (("c", "on"), ("torch", "off")):
+        assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / name), "--epochs", "2",
+                     "--k", "32", "--native", native, "--close-weight", "2", "--link-weights",
+                     weights, *FIT]) == 0
+        runs[name] = [float(r["val_objective_mm"]) for r in _rows(tmp_path / name / "log.csv")]
+    assert runs["c"] == pytest.approx(runs["torch"], rel=1e-3)
+    ckpt = load_checkpoint(tmp_path / "c" / "best.safetensors")
+    assert list(ckpt.training["config"]["link_weights"]) == [1, 1, 1, 1, 1, 3, 4, 4]
+    assert "links weighted 1, 1, 1, 1, 1, 3, 4, 4" in capsys.readouterr().out
+    plain = tmp_path / "plain"
+    assert main(["fit", "--data", str(tiny_data), "--out", str(plain), "--epochs", "2", *FIT]) == 0
+    assert main(["fit", "--data", str(tiny_data), "--out", str(plain), "--epochs", "3", "--resume",
+                 "--link-weights", weights, *FIT]) == 0
+    ckpt = load_checkpoint(plain / "best.safetensors")
+    assert ckpt.training["epochs_done"] == 3 and ckpt.training["best_epoch"] == 3
+    capsys.readouterr()
+    bad_fit = ["fit", "--data", str(tiny_data), "--out", str(tmp_path / "bad"), "--epochs", "1", *FIT]
+    for bad, message in (("1,2", "has 2 values; the robot has 8 links"),
+                         ("1,1,1,1,1,1,1,0", "link_weights must be positive numbers")):
+        assert main([*bad_fit, "--link-weights", bad]) == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_info:  # argparse's usage error
+        main([*bad_fit, "--link-weights", "1,x"])
+    assert exit_info.value.code == 2
+    assert "--link-weights: takes comma-separated numbers, got '1,x'" in capsys.readouterr().err
+
+
 def test_time_budgets_stop_resumably(tiny_data, tmp_path):
     """--max-minutes counts training time over every resumed part, --run-minutes this run's."""
     run = tmp_path / "run"

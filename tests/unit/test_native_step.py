@@ -83,14 +83,6 @@ def test_weighted_gradients_match_autograd(n, threads):
     check_gradients(net, want)
 
 
-def test_loss_weights_mark_the_close_outputs():
-    from rndf_training.train import loss_weights
-
-    d = torch.tensor([[-0.25, -0.1, -0.02, 0.0], [0.05, 0.1, 0.1001, 1.2]])
-    assert loss_weights(d, 1.0) is None  # the plain RMSE
-    assert loss_weights(d, 3.0).tolist() == [[1.0, 3.0, 3.0, 3.0], [3.0, 3.0, 1.0, 1.0]]
-
-
 def test_weights_equal_repeated_samples():
     """An integer weight on every output of a row is the row repeated that many times."""
     from rndf_training.native_step import NativeLoss

@@ -30,6 +30,14 @@ def _package_map(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
     return tuple(pairs)
 
 
+def _float_list(text: str) -> tuple[float, ...]:
+    """--link-weights: "1,1,2.5" -> (1.0, 1.0, 2.5)."""
+    try:
+        return tuple(float(item) for item in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes comma-separated numbers, got {text!r}") from None
+
+
 def _add_robot_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="iiwa",
                         help="preset name (iiwa, allegro) or path to a URDF file (default: iiwa)")
@@ -106,7 +114,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     config = TrainConfig(
         arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
-        weight_decay=args.weight_decay, close_weight=args.close_weight, epoch_samples=args.epoch_samples,
+        weight_decay=args.weight_decay, close_weight=args.close_weight,
+        link_weights=tuple(args.link_weights or ()), epoch_samples=args.epoch_samples,
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
         run_minutes=args.run_minutes,
@@ -117,6 +126,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     objective = "RMSE"
     if config.close_weight != 1.0:
         objective += f" (close outputs weighted {config.close_weight:g})"
+    if config.link_weights:
+        objective += " (links weighted " + ", ".join(f"{w:g}" for w in config.link_weights) + ")"
     print(f"{summary['model_id']}: best validation {objective} {summary['best_val_rmse_mm']:.3f} mm at epoch "
           f"{summary['best_epoch']} of {summary['epochs_done']} ({summary['stop_reason']}); "
           f"{summary['train_seconds'] / 60:.1f} min on {summary['hardware']}")
@@ -222,6 +233,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--close-weight", type=float, default=1.0, metavar="W",
                      help="loss weight of the outputs whose true distance is within 100 mm (the others: "
                           "1); 1 is the paper's plain RMSE (default). May change on --resume")
+    fit.add_argument("--link-weights", type=_float_list, default=None, metavar="W0,W1,...",
+                     help="one factor per link on its outputs' loss weights, comma-separated "
+                          "(default: all 1). May change on --resume")
     fit.add_argument("--epoch-samples", type=int, default=0,
                      help="samples per epoch (default: the whole training split)")
     fit.add_argument("--val-fraction", type=float, default=0.02)

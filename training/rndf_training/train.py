@@ -8,6 +8,10 @@ within 100 mm (the "close" points of the paper's table) and 1 for the others: mo
 link's outputs are far from it (about 80 % here), so the plain RMSE spends most of its
 gradient where the errors are smallest. The validation RMSE in the log stays unweighted;
 the best checkpoint is chosen by the weighted one (the objective, ``val_objective_mm``).
+``--link-weights W0,...,W(L-1)`` multiplies each link's outputs' weights by its own factor
+(all 1 by default), to spend the shared backbone's capacity where a link's error is largest:
+Adam scales each parameter's step by its own gradient's size, so the factor changes only the
+parameters shared between links (the backbone and the feature passed on along the chain).
 
 Validation runs every epoch on configurations held out from training (so the
 validation q were never seen); the best model by validation RMSE is kept as
@@ -58,6 +62,7 @@ class TrainConfig:
     warmup_steps: int = 500  # linear warm-up from 0
     weight_decay: float = 0.0
     close_weight: float = 1.0  # loss weight of outputs with |d| <= 100 mm (others 1); 1 = plain RMSE
+    link_weights: tuple[float, ...] = ()  # per-link factor on the loss weights; () = all 1
     epoch_samples: int = 0  # samples per epoch; 0 = the whole training split
     val_fraction: float = 0.02  # of configurations, held out for validation
     val_max_samples: int = 400_000  # cap on validation samples per evaluation
@@ -122,19 +127,41 @@ class TrainingData:
         return self.q[index // self.P], self.points[index], self.sdf[index]
 
 
-def loss_weights(d: torch.Tensor, close_weight: float) -> torch.Tensor | None:
+def loss_weights(d: torch.Tensor, close_weight: float,
+                 link_weights: torch.Tensor | None = None) -> torch.Tensor | None:
     """The loss weight of each output, d (B, L) true distances -> (B, L): close_weight where
-    |d| <= 100 mm, 1 elsewhere; None where close_weight is 1 (the plain RMSE)."""
-    if close_weight == 1.0:
+    |d| <= 100 mm, 1 elsewhere, times link_weights (L,) where given; None where every weight
+    is 1 (the plain RMSE)."""
+    if close_weight == 1.0 and link_weights is None:
         return None
-    return torch.where(d.abs() <= CLOSE_M, close_weight, 1.0).to(d.dtype)
+    weights = torch.where(d.abs() <= CLOSE_M, close_weight, 1.0).to(d.dtype)  # (B, L)
+    if link_weights is not None:
+        weights = weights * link_weights.to(device=d.device, dtype=d.dtype)[None, :]
+    return weights
+
+
+def link_weight_tensor(link_weights: tuple[float, ...], n_links: int) -> torch.Tensor | None:
+    """TrainConfig.link_weights checked against the robot's link count -> (L,) float64, or
+    None where there are none (every link weighs 1)."""
+    if not link_weights:
+        return None
+    if len(link_weights) != n_links:
+        raise ValueError(f"link_weights has {len(link_weights)} values; the robot has {n_links} "
+                         "links, one weight each")
+    if not all(w > 0 and math.isfinite(w) for w in link_weights):
+        raise ValueError(f"link_weights must be positive numbers, got {list(link_weights)}")
+    if all(w == 1.0 for w in link_weights):
+        return None
+    return torch.tensor(link_weights, dtype=torch.float64)
 
 
 @torch.no_grad()
 def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Tensor,
-                  batch_size: int = 16384, close_weight: float = 1.0) -> dict:
+                  batch_size: int = 16384, close_weight: float = 1.0,
+                  link_weights: torch.Tensor | None = None) -> dict:
     """RMSE (mm) over all links, close (|d| <= 100 mm) and far points, and per link; and the
-    training objective, the RMSE weighted by close_weight on the close outputs."""
+    training objective, the RMSE weighted by close_weight on the close outputs and by
+    link_weights (L,) on each link's."""
     was_training = network.training
     network.eval()
     L = data.sdf.shape[1]
@@ -153,11 +180,15 @@ def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Ten
     per_link = torch.sqrt(sq_sum / n) * 1e3
     close_sq, far_sq = sq_close.sum(), (sq_sum - sq_close).sum()
     rmse_mm = float(torch.sqrt(sq_sum.sum() / (n * L)) * 1e3)
-    if close_weight == 1.0:
+    if close_weight == 1.0 and link_weights is None:
         objective_mm = rmse_mm
     else:
-        weight_total = close_weight * n_close.sum() + n_far.sum()
-        objective_mm = float(torch.sqrt((close_weight * close_sq + far_sq) / weight_total) * 1e3)
+        per_link_weight = torch.ones(L, dtype=torch.float64) if link_weights is None else link_weights
+        # per link (L,): the weighted sum of squared errors and the sum of the weights
+        weighted_sq = close_weight * sq_close + (sq_sum - sq_close)
+        weight_sum = close_weight * n_close + n_far
+        objective_mm = float(torch.sqrt((per_link_weight * weighted_sq).sum()
+                                        / (per_link_weight * weight_sum).sum()) * 1e3)
     return {
         "objective_mm": objective_mm,
         "rmse_mm": rmse_mm,
@@ -221,6 +252,7 @@ def fit(
             len(val_index), config.val_max_samples, replace=False))
         val_index = val_index[keep.sort().values]
 
+    link_weights = link_weight_tensor(config.link_weights, robot.n_links)  # (L,) or None
     network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
     # fused: one kernel for all parameters (0.5 ms a step for K=64 on this CPU, against 7 ms
     # for the per-tensor loop: a fifth of a step with the C kernel's gradients)
@@ -239,9 +271,10 @@ def fit(
     if resume:
         state = torch.load(state_path, map_location=device, weights_only=False)
         saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
-        changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
+        changed = sorted(k for k, v in config.to_dict().items()
+                         if _as_tuple(saved[k]) != _as_tuple(v))
         allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
-                   "model_version", "close_weight", "run_minutes"}
+                   "model_version", "close_weight", "link_weights", "run_minutes"}
         if set(changed) - allowed:
             raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                              "may change")
@@ -260,9 +293,10 @@ def fit(
         epoch, best_rmse, best_epoch = state["epoch"], state["best_rmse"], state["best_epoch"]
         history, train_seconds = state["history"], state["train_seconds"]
         logger.info("resumed %s at epoch %d (best %.3f mm)", out, epoch, best_rmse)
-        if "close_weight" in changed:  # another objective: its best starts afresh
-            logger.info("close weight %g -> %g: the best checkpoint is chosen anew",
-                        saved["close_weight"], config.close_weight)
+        if {"close_weight", "link_weights"} & set(changed):  # another objective: its best starts afresh
+            logger.info("loss weights changed (close %g -> %g, links %s -> %s): the best "
+                        "checkpoint is chosen anew", saved["close_weight"], config.close_weight,
+                        list(saved["link_weights"]) or "all 1", list(config.link_weights) or "all 1")
             best_rmse, best_epoch = math.inf, -1
     out.mkdir(parents=True, exist_ok=True)
 
@@ -314,13 +348,13 @@ def fit(
                    disable=not progress, leave=False, unit="step")
         for step in bar:
             q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
-            weights = loss_weights(d, config.close_weight)  # (B, L) or None
+            weights = loss_weights(d, config.close_weight, link_weights)  # (B, L) or None
             if native_loss is not None:
                 mse = native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
             else:
                 sq_err = (train_forward(q, p) - d) ** 2
                 mse = torch.mean(sq_err) if weights is None else (weights * sq_err).sum() / weights.sum()
-                loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close-weight)
+                loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close/link-weights)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
             optimizer.step()
@@ -332,7 +366,8 @@ def fit(
         seconds = time.perf_counter() - t0
         train_seconds += seconds
         epoch += 1
-        val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight)
+        val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight,
+                            link_weights=link_weights)
         row = {
             "epoch": epoch,
             "lr": scheduler.get_last_lr()[0],
@@ -439,6 +474,11 @@ def _native_loss(network: DistanceNetwork, device: torch.device, config: TrainCo
         raise ValueError(f"--native on: the C kernel cannot train here: {reason}")
     logger.info("training with torch's autograd (the C kernel cannot: %s)", reason)
     return None
+
+
+def _as_tuple(value):
+    """A setting for comparison: lists (link_weights read back from JSON) as tuples."""
+    return tuple(value) if isinstance(value, list) else value
 
 
 def _save_state(path: Path, state: dict) -> None:
