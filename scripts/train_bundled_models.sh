@@ -17,16 +17,21 @@ THREADS=${THREADS:-1}
 "$BIN/rndf-train" data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
 "$BIN/rndf-train" data --robot iiwa --configs 1000 --seed 1 --out data/iiwa-test
 
-train() {  # train K VERSION MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine schedule per
-  #          stage, each stage resumed from the last with --epochs re-stretched (a warm
-  #          restart), as the bundled runs were; CLOSE_WEIGHT is the stage's --close-weight
-  #          (default 1); the last stage writes the bundled VERSION
+train() {  # train K VERSION MAX_MINUTES EPOCHS[:CLOSE_WEIGHT[:LINK_WEIGHTS]]... : one cosine
+  #          schedule per stage, each stage resumed from the last with --epochs re-stretched
+  #          (a warm restart), as the bundled runs were; CLOSE_WEIGHT is the stage's
+  #          --close-weight (default 1), LINK_WEIGHTS its --link-weights (default all 1);
+  #          the last stage writes the bundled VERSION
   local k=$1 bundled_version=$2 minutes=$3 out=runs/iiwa-rndf-k$1
   shift 3
   local version=1.0.0 stage=0
   for entry in "$@"; do
-    local epochs=${entry%%:*} weight=1 resume=()
-    [ "$entry" != "$epochs" ] && weight=${entry#*:}
+    local epochs=${entry%%:*} weight=1 links=() resume=()
+    if [ "$entry" != "$epochs" ]; then
+      local rest=${entry#*:}
+      weight=${rest%%:*}
+      [ "$rest" != "$weight" ] && links=(--link-weights "${rest#*:}")
+    fi
     [ -f "$out/state.pt" ] && resume=(--resume)
     stage=$((stage + 1))
     [ $stage = $# ] && version=$bundled_version
@@ -34,7 +39,7 @@ train() {  # train K VERSION MAX_MINUTES EPOCHS[:CLOSE_WEIGHT]... : one cosine s
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
       --epochs "$epochs" --epoch-samples 4000000 --batch-size 4096 --lr 2e-3 --patience 1000 \
       --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" --model-version "$version" \
-      --close-weight "$weight" --max-minutes "$minutes" "${resume[@]}"
+      --close-weight "$weight" "${links[@]}" --max-minutes "$minutes" "${resume[@]}"
     minutes=0
   done
   cp "$out/best.safetensors" "rndf/models/iiwa-rndf-k$k.safetensors"
@@ -61,6 +66,8 @@ train 64 1.6.0 0 50 70 110 185 320 450 693 710:4 890:4 1205:4
 # epoch 758), to 995 (1.10.0), to 1160 (1.11.0), to 1320 (1.12.0), to 1479 (1.13.0; the
 # bundled run was scheduled to 1480 and stopped by --run-minutes 115 after 1479), to 1629
 # (1.14.0; scheduled to 1640 and stopped by --run-minutes 110 after 1629) and to 1784 (1.15.0;
-# scheduled to 1790 and stopped by --run-minutes 110 after 1784)
-train 128 1.15.0 85 36 50 92 160 275 364:4 400:4 545:4 689:4 835:4 995:4 1160:4 1320:4 \
-    1479:4 1629:4 1784:4
+# scheduled to 1790 and stopped by --run-minutes 110 after 1784), then with links 5, 6 and 7
+# weighted 3, 4 and 4 to 1922 (1.16.0; scheduled to 1945 and stopped by --run-minutes 105
+# after 1922)
+train 128 1.16.0 85 36 50 92 160 275 364:4 400:4 545:4 689:4 835:4 995:4 1160:4 1320:4 \
+    1479:4 1629:4 1784:4 1922:4:1,1,1,1,1,3,4,4
