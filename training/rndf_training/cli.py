@@ -115,7 +115,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, close_weight=args.close_weight,
-        link_weights=tuple(args.link_weights or ()), epoch_samples=args.epoch_samples,
+        link_weights=args.link_weights, epoch_samples=args.epoch_samples,
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
         run_minutes=args.run_minutes,
@@ -233,7 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--close-weight", type=float, default=1.0, metavar="W",
                      help="loss weight of the outputs whose true distance is within 100 mm (the others: "
                           "1); 1 is the paper's plain RMSE (default). May change on --resume")
-    fit.add_argument("--link-weights", type=_float_list, default=None, metavar="W0,W1,...",
+    fit.add_argument("--link-weights", type=_float_list, default=(), metavar="W0,W1,...",
                      help="one factor per link on its outputs' loss weights, comma-separated "
                           "(default: all 1). May change on --resume")
     fit.add_argument("--epoch-samples", type=int, default=0,

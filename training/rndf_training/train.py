@@ -79,6 +79,9 @@ class TrainConfig:
     model_id: str = ""  # default: {robot}-{arch}[-k{K}]
     model_version: str = "1.0.0"
 
+    def __post_init__(self) -> None:  # any sequence of numbers -> a tuple of floats, comparable on resume
+        object.__setattr__(self, "link_weights", tuple(float(w) for w in self.link_weights))
+
     def network_config(self, n_joints: int, n_links: int) -> NetworkConfig:
         return NetworkConfig(arch=self.arch, n_joints=n_joints, n_links=n_links, k=self.k)
 
@@ -252,7 +255,9 @@ def fit(
             len(val_index), config.val_max_samples, replace=False))
         val_index = val_index[keep.sort().values]
 
-    link_weights = link_weight_tensor(config.link_weights, robot.n_links)  # (L,) or None
+    link_weights = link_weight_tensor(config.link_weights, robot.n_links)  # (L,) float64 or None
+    # the training steps' copy, on the labels' device and dtype (so loss_weights copies nothing)
+    step_link_weights = None if link_weights is None else link_weights.to(data.sdf.device, data.sdf.dtype)
     network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
     # fused: one kernel for all parameters (0.5 ms a step for K=64 on this CPU, against 7 ms
     # for the per-tensor loop: a fifth of a step with the C kernel's gradients)
@@ -271,8 +276,7 @@ def fit(
     if resume:
         state = torch.load(state_path, map_location=device, weights_only=False)
         saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
-        changed = sorted(k for k, v in config.to_dict().items()
-                         if _as_tuple(saved[k]) != _as_tuple(v))
+        changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
         allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
                    "model_version", "close_weight", "link_weights", "run_minutes"}
         if set(changed) - allowed:
@@ -348,7 +352,7 @@ def fit(
                    disable=not progress, leave=False, unit="step")
         for step in bar:
             q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
-            weights = loss_weights(d, config.close_weight, link_weights)  # (B, L) or None
+            weights = loss_weights(d, config.close_weight, step_link_weights)  # (B, L) or None
             if native_loss is not None:
                 mse = native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
             else:
@@ -474,11 +478,6 @@ def _native_loss(network: DistanceNetwork, device: torch.device, config: TrainCo
         raise ValueError(f"--native on: the C kernel cannot train here: {reason}")
     logger.info("training with torch's autograd (the C kernel cannot: %s)", reason)
     return None
-
-
-def _as_tuple(value):
-    """A setting for comparison: lists (link_weights read back from JSON) as tuples."""
-    return tuple(value) if isinstance(value, list) else value
 
 
 def _save_state(path: Path, state: dict) -> None:
