@@ -57,9 +57,9 @@ def test_budgets_from_the_checkpoints(tmp_path):
     from rndf_server.testing import make_checkpoint
 
     paths = []
-    for name, epochs in (("a", 10), ("b", 10), ("c", 20)):
+    for name, epochs, batch in (("a", 10, 4096), ("b", 10, 4096), ("c", 20, 1024)):
         path = make_checkpoint(tmp_path / f"{name}.safetensors", model_id=name)
-        training = {"config": {"epoch_samples": 4_000_000, "batch_size": 4096, "lr": 2e-3},
+        training = {"config": {"epoch_samples": 4_000_000, "batch_size": batch, "lr": 2e-3},
                     "epochs_done": epochs, "train_seconds": 600.0, "hardware": "x86_64, 1 torch threads"}
         save_checkpoint(dataclasses.replace(load_checkpoint(path), training=training), path)
         paths.append(path)
@@ -71,7 +71,11 @@ def test_budgets_from_the_checkpoints(tmp_path):
     assert "same budget: 10 epochs, 40,000,000 samples seen" in text
     assert "10 epochs, 10 min, x86_64, 1 torch threads" in text
     rows.append(load_rows([report(tmp_path, "c", "rndf", 1.5, model_path=paths[2])])[0])
-    assert "The training budgets differ" in comparison_markdown(rows)
+    text = comparison_markdown(rows)
+    assert "The training budgets differ" in text
+    # each row then says how it was trained
+    assert "| 20 epochs, batch 1024, peak learning rate 0.002, 10 min, x86_64" in text
+    assert "| 10 epochs, batch 4096, peak learning rate 0.002, 10 min, x86_64" in text
 
 
 def test_bad_reports_name_the_file(tmp_path, capsys):

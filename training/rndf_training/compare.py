@@ -87,9 +87,10 @@ def comparison_markdown(rows: list[dict[str, Any]], title: str = "Architecture c
     for key, what in (("training_dataset", "training sets"), ("test_dataset", "evaluation sets")):
         if len({r[key] for r in rows}) > 1:
             notes.append(f"**The models were not evaluated alike: their {what} differ.**")
-    budgets = {(r["epochs"], r["samples_seen"], r["batch_size"], r["lr"]) for r in rows}
-    if len(budgets) > 1:
-        notes.append("**The training budgets differ** (epochs, samples, batch or learning rate).")
+    budgets_differ = len({(r["epochs"], r["samples_seen"], r["batch_size"], r["lr"]) for r in rows}) > 1
+    if budgets_differ:
+        notes.append("**The training budgets differ** (epochs, samples, batch or learning rate; each "
+                     "row's training column gives its own).")
     if not notes:
         r = rows[0]
         notes.append(
@@ -111,7 +112,8 @@ def comparison_markdown(rows: list[dict[str, Any]], title: str = "Architecture c
         paper = r["paper"]
         paper_text = (f"{paper['rmse_close_mm']} / {paper['rmse_far_mm']}, {paper['link_1_close_mm']} / "
                       f"{paper['link_8_close_mm']}, {paper['accuracy']}") if paper else "-"
-        training = (f"{r['epochs']} epochs, {_fmt(r['train_minutes'], '.0f')} min, {r['hardware']}"
+        settings = f"batch {r['batch_size']}, peak learning rate {r['lr']}, " if budgets_differ else ""
+        training = (f"{r['epochs']} epochs, {settings}{_fmt(r['train_minutes'], '.0f')} min, {r['hardware']}"
                     if r["epochs"] is not None else "-")
         lines.append(
             f"| {_name(r)} (`{r['model_id']}`) | {r['parameters']:,} | {r['rmse_close_mm']:.2f} / "
