@@ -7,7 +7,8 @@
 2. evaluates it on the held-out set into docs/models/iiwa-rndf-k<K> and records the figures
    in the checkpoint (``rndf-train eval --record``), which the server reports;
 3. copies the run's log.csv, state.pt and summary.json to training/runs/iiwa-rndf-k<K>, so
-   that the next stage resumes from a fresh clone;
+   that the next stage resumes from a fresh clone (a run trained from scratch replaces the
+   committed state; its stage is then all its epochs);
 4. runs scripts/link6_recess.py on every bundled model;
 5. prints the figures docs/models/README.md quotes, beside the previous bundled model's.
 
@@ -113,6 +114,12 @@ def figures(report: dict) -> dict:
     }
 
 
+def continued_epochs(committed: list[dict[str, str]], run: list[dict[str, str]]) -> int:
+    """The epochs of the committed state that the run continues: all of them where the run's log
+    begins with the committed log, 0 where the run is a new one (trained from scratch)."""
+    return len(committed) if committed and run[:len(committed)] == committed else 0
+
+
 def training_figures(summary: dict, log: list[dict[str, str]], previous_epochs: int) -> dict:
     """The stage's figures: epochs, best epoch and its objectives, minutes, seconds an epoch."""
     best = next(row for row in log if int(row["epoch"]) == summary["best_epoch"])
@@ -189,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     previous_report = _read_json(reports / "report.json")
-    previous_epochs = len(_log_rows(state / "log.csv"))
+    previous_epochs = continued_epochs(_log_rows(state / "log.csv"), _log_rows(run / "log.csv"))
 
     shutil.copyfile(run / "best.safetensors", bundled)
     status = rndf_train(["eval", "--model", str(bundled), "--data", str(args.data), "--out", str(reports),

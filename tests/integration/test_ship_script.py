@@ -70,6 +70,17 @@ def test_ships_a_run_and_prints_its_figures(ship, tiny_run, tmp_path, capfd):
     assert "stage: no epochs beyond the committed state's 2" in out
 
 
+def test_a_run_from_scratch_is_a_stage_of_all_its_epochs(ship):
+    committed = [{"epoch": "1", "train_rmse_mm": "9.0"}, {"epoch": "2", "train_rmse_mm": "5.0"}]
+    resumed = committed + [{"epoch": "3", "train_rmse_mm": "4.0"}]
+    fresh = [{"epoch": "1", "train_rmse_mm": "7.0"}, {"epoch": "2", "train_rmse_mm": "3.0"},
+             {"epoch": "3", "train_rmse_mm": "2.0"}]
+    assert ship.continued_epochs(committed, resumed) == 2
+    assert ship.continued_epochs(committed, fresh) == 0
+    assert ship.continued_epochs([], fresh) == 0
+    assert ship.continued_epochs(committed, committed[:1]) == 0  # a shorter log continues nothing
+
+
 def _save(path, model_id, version, seed, iiwa):
     torch.manual_seed(seed)
     network = build_network(NetworkConfig(n_joints=7, n_links=8))
