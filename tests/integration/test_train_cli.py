@@ -6,6 +6,7 @@ import csv
 import json
 
 import pytest
+import torch
 
 from rndf.checkpoint import load_checkpoint
 from rndf_training.cli import main
@@ -164,6 +165,34 @@ def test_link_weights_train_the_weighted_objective(tiny_data, tmp_path, capsys):
         main([*bad_fit, "--link-weights", "1,x"])
     assert exit_info.value.code == 2
     assert "--link-weights: takes comma-separated numbers, got '1,x'" in capsys.readouterr().err
+
+
+def test_clip_grad_norm_bounds_the_steps_gradient(tiny_data, tmp_path, capsys):
+    """--clip-grad-norm rescales each step's gradient (C kernel and autograd alike): clipped to
+    far below Adam's epsilon the steps all but vanish and the network stays where it started;
+    it may change on resume; a negative norm is refused by name."""
+    def trained(name, *options):
+        out = tmp_path / name
+        assert main(["fit", "--data", str(tiny_data), "--out", str(out), "--epochs", "1", "--k", "32",
+                     *FIT, *options]) == 0  # options last: they override FIT's
+        return load_checkpoint(out / "best.safetensors").network.state_dict()
+
+    start = trained("untrained", "--lr", "1e-30")  # the same seed's initial weights, as good as untouched
+    for native in ("on", "off"):
+        free = trained(f"free-{native}", "--native", native)
+        clipped = trained(f"clipped-{native}", "--native", native, "--clip-grad-norm", "1e-14")
+        moved = {name: float((free[name] - start[name]).abs().max()) for name in start}
+        moved_clipped = {name: float((clipped[name] - start[name]).abs().max()) for name in start}
+        assert max(moved.values()) > 1e-3
+        assert max(moved_clipped.values()) < 1e-3 * max(moved.values())
+        loose = trained(f"loose-{native}", "--native", native, "--clip-grad-norm", "1e6")  # never engages
+        assert all(torch.equal(loose[name], free[name]) for name in free)
+    assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / "free-on"), "--epochs", "2",
+                 "--resume", "--k", "32", "--clip-grad-norm", "1", *FIT]) == 0
+    capsys.readouterr()
+    assert main(["fit", "--data", str(tiny_data), "--out", str(tmp_path / "bad"), "--epochs", "1",
+                 "--clip-grad-norm", "-1", *FIT]) == 2
+    assert "clip_grad_norm must be 0 (off) or a positive number" in capsys.readouterr().err
 
 
 def test_time_budgets_stop_resumably(tiny_data, tmp_path):

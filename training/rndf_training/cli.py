@@ -114,7 +114,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     config = TrainConfig(
         arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
-        weight_decay=args.weight_decay, close_weight=args.close_weight,
+        weight_decay=args.weight_decay, clip_grad_norm=args.clip_grad_norm, close_weight=args.close_weight,
         link_weights=args.link_weights, epoch_samples=args.epoch_samples,
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
@@ -231,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--final-lr-ratio", type=float, default=0.01)
     fit.add_argument("--warmup-steps", type=int, default=500)
     fit.add_argument("--weight-decay", type=float, default=0.0)
+    fit.add_argument("--clip-grad-norm", type=float, default=0.0, metavar="N",
+                     help="rescale each step's gradient to a global L2 norm of at most N (0: off, the "
+                          "default). May change on --resume")
     fit.add_argument("--close-weight", type=float, default=1.0, metavar="W",
                      help="loss weight of the outputs whose true distance is within 100 mm (the others: "
                           "1); 1 is the paper's plain RMSE (default). May change on --resume")

@@ -63,6 +63,7 @@ class TrainConfig:
     final_lr_ratio: float = 0.01
     warmup_steps: int = 500  # linear warm-up from 0
     weight_decay: float = 0.0
+    clip_grad_norm: float = 0.0  # rescale a step's gradient to at most this global L2 norm; 0 = off
     close_weight: float = 1.0  # loss weight of outputs with |d| <= 100 mm (others 1); 1 = plain RMSE
     link_weights: tuple[float, ...] = ()  # per-link factor on the loss weights; () = all 1
     epoch_samples: int = 0  # samples per epoch; 0 = the whole training split
@@ -237,6 +238,8 @@ def fit(
         raise ValueError(f"--resume: {state_path} does not exist")
     if not (config.close_weight > 0 and math.isfinite(config.close_weight)):
         raise ValueError(f"close_weight must be a positive number, got {config.close_weight}")
+    if not (config.clip_grad_norm >= 0 and math.isfinite(config.clip_grad_norm)):
+        raise ValueError(f"clip_grad_norm must be 0 (off) or a positive number, got {config.clip_grad_norm}")
     if config.threads:
         torch.set_num_threads(config.threads)
     device = select_device(config.device)
@@ -264,8 +267,8 @@ def fit(
     # fused: one kernel for all parameters (0.5 ms a step for K=64 on this CPU, against 7 ms
     # for the per-tensor loop: a fifth of a step with the C kernel's gradients)
     fused = device.type in ("cpu", "cuda")
-    optimizer = torch.optim.Adam(network.parameters(), lr=config.lr, weight_decay=config.weight_decay,
-                                 fused=fused)
+    parameters = list(network.parameters())
+    optimizer = torch.optim.Adam(parameters, lr=config.lr, weight_decay=config.weight_decay, fused=fused)
     epoch_samples = config.epoch_samples or len(train_index)
     steps_per_epoch = max(1, epoch_samples // config.batch_size)
     total_steps = steps_per_epoch * config.epochs
@@ -280,7 +283,7 @@ def fit(
         saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
         changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
         allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
-                   "model_version", "close_weight", "link_weights", "run_minutes"}
+                   "model_version", "close_weight", "link_weights", "run_minutes", "clip_grad_norm"}
         if set(changed) - allowed:
             raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
                              "may change")
@@ -363,6 +366,8 @@ def fit(
                 loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close/link-weights)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
+            if config.clip_grad_norm:
+                torch.nn.utils.clip_grad_norm_(parameters, config.clip_grad_norm, foreach=True)
             optimizer.step()
             scheduler.step()
             sq_sum += float(mse.detach()) * len(q)
