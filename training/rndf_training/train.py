@@ -56,10 +56,11 @@ class TrainConfig:
     arch: str = "rndf"  # rndf | multihead | njsdf
     k: int = 64  # RNDF feature size
     epochs: int = 100  # upper bound; early stopping may end sooner
-    # batch and peak rate: the best of scripts/train_recipe_sweep.sh (RNDF K=64, CPU); the bundled
-    # stages to 1.6.0 / 1.16.0 used 4096 and 2e-3, which reached 3.7x the close error in 20 epochs
-    batch_size: int = 1024  # (q, p) samples per step
-    lr: float = 5e-3  # peak learning rate (Adam), cosine-decayed to lr * final_lr_ratio
+    # batch and peak rate: the bundled stages' (to 1.6.0 / 1.16.0), stable over 1,900 epochs but
+    # slow: 1024 at 5e-3 has 0.27x their close error after 20 epochs, yet spikes over 150
+    # (docs/models/README.md, "the training recipe")
+    batch_size: int = 4096  # (q, p) samples per step
+    lr: float = 2e-3  # peak learning rate (Adam), cosine-decayed to lr * final_lr_ratio
     final_lr_ratio: float = 0.01
     warmup_steps: int = 500  # linear warm-up from 0
     weight_decay: float = 0.0
