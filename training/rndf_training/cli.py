@@ -225,8 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--arch", choices=["rndf", "multihead", "njsdf"], default="rndf")
     fit.add_argument("--k", type=int, default=64, help="RNDF feature size K (64 or 128)")
     fit.add_argument("--epochs", type=int, default=100)
-    # the defaults: the bundled models' recipe, stable over 1,900 epochs; the recipe sweep's best
-    # at 20 epochs (1024, 5e-3) is not, over 150 (docs/models/README.md, "the training recipe")
+    # batch and lr defaults: TrainConfig's (why these, there)
     fit.add_argument("--batch-size", type=int, default=4096)
     fit.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (cosine decay)")
     fit.add_argument("--final-lr-ratio", type=float, default=0.01)
