@@ -330,12 +330,19 @@ class NativeForward:
             self._load({k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()})
 
     def _load(self, sd: dict[str, Tensor]) -> None:
-        for _, _, prefixes, w, wt, b in self.layers:
-            weight = torch.stack([sd[f"{prefix}.weight"] for prefix in prefixes])  # (heads, out, in)
+        self.load_stacks([(torch.stack([sd[f"{prefix}.weight"] for prefix in prefixes]),
+                           torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes]))
+                          for _, _, prefixes, *_ in self.layers])
+
+    def load_stacks(self, stacks: list[tuple[Tensor, Tensor]]) -> None:
+        """Copy weights in from one (W (heads, out, in), b (heads, out)) pair per entry of
+        ``layers`` (float32 CPU): what ``refresh`` does from a network, without gathering
+        its parameters (rndf_training.native_step keeps them in such stacks)."""
+        for (_, _, _, w, wt, b), (weight, bias) in zip(self.layers, stacks, strict=True):
             n_out, n_in = weight.shape[1:]
             w[:, :, :n_out] = weight.transpose(1, 2)
             wt[:, :, :n_in] = weight
-            b[:, :n_out] = torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes])
+            b[:, :n_out] = bias
         if not self.amx:
             return
         for field, index, _, w, wt, _ in self.layers:  # the bf16 parts of the products wide enough

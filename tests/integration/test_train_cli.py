@@ -213,3 +213,24 @@ def test_time_budgets_stop_resumably(tiny_data, tmp_path):
     assert epochs_and_reason() == ([1, 2], "time budget of this run")
     assert main([*fit, "--resume"]) == 0
     assert epochs_and_reason() == ([1, 2, 3, 4], "epochs")
+
+
+def test_a_resumed_run_continues_exactly_with_or_without_the_kernel(tiny_data, tmp_path):
+    """Stopped after each epoch and resumed, a run logs what the uninterrupted one does, bit
+    for bit; the optimiser state is saved per parameter whichever computed the gradients,
+    so a run may switch between the C kernel and autograd on --resume."""
+    fit = ["fit", "--data", str(tiny_data), "--epochs", "3", "--k", "32", *FIT]
+    assert main([*fit, "--out", str(tmp_path / "straight"), "--native", "on"]) == 0
+    straight = [float(r["val_rmse_mm"]) for r in _rows(tmp_path / "straight" / "log.csv")]
+    for name, natives in (("kernel", ("on", "on", "on")), ("switched", ("on", "off", "on"))):
+        run = tmp_path / name
+        for part, native in enumerate(natives):
+            resume = ["--resume"] if part else []
+            assert main([*fit, "--out", str(run), "--native", native, "--run-minutes", "1e-8", *resume]) == 0
+        logged = [float(r["val_rmse_mm"]) for r in _rows(run / "log.csv")]
+        if name == "kernel":
+            assert logged == straight
+        else:
+            assert logged[0] == straight[0] and logged == pytest.approx(straight, rel=1e-3)
+    state = torch.load(tmp_path / "straight" / "state.pt", weights_only=False)
+    assert len(state["optimizer"]["state"]) == len(state["network"])  # one entry per parameter

@@ -147,3 +147,84 @@ def test_bad_batches_are_refused():
         step(q, p, targets(10), torch.ones(9, L))
     with pytest.raises(ValueError, match="positive sum"):
         step(q, p, targets(10), torch.zeros(10, L))
+
+
+def test_parameters_are_views_into_one_flat_tensor():
+    """NativeLoss leaves the network's parameters and gradients views into ``flat`` and
+    ``flat.grad``: the network computes what it did, an optimiser over ``parameters()``
+    moves it as one over the network's parameters would, and a caller's
+    ``zero_grad(set_to_none=True)`` does not unbind the gradients for the next step."""
+    from rndf_training.native_step import NativeLoss
+
+    net, reference = rndf(32, 2.0, seed=4).train(), rndf(32, 2.0, seed=4).train()
+    q, p = inputs(64)
+    y = targets(64)
+    before = net(q, p).detach()
+    step = NativeLoss(net)
+    assert step.parameters()[0].numel() == sum(param.numel() for param in reference.parameters())
+    assert torch.equal(net(q, p).detach(), before)
+    for param in net.parameters():
+        assert param.untyped_storage().data_ptr() == step.flat.untyped_storage().data_ptr()
+    optimizers = [torch.optim.Adam(step.parameters(), lr=1e-3, fused=True),
+                  torch.optim.Adam(reference.parameters(), lr=1e-3, fused=True)]
+    for _ in range(5):
+        optimizers[0].zero_grad(set_to_none=True)
+        step(q, p, y)
+        assert all(param.grad is not None for param in net.parameters())
+        NativeLoss(reference)(q, p, y)  # a fresh flat each step: the gradients alone, per parameter
+        for optimizer in optimizers:
+            optimizer.step()
+    for a, b in zip(net.parameters(), reference.parameters(), strict=True):
+        assert (a - b).abs().max().item() <= 1e-6
+
+
+def test_optimizer_states_convert_both_ways():
+    """The flat optimiser's state, saved per parameter, is the state of an optimiser over
+    the network's parameters (and back), so a run may resume with or without the kernel."""
+    from rndf_training.native_step import NativeLoss
+
+    net = rndf(32, 2.0).train()
+    step = NativeLoss(net)
+    optimizer = torch.optim.Adam(step.parameters(), lr=1e-3, fused=True)
+    q, p = inputs(64)
+    for _ in range(3):
+        step(q, p, targets(64))
+        optimizer.step()
+    per_parameter = step.per_parameter_optimizer_state(optimizer.state_dict())
+    names = [name for name, _ in net.named_parameters()]
+    assert sorted(per_parameter["state"]) == list(range(len(names)))
+    plain = torch.optim.Adam(net.parameters(), lr=1e-3, fused=True)
+    plain.load_state_dict(per_parameter)  # what --native off resumes from
+    for index, (name, param) in enumerate(net.named_parameters()):
+        state = per_parameter["state"][index]
+        assert state["exp_avg"].shape == param.shape, name
+        assert state["step"].item() == 3
+    step(q, p, targets(64))
+    plain.step()  # each parameter counts its own steps (a shared step tensor would count 4 x n)
+    assert {state["step"].item() for state in plain.state_dict()["state"].values()} == {4}
+    optimizer.step()  # the moments of the same gradients, over one tensor (both step the network)
+    back = step.flat_optimizer_state(plain.state_dict())
+    for key in ("exp_avg", "exp_avg_sq"):  # fused Adam's vector and scalar paths round apart by an ulp
+        torch.testing.assert_close(back["state"][0][key], optimizer.state_dict()["state"][0][key],
+                                   rtol=1e-6, atol=1e-12)
+    assert step.flat_optimizer_state(torch.optim.Adam(net.parameters()).state_dict())["state"] == {}
+    with pytest.raises(ValueError, match="one group of"):
+        step.flat_optimizer_state(optimizer.state_dict())
+    uneven = step.per_parameter_optimizer_state(optimizer.state_dict())
+    uneven["state"][1]["step"] = torch.tensor(7.0)
+    with pytest.raises(ValueError, match="'step'"):
+        step.flat_optimizer_state(uneven)
+
+
+def test_a_flattened_network_saves_and_loads(tmp_path):
+    """safetensors refuses tensors that overlap in memory; the views into flat do not."""
+    from safetensors.torch import load_file, save_file
+
+    from rndf_training.native_step import NativeLoss
+
+    net = rndf(32, 2.0)
+    NativeLoss(net)
+    save_file({name: t.detach().contiguous() for name, t in net.state_dict().items()}, tmp_path / "n.st")
+    loaded = load_file(tmp_path / "n.st")
+    for name, t in net.state_dict().items():
+        assert torch.equal(loaded[name], t), name

@@ -268,7 +268,10 @@ def fit(
     # fused: one kernel for all parameters (0.5 ms a step for K=64 on this CPU, against 7 ms
     # for the per-tensor loop: a fifth of a step with the C kernel's gradients)
     fused = device.type in ("cpu", "cuda")
-    parameters = list(network.parameters())
+    native_loss = _native_loss(network, device, config)
+    gradients = "rndf C kernel" if native_loss is not None else "torch autograd"  # for the reports
+    # with the C kernel, one flat tensor holding every parameter (rndf_training.native_step)
+    parameters = list(network.parameters()) if native_loss is None else native_loss.parameters()
     optimizer = torch.optim.Adam(parameters, lr=config.lr, weight_decay=config.weight_decay, fused=fused)
     epoch_samples = config.epoch_samples or len(train_index)
     steps_per_epoch = max(1, epoch_samples // config.batch_size)
@@ -294,7 +297,9 @@ def fit(
                              f"(manifest sha256 {dataset.manifest_sha256[:12]}, the run's "
                              f"{trained_on[:12]}); regenerate it with the same command and seed")
         network.load_state_dict(state["network"])
-        optimizer.load_state_dict(state["optimizer"])
+        # saved per parameter of the network whichever computed the gradients
+        optimizer.load_state_dict(state["optimizer"] if native_loss is None
+                                  else native_loss.flat_optimizer_state(state["optimizer"]))
         for group in optimizer.param_groups:  # a saved state brings its own (older runs: unfused)
             group["fused"], group["foreach"] = fused or None, None
         scheduler.load_state_dict(state["scheduler"])
@@ -335,8 +340,6 @@ def fit(
 
     # The compiled module shares parameters with `network`; checkpoints use `network`.
     train_forward = torch.compile(network) if config.compile else network
-    native_loss = _native_loss(network, device, config)
-    gradients = "rndf C kernel" if native_loss is not None else "torch autograd"  # for the reports
     started = time.perf_counter()
     seconds_before_this_run = train_seconds
     stop_reason = "epochs"
@@ -426,7 +429,8 @@ def fit(
         _save_state(state_path, {
             "config": config.to_dict(),
             "network": network.state_dict(),
-            "optimizer": optimizer.state_dict(),
+            "optimizer": (optimizer.state_dict() if native_loss is None
+                          else native_loss.per_parameter_optimizer_state(optimizer.state_dict())),
             "scheduler": scheduler.state_dict(),
             "generator": generator.get_state(),
             "torch_rng": torch.get_rng_state(),
