@@ -11,6 +11,9 @@ Metadata (``metadata["rndf"]``, a JSON object):
     units, sign              {"length": "m", "angle": "rad"}, "negative inside"
     parameters               number of trainable parameters (checked on load)
     dataset                  manifest_sha256 and settings of the training data
+    domain                   optional: the box of the training points, {"frame": "base",
+                             "lower": [x, y, z], "upper": [x, y, z]} (rndf.domain), outside
+                             which the server answers a bound instead of the extrapolation
     training, evaluation     free-form records (settings, time, hardware; figures)
     created, rndf_version
 
@@ -30,6 +33,7 @@ from typing import Any
 
 import torch
 
+from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
 
 __all__ = [
@@ -38,6 +42,7 @@ __all__ = [
     "CheckpointError",
     "RobotInfo",
     "load_checkpoint",
+    "record_domain",
     "record_evaluation",
     "save_checkpoint",
 ]
@@ -120,6 +125,7 @@ class Checkpoint:
     dataset: dict[str, Any] = field(default_factory=dict)
     training: dict[str, Any] = field(default_factory=dict)
     evaluation: dict[str, Any] = field(default_factory=dict)
+    domain: Domain | None = None  # the training points' box; None: not recorded (older checkpoints)
     created: str = ""
     path: Path | None = None
 
@@ -141,6 +147,7 @@ class Checkpoint:
             "sign": "negative inside",
             "parameters": count_parameters(self.network),
             "dataset": self.dataset,
+            **({} if self.domain is None else {"domain": self.domain.to_dict()}),
             "training": self.training,
             "evaluation": self.evaluation,
             "created": self.created or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -218,6 +225,10 @@ def load_checkpoint(
     except (ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: bad network config: {exc}") from exc
     robot = RobotInfo.from_dict(metadata["robot"])
+    try:
+        domain = None if metadata.get("domain") is None else Domain.from_dict(metadata["domain"])
+    except ValueError as exc:
+        raise CheckpointError(f"{path}: bad domain: {exc}") from exc
     if len(robot.joint_names) != config.n_joints or len(robot.link_names) != config.n_links:
         raise CheckpointError(
             f"{path}: the network takes {config.n_joints} joints and gives {config.n_links} links, "
@@ -258,6 +269,7 @@ def load_checkpoint(
         dataset=dict(metadata.get("dataset") or {}),
         training=dict(metadata.get("training") or {}),
         evaluation=dict(metadata.get("evaluation") or {}),
+        domain=domain,
         created=str(metadata.get("created", "")),
         path=path,
     )
@@ -270,12 +282,22 @@ def record_evaluation(path: str | os.PathLike, evaluation: dict[str, Any]) -> No
     figures are in metres (keys ending in ``_m``), plus ``accuracy``, ``num_samples``
     and ``dataset`` (the evaluation set's manifest sha256).
     """
+    _replace_metadata(path, "evaluation", evaluation)
+
+
+def record_domain(path: str | os.PathLike, domain: Domain) -> None:
+    """Set a checkpoint's ``domain`` (the box of its training points; see rndf.domain),
+    atomically, for checkpoints trained before the trainer recorded it."""
+    _replace_metadata(path, "domain", domain.to_dict())
+
+
+def _replace_metadata(path: str | os.PathLike, key: str, value: Any) -> None:
     from safetensors.torch import load_file, save_file
 
     path = Path(path)
     metadata = read_metadata(path)
     load_checkpoint(path)  # refuse to touch a checkpoint that does not validate
-    metadata["evaluation"] = evaluation
+    metadata[key] = value
     tmp = path.with_name(path.name + ".tmp")
     save_file(load_file(str(path)), str(tmp), metadata={_METADATA_KEY: json.dumps(metadata)})
     os.replace(tmp, path)

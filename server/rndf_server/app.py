@@ -139,16 +139,20 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             jacobian_chunk_samples=config.jacobian_chunk_samples,
             compute_path=config.compute_path,
             workers=config.compute_workers,
+            domain=model.checkpoint.domain,
         )
         logger.info(
             "model %s: %s compute path (kernel: %s), %d worker thread(s), chunks of %d "
-            "(derivatives %d) samples",
+            "(derivatives %d) samples; %s",
             model_id,
             evaluators[model_id].compute_path,
             evaluators[model_id].values_kernel,
             evaluators[model_id].workers,
             evaluators[model_id].chunk_samples,
             evaluators[model_id].jacobian_chunk_samples,
+            "no trained box recorded: every point evaluated by the network" if model.checkpoint.domain is None
+            else f"points outside the trained box {model.checkpoint.domain.lower} - "
+                 f"{model.checkpoint.domain.upper} m answered by its bound (rndf.domain)",
         )
         batchers[model_id] = Batcher(
             model_id,

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rndf.domain import Domain
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
 from rndf.networks import DistanceNetwork
 
@@ -85,6 +86,9 @@ class Evaluator:
     Chunk sizes: rows per network call for values (``chunk_samples``) and for derivatives
     (``jacobian_chunk_samples``); 0 picks the defaults for the path and the device
     (``rndf.fast.default_fast_chunks`` for the fast path, ``default_chunks`` for eager).
+    ``domain`` (the checkpoint's, ``rndf.domain``): points outside the box the model was
+    trained in get the bound computed from the network at their projection on the box,
+    not the network's extrapolation; None (a checkpoint without one) evaluates every point.
     """
 
     def __init__(
@@ -95,10 +99,12 @@ class Evaluator:
         jacobian_chunk_samples: int = 0,
         compute_path: str = "fast",
         workers: int = 0,
+        domain: Domain | None = None,
     ) -> None:
         if compute_path not in COMPUTE_PATHS:
             raise ValueError(f"compute_path must be one of {COMPUTE_PATHS}, got {compute_path!r}")
         self.network = network
+        self.domain = domain
         self.device = next(network.parameters()).device
         chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
         if compute_path == "fast":
@@ -119,6 +125,13 @@ class Evaluator:
         self.caller_intra_op_threads = 1 if own_threads else torch.get_num_threads()
 
     def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
+        if self.domain is not None:
+            c, outside = self.domain.project(p)  # (K, 3), (K,)
+            if bool(outside.any()):
+                return Outputs(*self.domain.extend(p, c, outside, *self._network_outputs(kind, q, c)))
+        return self._network_outputs(kind, q, p)
+
+    def _network_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
         if not (kind.wrt_q or kind.wrt_p):
             return Outputs(self.impl.distance(q, p), None, None)
         return Outputs(*self.impl.distance_and_jacobian(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))

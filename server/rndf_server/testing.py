@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
+from rndf.domain import Domain
 from rndf.networks import NetworkConfig, build_network
 
 __all__ = ["fake_robot", "make_checkpoint"]
@@ -60,12 +61,14 @@ def make_checkpoint(
     seed: int = 0,
     evaluation: dict[str, Any] | None = None,
     weight_gain: float = 1.0,
+    domain: Domain | None = None,
 ) -> Path:
     """Write a random-weight checkpoint of ``robot`` (default ``fake_robot()``) to ``path``.
 
     k=32 is the smallest RNDF for 7 joints (k must exceed 3 * (m + 3) = 30). A
     ``weight_gain`` above 1 scales every weight, so that distances vary more with q and p
     (a freshly initialised network is nearly constant) and the closest link changes.
+    ``domain``: the trained box to record (rndf.domain); None records none.
     """
     robot = robot or fake_robot()
     config = NetworkConfig(arch=arch, n_joints=len(robot.joint_names), n_links=len(robot.link_names), k=k)
@@ -81,5 +84,6 @@ def make_checkpoint(
         model_version=version,
         robot=robot,
         evaluation=dict(evaluation or {}),
+        domain=domain,
     )
     return save_checkpoint(checkpoint, path)

@@ -169,3 +169,32 @@ def test_streams_outlive_the_servers_connection_age(tmp_path):
         async_results = asyncio.run(use_async(server.address))
     assert len(results) > 50 and all(r.d.shape == (1, 2, 8) for r in results)
     assert len(async_results) > 50 and all(r.d.shape == (1, 2, 8) for r in async_results)
+
+
+def test_points_beyond_the_trained_box_get_its_bound(tmp_path):
+    """A checkpoint with its trained box (rndf.domain): through the real server and client,
+    points inside are the network's answer, points beyond get the bound from the network at
+    their projection on the box, Jacobians included, and never a false collision."""
+    from rndf.domain import Domain
+    from rndf.networks import distance_and_jacobian
+
+    box = Domain((-0.6, -0.6, -0.3), (0.6, 0.6, 1.0))
+    path = make_checkpoint(tmp_path / "arm.safetensors", model_id="arm", weight_gain=1.5, domain=box)
+    network = load_checkpoint(path).network
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-2, 2, (6, 7)).astype(np.float32)
+    points = np.concatenate([rng.uniform(-0.25, 0.5, (6, 3)), rng.uniform(-3, 3, (6, 3))]).astype(np.float32)
+    q = np.concatenate([q, q])
+    config = ServerConfig(address="127.0.0.1:0", model_dir=tmp_path, torch_threads=1)
+    with run_server(config) as server, DistanceClient(server.address, timeout=30) as client:
+        got = client.distance(q, points, mode="paired", jacobian=True)
+    qt, pt = torch.from_numpy(q), torch.from_numpy(points)
+    c, outside = box.project(pt)
+    assert outside[6:].all() and not outside[:6].any()
+    with torch.no_grad():
+        at_c = distance_and_jacobian(network, qt, c, wrt_q=True)
+        d, dd_dq, _ = box.extend(pt, c, outside, at_c.d, at_c.dd_dq)
+    np.testing.assert_allclose(got.d, d.numpy(), atol=1e-6, rtol=0)
+    np.testing.assert_allclose(got.jacobian, dd_dq.numpy(), atol=1e-5, rtol=1e-4)
+    beyond = got.d[6:] - (pt - c).norm(dim=1, keepdim=True)[6:].numpy()
+    assert (beyond[at_c.d[6:].numpy() >= 0] >= -1e-6).all()

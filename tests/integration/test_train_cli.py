@@ -39,6 +39,12 @@ def test_fit_resume_and_checkpoint(tiny_data, tmp_path, capsys):
     assert ckpt.model_id == "iiwa-rndf-k64"
     assert ckpt.training["config"]["arch"] == "rndf" and ckpt.training["parameters"] == 95098
     assert ckpt.dataset["n_samples"] == 40 * 32
+    from rndf_training.dataset import Dataset
+
+    points = torch.from_numpy(Dataset(tiny_data).load(("points",))["points"].reshape(-1, 3))
+    assert ckpt.domain is not None  # the training points' box, for the server (rndf.domain)
+    assert ckpt.domain.project(points)[1].sum() == 0
+    assert ckpt.domain.lower == tuple(points.min(0).values.tolist())
 
     # Without --resume an existing run is not overwritten.
     assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "4", *FIT]) == 2

@@ -74,6 +74,7 @@ def _rewrite_metadata(src, dst, edit):
     (lambda m: m.update(parameters=5), "metadata says 5 parameters"),
     (lambda m: m["robot"].update(link_names=["a", "b"]), "gives 8 links"),
     (lambda m: m["robot"].update(urdf_text="<robot/>"), "urdf_text does not match"),
+    (lambda m: m.update(domain={"frame": "base", "lower": [0, 0, 0], "upper": [1, -1, 1]}), "bad domain"),
 ])
 def test_rejects_inconsistent_metadata(tmp_path, robot_info, edit, message):
     good = save_checkpoint(_checkpoint(robot_info), tmp_path / "good.safetensors")
@@ -120,3 +121,24 @@ def test_rejects_non_finite_weights(tmp_path, robot_info):
     path = save_checkpoint(ckpt, tmp_path / "nan.safetensors")
     with pytest.raises(CheckpointError, match="NaN or infinite"):
         load_checkpoint(path)
+
+
+def test_domain_round_trip_and_record(tmp_path, robot_info):
+    """A checkpoint's training box survives saving; one without it loads with None, and
+    record_domain adds it to the file without touching the weights."""
+    import dataclasses
+
+    from rndf.checkpoint import record_domain
+    from rndf.domain import Domain
+
+    box = Domain((-1.0, -1.0, -0.5), (1.0, 1.0, 1.5))
+    with_box = dataclasses.replace(_checkpoint(robot_info), domain=box)
+    assert load_checkpoint(save_checkpoint(with_box, tmp_path / "a.safetensors")).domain == box
+    path = save_checkpoint(_checkpoint(robot_info), tmp_path / "b.safetensors")
+    before = load_checkpoint(path)
+    assert before.domain is None and "domain" not in read_metadata(path)
+    record_domain(path, box)
+    after = load_checkpoint(path)
+    assert after.domain == box and after.evaluation == before.evaluation
+    for name, tensor in before.network.state_dict().items():
+        assert torch.equal(after.network.state_dict()[name], tensor)

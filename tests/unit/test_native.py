@@ -54,9 +54,21 @@ def test_bundled_models_within_1e_5_m(model):
 
     from rndf.checkpoint import load_checkpoint
 
-    net = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors")).network
-    q, p = inputs(4000)
+    checkpoint = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors"))
+    assert checkpoint.domain is not None  # the server answers beyond it by rndf.domain's bound
+    q, p = served_inputs(checkpoint, 4000)
+    net = checkpoint.network
     assert (NativeForward(net)(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
+
+
+def served_inputs(checkpoint, n: int):
+    """q within the checkpoint's joint limits, p within its trained box (rndf.domain): the
+    inputs the network answers when served. Beyond them a trained network's outputs grow
+    without bound (K=64 2.0.0: tens of metres), and float32 rounding with them."""
+    lower, upper = torch.tensor(checkpoint.robot.joint_limits, dtype=torch.float32).T
+    box_lower, box_upper = torch.tensor(checkpoint.domain.lower), torch.tensor(checkpoint.domain.upper)
+    u, v = inputs(n)  # +-3 rad, +-1 m
+    return lower + (u / 6 + 0.5) * (upper - lower), box_lower + (v / 2 + 0.5) * (box_upper - box_lower)
 
 
 @pytest.fixture(scope="module")
@@ -259,8 +271,9 @@ def test_bundled_model_jacobian():
     from rndf.networks import distance_and_jacobian
 
     path = importlib.resources.files("rndf") / "models" / "iiwa-rndf-k64.safetensors"
-    net = load_checkpoint(str(path)).network
-    q, p = inputs(2000)
+    checkpoint = load_checkpoint(str(path))
+    net = checkpoint.network
+    q, p = served_inputs(checkpoint, 2000)
     with torch.no_grad():
         want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)
     got = FastRNDF(net, native=True).distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)

@@ -171,3 +171,36 @@ def test_callers_of_a_pooled_fast_path_run_torch_on_one_thread():
     assert compute.Evaluator(rndf, workers=2).caller_intra_op_threads == 1
     assert compute.Evaluator(rndf, workers=1).caller_intra_op_threads == torch.get_num_threads()
     assert compute.Evaluator(rndf, compute_path="eager").caller_intra_op_threads == torch.get_num_threads()
+
+
+@pytest.mark.parametrize("compute_path", compute.COMPUTE_PATHS)
+def test_points_outside_the_domain_get_the_bound_from_their_projection(network, compute_path):
+    """With a checkpoint's domain, a point outside the box is answered from the network at
+    its projection (rndf.domain's bound, derivatives included), one inside as before, in
+    every pass of a query that mixes both."""
+    from rndf.domain import Domain
+
+    box = Domain((-0.5, -0.5, -0.2), (0.5, 0.5, 0.8))
+    g = torch.Generator().manual_seed(4)
+    q = (torch.rand(40, M, generator=g) * 2 - 1) * 2.5
+    p = (torch.rand(40, 3, generator=g) * 2 - 1) * 0.7  # some of them outside
+    c, outside = box.project(p)
+    assert 5 < int(outside.sum()) < 35
+    guarded = compute.Evaluator(network, **EVALUATOR_ARGS, compute_path=compute_path, domain=box)
+    plain = compute.Evaluator(network, **EVALUATOR_ARGS, compute_path=compute_path)
+    kind = compute.Kind(wrt_q=True, wrt_p=True)
+    got, at_c = guarded(kind, q, p), plain(kind, q, c)
+    want = box.extend(p, c, outside, at_c.d, at_c.dd_dq, at_c.dd_dp)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    unguarded = plain(kind, q, p)  # inside the box: the network's own answer, bit for bit
+    torch.testing.assert_close(got.d[~outside], unguarded.d[~outside], rtol=0, atol=0)
+    assert not torch.equal(got.d[outside], unguarded.d[outside])
+    beyond = (got.d - (p - c).norm(dim=1, keepdim=True))[outside]  # (R, L)
+    assert (beyond[at_c.d[outside] >= 0] >= -1e-6).all()  # where d(c) >= 0: at least the box's distance
+    values_only = guarded(compute.Kind(), q, p)
+    torch.testing.assert_close(values_only.d, got.d, rtol=1e-6, atol=1e-6)
+    result = compute.run(compute.DistanceWork(q, p, n_links=L, cloud=False, jacobian=True,
+                                              point_gradient=True, min_over_links=False),
+                         guarded, max_samples=13)
+    np.testing.assert_allclose(result.distance, got.d.numpy(), rtol=0, atol=1e-6)  # other pass sizes

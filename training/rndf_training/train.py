@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
+from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
 from rndf_training.dataset import Dataset
 
@@ -254,6 +255,7 @@ def fit(
                          "installed here")
     torch.manual_seed(config.seed)
     data = TrainingData(dataset, config.val_fraction, config.seed, device)
+    domain = Domain.from_points(data.points)  # the box the model is trained in (rndf.domain)
     train_index = data.sample_indices(data.train_configs)
     val_index = data.sample_indices(data.val_configs)
     if len(val_index) > config.val_max_samples:
@@ -423,7 +425,7 @@ def fit(
         if improved:
             save_checkpoint(Checkpoint(
                 network=network, model_id=model_id, model_version=config.model_version,
-                robot=RobotInfo.from_description(robot), dataset=dataset_record,
+                robot=RobotInfo.from_description(robot), dataset=dataset_record, domain=domain,
                 training={**training_record, "validation": val},
             ), out / "best.safetensors")
         _save_state(state_path, {
