@@ -17,14 +17,14 @@ THREADS=${THREADS:-1}
 "$BIN/rndf-train" data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
 "$BIN/rndf-train" data --robot iiwa --configs 1000 --seed 1 --out data/iiwa-test
 
-train() {  # train K VERSION MAX_MINUTES BATCH LR EPOCHS[:CLOSE_WEIGHT[:LINK_WEIGHTS]]... : one
-  #          cosine schedule per stage, each stage resumed from the last with --epochs
-  #          re-stretched (a warm restart), as the bundled runs were; BATCH and LR are every
-  #          stage's --batch-size and peak --lr; CLOSE_WEIGHT is the stage's --close-weight
-  #          (default 1), LINK_WEIGHTS its --link-weights (default all 1); the last stage
-  #          writes the bundled VERSION
-  local k=$1 bundled_version=$2 minutes=$3 batch=$4 lr=$5 out=runs/iiwa-rndf-k$1
-  shift 5
+train() {  # train K VERSION MAX_MINUTES BATCH LR CLIP EPOCHS[:CLOSE_WEIGHT[:LINK_WEIGHTS]]... :
+  #          one cosine schedule per stage, each stage resumed from the last with --epochs
+  #          re-stretched (a warm restart), as the bundled runs were; BATCH, LR and CLIP are
+  #          every stage's --batch-size, peak --lr and --clip-grad-norm (0: off); CLOSE_WEIGHT
+  #          is the stage's --close-weight (default 1), LINK_WEIGHTS its --link-weights
+  #          (default all 1); the last stage writes the bundled VERSION
+  local k=$1 bundled_version=$2 minutes=$3 batch=$4 lr=$5 clip=$6 out=runs/iiwa-rndf-k$1
+  shift 6
   local version=1.0.0 stage=0
   for entry in "$@"; do
     local epochs=${entry%%:*} weight=1 links=() resume=()
@@ -38,8 +38,9 @@ train() {  # train K VERSION MAX_MINUTES BATCH LR EPOCHS[:CLOSE_WEIGHT[:LINK_WEI
     [ $stage = $# ] && version=$bundled_version
     # --patience 1000: a warm restart makes the validation error worse for a while
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k "$k" --out "$out" \
-      --epochs "$epochs" --epoch-samples 4000000 --batch-size "$batch" --lr "$lr" --patience 1000 \
-      --device "$DEVICE" --threads "$THREADS" --model-id "iiwa-rndf-k$k" --model-version "$version" \
+      --epochs "$epochs" --epoch-samples 4000000 --batch-size "$batch" --lr "$lr" \
+      --clip-grad-norm "$clip" --patience 1000 --device "$DEVICE" --threads "$THREADS" \
+      --model-id "iiwa-rndf-k$k" --model-version "$version" \
       --close-weight "$weight" "${links[@]}" --max-minutes "$minutes" "${resume[@]}"
     minutes=0
   done
@@ -47,14 +48,11 @@ train() {  # train K VERSION MAX_MINUTES BATCH LR EPOCHS[:CLOSE_WEIGHT[:LINK_WEI
   "$BIN/rndf-train" eval --model "rndf/models/iiwa-rndf-k$k.safetensors" --data data/iiwa-test \
     --out "docs/models/iiwa-rndf-k$k" --threads "$THREADS" --record
 }
-# K=64: 50 epochs, re-stretched to 70, to 110 (version 1.1.0), to 185 (1.2.0), to 320, to 450
-# (1.3.0; the bundled run went 185 -> 265 -> 295 -> 320 -> 450) and to 693 (1.4.0; the bundled
-# run went 450 -> 760 -> 680 -> 720 and stopped at 693 with --epochs 693, to fit a
-# session; see docs/models/README.md), then with the close outputs weighted 4 to 710 (the
-# bundled run: 17 epochs of a stage to 740, the close-weight experiment) and to 890 (1.5.0;
-# the bundled run went 710 -> 935, re-stretched to 918 after epoch 733 and to 890 after 749)
-# and to 1205 (1.6.0; the bundled run went 890 -> 1230, re-stretched to 1205 after 1121)
-train 64 1.6.0 0 4096 2e-3 50 70 110 185 320 450 693 710:4 890:4 1205:4
+# K=64 (2.0.0): from scratch in one cosine schedule of 150 epochs, batch 1,024 at a peak
+# learning rate of 5e-3, each step's gradient clipped to norm 0.5, the close outputs weighted 4
+# (the bundled run: epochs 1-98 in one session, 99-150 resumed in the next; 1.6.0 and earlier
+# were warm-restarted stages at batch 4,096 and 2e-3, in git history before this line changed)
+train 64 2.0.0 0 1024 5e-3 0.5 150:4
 # K=128: 36 epochs within an 85-minute budget (it stopped after 35), then re-stretched to
 # 50 (1.1.0), to 92 (1.2.0), to 160 (1.3.0), then to 275 (1.4.0; the bundled run went
 # 160 -> 250 -> 265 -> 275, re-stretched within its first 17 epochs), then with the close
@@ -70,5 +68,5 @@ train 64 1.6.0 0 4096 2e-3 50 70 110 185 320 450 693 710:4 890:4 1205:4
 # scheduled to 1790 and stopped by --run-minutes 110 after 1784), then with links 5, 6 and 7
 # weighted 3, 4 and 4 to 1922 (1.16.0; scheduled to 1945 and stopped by --run-minutes 105
 # after 1922)
-train 128 1.16.0 85 4096 2e-3 36 50 92 160 275 364:4 400:4 545:4 689:4 835:4 995:4 1160:4 1320:4 \
+train 128 1.16.0 85 4096 2e-3 0 36 50 92 160 275 364:4 400:4 545:4 689:4 835:4 995:4 1160:4 1320:4 \
     1479:4 1629:4 1784:4 1922:4:1,1,1,1,1,3,4,4
