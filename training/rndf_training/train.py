@@ -57,9 +57,10 @@ class TrainConfig:
     arch: str = "rndf"  # rndf | multihead | njsdf
     k: int = 64  # RNDF feature size
     epochs: int = 100  # upper bound; early stopping may end sooner
-    # batch and peak rate: the bundled stages' (to 1.6.0 / 1.16.0), stable over 1,900 epochs but
-    # slow: 1024 at 5e-3 has 0.27x their close error after 20 epochs, yet spikes over 150
-    # (docs/models/README.md, "the training recipe")
+    # batch and peak rate: the 1.x bundled stages' (K=64 to 1.6.0, K=128 to 1.16.0), stable over
+    # 1,900 epochs but slow; K=64 2.0.0 trained with 1024 at 5e-3 and --clip-grad-norm 0.5 (1.30
+    # mm close in 150 epochs), but K=128 spikes more at that rate (docs/models/README.md, "the
+    # training recipe"), so these stay the defaults until it has run a full schedule
     batch_size: int = 4096  # (q, p) samples per step
     lr: float = 2e-3  # peak learning rate (Adam), cosine-decayed to lr * final_lr_ratio
     final_lr_ratio: float = 0.01
