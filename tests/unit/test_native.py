@@ -89,8 +89,9 @@ def test_generic_vector_build_within_bounds(generic_library, model):
     from rndf.checkpoint import load_checkpoint
     from rndf.networks import distance_and_jacobian
 
-    net = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors")).network
-    q, p = inputs(500)
+    checkpoint = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors"))
+    net = checkpoint.network
+    q, p = served_inputs(checkpoint, 500)
     kernel = NativeForward(net, library=generic_library)
     assert (kernel(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
     d, dd_dq = torch.empty(500, L), torch.empty(500, L, M)
