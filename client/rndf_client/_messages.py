@@ -311,7 +311,15 @@ def parse_model(model: model_pb2.Model) -> ModelInfo:
         accuracy=accuracy,
         compute_dtype=model.compute_dtype,
         device=model.device,
+        trained_box=_box(model.trained_box) if model.HasField("trained_box") else None,
     )
+
+
+def _box(box: model_pb2.Box) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+    """A Box message as (lower, upper) corners; None unless each has three coordinates."""
+    if len(box.lower) != 3 or len(box.upper) != 3:
+        return None
+    return tuple(box.lower), tuple(box.upper)
 
 
 def parse_models(response: rndf_service_pb2.ListModelsResponse) -> ModelList:

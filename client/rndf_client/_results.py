@@ -133,6 +133,10 @@ class ModelInfo:
         architecture: e.g. ``"rndf"`` or ``"mlp"``. Informational.
         accuracy: measured accuracy, or None when the checkpoint has none.
         compute_dtype, device: where and how the server computes. Informational.
+        trained_box: (lower (3,), upper (3,)) corners (m, base frame) of the box the model
+            was trained in, or None when the server reports none. Beyond it the server
+            answers a lower bound of the distance from the model at the point's
+            projection on the box, not the network's extrapolation.
     """
 
     id: str
@@ -144,6 +148,7 @@ class ModelInfo:
     accuracy: Accuracy | None = None
     compute_dtype: str = ""
     device: str = ""
+    trained_box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     @property
     def joint_names(self) -> tuple[str, ...]:

@@ -210,6 +210,8 @@ def _model_json(model: ModelInfo) -> dict[str, Any]:
         "accuracy": accuracy,
         "compute_dtype": model.compute_dtype,
         "device": model.device,
+        "trained_box": None if model.trained_box is None else
+        {"lower": list(model.trained_box[0]), "upper": list(model.trained_box[1])},
     }
 
 

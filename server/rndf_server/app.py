@@ -140,6 +140,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             compute_path=config.compute_path,
             workers=config.compute_workers,
             domain=model.checkpoint.domain,
+            on_beyond_box=metrics.observer(model_id).beyond_box,
         )
         logger.info(
             "model %s: %s compute path (kernel: %s), %d worker thread(s), chunks of %d "

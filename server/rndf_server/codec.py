@@ -302,4 +302,7 @@ def model_message(model: ServedModel) -> model_pb2.Model:
     accuracy = _accuracy(model.evaluation)
     if accuracy is not None:
         message.accuracy.CopyFrom(accuracy)
+    domain = model.checkpoint.domain
+    if domain is not None:
+        message.trained_box.CopyFrom(model_pb2.Box(lower=domain.lower, upper=domain.upper))
     return message

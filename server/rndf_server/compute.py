@@ -19,6 +19,7 @@ one ``Kind`` into one forward pass; ``run`` does the same for a single work in-p
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -89,6 +90,7 @@ class Evaluator:
     ``domain`` (the checkpoint's, ``rndf.domain``): points outside the box the model was
     trained in get the bound computed from the network at their projection on the box,
     not the network's extrapolation; None (a checkpoint without one) evaluates every point.
+    ``on_beyond_box(n)`` is told how many samples of a pass were beyond it (metrics).
     """
 
     def __init__(
@@ -100,11 +102,13 @@ class Evaluator:
         compute_path: str = "fast",
         workers: int = 0,
         domain: Domain | None = None,
+        on_beyond_box: Callable[[int], None] | None = None,
     ) -> None:
         if compute_path not in COMPUTE_PATHS:
             raise ValueError(f"compute_path must be one of {COMPUTE_PATHS}, got {compute_path!r}")
         self.network = network
         self.domain = domain
+        self.on_beyond_box = on_beyond_box
         self.device = next(network.parameters()).device
         chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
         if compute_path == "fast":
@@ -128,6 +132,8 @@ class Evaluator:
         if self.domain is not None:
             c, outside = self.domain.project(p)  # (K, 3), (K,)
             if bool(outside.any()):
+                if self.on_beyond_box is not None:
+                    self.on_beyond_box(int(outside.sum()))
                 return Outputs(*self.domain.extend(p, c, outside, *self._network_outputs(kind, q, c)))
         return self._network_outputs(kind, q, p)
 

@@ -6,6 +6,8 @@ tests can run several servers in one process).
     rndf_queue_seconds{model}           wait from submit until compute starts (histogram)
     rndf_batch_size{model}              samples per forward pass (histogram)
     rndf_samples_total{model}           samples computed
+    rndf_beyond_box_samples_total{model} samples whose point lay beyond the model's trained
+                                        box, answered by rndf.domain's bound
     rndf_queue_samples{model}           samples waiting now (gauge)
     rndf_model_info{model,version}      1 per loaded model
 """
@@ -56,6 +58,12 @@ class Metrics:
             "rndf_batch_size", "Samples per forward pass", ["model"], buckets=_BATCH_BUCKETS, registry=r
         )
         self.samples = Counter("rndf_samples_total", "(q, point) samples computed", ["model"], registry=r)
+        self.beyond_box_samples = Counter(
+            "rndf_beyond_box_samples_total",
+            "Samples whose point lay beyond the model's trained box (answered by its bound, rndf.domain)",
+            ["model"],
+            registry=r,
+        )
         self.queue_samples = Gauge(
             "rndf_queue_samples", "Samples waiting in the batch queue", ["model"], registry=r
         )
@@ -108,6 +116,7 @@ class _ModelObserver:
         self._queue_seconds = metrics.queue_seconds.labels(model)
         self._batch_size = metrics.batch_size.labels(model)
         self._samples = metrics.samples.labels(model)
+        self._beyond_box = metrics.beyond_box_samples.labels(model)
         self._depth = metrics.queue_samples.labels(model)
 
     def queued(self, seconds: float) -> None:
@@ -119,3 +128,7 @@ class _ModelObserver:
 
     def depth(self, samples: int) -> None:
         self._depth.set(samples)
+
+    def beyond_box(self, samples: int) -> None:
+        """``samples`` of a pass had their point beyond the model's trained box."""
+        self._beyond_box.inc(samples)

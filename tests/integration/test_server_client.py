@@ -32,6 +32,7 @@ def test_sync_client_round_trip(served):
     with DistanceClient(server.address, token="t0k", timeout=30) as client:
         model = client.get_model()
         assert model.id == "arm" and len(model.joint_names) == 7 and len(model.link_names) == 8
+        assert model.trained_box is None  # its checkpoint records none
         result = client.distance(q, points, mode="cloud", jacobian=True)
         with torch.no_grad():
             want = network(torch.from_numpy(q).repeat_interleave(5, 0), torch.from_numpy(points).repeat(3, 1))
@@ -187,7 +188,10 @@ def test_points_beyond_the_trained_box_get_its_bound(tmp_path):
     q = np.concatenate([q, q])
     config = ServerConfig(address="127.0.0.1:0", model_dir=tmp_path, torch_threads=1)
     with run_server(config) as server, DistanceClient(server.address, timeout=30) as client:
+        assert client.get_model().trained_box == (box.lower, box.upper)
         got = client.distance(q, points, mode="paired", jacobian=True)
+        counted = server.metrics.registry.get_sample_value("rndf_beyond_box_samples_total", {"model": "arm"})
+    assert counted == 6  # the Prometheus counter of samples answered by the bound
     qt, pt = torch.from_numpy(q), torch.from_numpy(points)
     c, outside = box.project(pt)
     assert outside[6:].all() and not outside[:6].any()

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13rndf/v1/model.proto\x12\x07rndf.v1\"\xa5\x01\n\x05Model\x12\n\n\x02id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x1d\n\x05robot\x18\x03 \x01(\x0b\x32\x0e.rndf.v1.Robot\x12\x14\n\x0c\x61rchitecture\x18\x04 \x01(\t\x12#\n\x08\x61\x63\x63uracy\x18\x05 \x01(\x0b\x32\x11.rndf.v1.Accuracy\x12\x15\n\rcompute_dtype\x18\x06 \x01(\t\x12\x0e\n\x06\x64\x65vice\x18\x07 \x01(\t\"I\n\x05Robot\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1e\n\x06joints\x18\x02 \x03(\x0b\x32\x0e.rndf.v1.Joint\x12\x12\n\nlink_names\x18\x03 \x03(\t\"s\n\x05Joint\x12\x0c\n\x04name\x18\x01 \x01(\t\x12 \n\x04type\x18\x02 \x01(\x0e\x32\x12.rndf.v1.JointType\x12\x12\n\x05lower\x18\x03 \x01(\x01H\x00\x88\x01\x01\x12\x12\n\x05upper\x18\x04 \x01(\x01H\x01\x88\x01\x01\x42\x08\n\x06_lowerB\x08\n\x06_upper\"\xbd\x01\n\x08\x41\x63\x63uracy\x12\x0c\n\x04rmse\x18\x01 \x01(\x01\x12\x0b\n\x03mae\x18\x02 \x01(\x01\x12\x15\n\rmax_abs_error\x18\x03 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x04 \x01(\x03\x12\x0f\n\x07\x64\x61taset\x18\x05 \x01(\t\x12+\n\x05\x65xtra\x18\x06 \x03(\x0b\x32\x1c.rndf.v1.Accuracy.ExtraEntry\x1a,\n\nExtraEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01*u\n\tJointType\x12\x1a\n\x16JOINT_TYPE_UNSPECIFIED\x10\x00\x12\x17\n\x13JOINT_TYPE_REVOLUTE\x10\x01\x12\x19\n\x15JOINT_TYPE_CONTINUOUS\x10\x02\x12\x18\n\x14JOINT_TYPE_PRISMATIC\x10\x03\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x13rndf/v1/model.proto\x12\x07rndf.v1\"\xc8\x01\n\x05Model\x12\n\n\x02id\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x1d\n\x05robot\x18\x03 \x01(\x0b\x32\x0e.rndf.v1.Robot\x12\x14\n\x0c\x61rchitecture\x18\x04 \x01(\t\x12#\n\x08\x61\x63\x63uracy\x18\x05 \x01(\x0b\x32\x11.rndf.v1.Accuracy\x12\x15\n\rcompute_dtype\x18\x06 \x01(\t\x12\x0e\n\x06\x64\x65vice\x18\x07 \x01(\t\x12!\n\x0btrained_box\x18\x08 \x01(\x0b\x32\x0c.rndf.v1.Box\"#\n\x03\x42ox\x12\r\n\x05lower\x18\x01 \x03(\x01\x12\r\n\x05upper\x18\x02 \x03(\x01\"I\n\x05Robot\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x1e\n\x06joints\x18\x02 \x03(\x0b\x32\x0e.rndf.v1.Joint\x12\x12\n\nlink_names\x18\x03 \x03(\t\"s\n\x05Joint\x12\x0c\n\x04name\x18\x01 \x01(\t\x12 \n\x04type\x18\x02 \x01(\x0e\x32\x12.rndf.v1.JointType\x12\x12\n\x05lower\x18\x03 \x01(\x01H\x00\x88\x01\x01\x12\x12\n\x05upper\x18\x04 \x01(\x01H\x01\x88\x01\x01\x42\x08\n\x06_lowerB\x08\n\x06_upper\"\xbd\x01\n\x08\x41\x63\x63uracy\x12\x0c\n\x04rmse\x18\x01 \x01(\x01\x12\x0b\n\x03mae\x18\x02 \x01(\x01\x12\x15\n\rmax_abs_error\x18\x03 \x01(\x01\x12\x13\n\x0bnum_samples\x18\x04 \x01(\x03\x12\x0f\n\x07\x64\x61taset\x18\x05 \x01(\t\x12+\n\x05\x65xtra\x18\x06 \x03(\x0b\x32\x1c.rndf.v1.Accuracy.ExtraEntry\x1a,\n\nExtraEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01*u\n\tJointType\x12\x1a\n\x16JOINT_TYPE_UNSPECIFIED\x10\x00\x12\x17\n\x13JOINT_TYPE_REVOLUTE\x10\x01\x12\x19\n\x15JOINT_TYPE_CONTINUOUS\x10\x02\x12\x18\n\x14JOINT_TYPE_PRISMATIC\x10\x03\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -33,16 +33,18 @@ if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
   _globals['_ACCURACY_EXTRAENTRY']._loaded_options = None
   _globals['_ACCURACY_EXTRAENTRY']._serialized_options = b'8\001'
-  _globals['_JOINTTYPE']._serialized_start=584
-  _globals['_JOINTTYPE']._serialized_end=701
+  _globals['_JOINTTYPE']._serialized_start=656
+  _globals['_JOINTTYPE']._serialized_end=773
   _globals['_MODEL']._serialized_start=33
-  _globals['_MODEL']._serialized_end=198
-  _globals['_ROBOT']._serialized_start=200
-  _globals['_ROBOT']._serialized_end=273
-  _globals['_JOINT']._serialized_start=275
-  _globals['_JOINT']._serialized_end=390
-  _globals['_ACCURACY']._serialized_start=393
-  _globals['_ACCURACY']._serialized_end=582
-  _globals['_ACCURACY_EXTRAENTRY']._serialized_start=538
-  _globals['_ACCURACY_EXTRAENTRY']._serialized_end=582
+  _globals['_MODEL']._serialized_end=233
+  _globals['_BOX']._serialized_start=235
+  _globals['_BOX']._serialized_end=270
+  _globals['_ROBOT']._serialized_start=272
+  _globals['_ROBOT']._serialized_end=345
+  _globals['_JOINT']._serialized_start=347
+  _globals['_JOINT']._serialized_end=462
+  _globals['_ACCURACY']._serialized_start=465
+  _globals['_ACCURACY']._serialized_end=654
+  _globals['_ACCURACY_EXTRAENTRY']._serialized_start=610
+  _globals['_ACCURACY_EXTRAENTRY']._serialized_end=654
 # @@protoc_insertion_point(module_scope)

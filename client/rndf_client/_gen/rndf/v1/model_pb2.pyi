@@ -19,7 +19,7 @@ JOINT_TYPE_CONTINUOUS: JointType
 JOINT_TYPE_PRISMATIC: JointType
 
 class Model(_message.Message):
-    __slots__ = ("id", "version", "robot", "architecture", "accuracy", "compute_dtype", "device")
+    __slots__ = ("id", "version", "robot", "architecture", "accuracy", "compute_dtype", "device", "trained_box")
     ID_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     ROBOT_FIELD_NUMBER: _ClassVar[int]
@@ -27,6 +27,7 @@ class Model(_message.Message):
     ACCURACY_FIELD_NUMBER: _ClassVar[int]
     COMPUTE_DTYPE_FIELD_NUMBER: _ClassVar[int]
     DEVICE_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_BOX_FIELD_NUMBER: _ClassVar[int]
     id: str
     version: str
     robot: Robot
@@ -34,7 +35,16 @@ class Model(_message.Message):
     accuracy: Accuracy
     compute_dtype: str
     device: str
-    def __init__(self, id: _Optional[str] = ..., version: _Optional[str] = ..., robot: _Optional[_Union[Robot, _Mapping]] = ..., architecture: _Optional[str] = ..., accuracy: _Optional[_Union[Accuracy, _Mapping]] = ..., compute_dtype: _Optional[str] = ..., device: _Optional[str] = ...) -> None: ...
+    trained_box: Box
+    def __init__(self, id: _Optional[str] = ..., version: _Optional[str] = ..., robot: _Optional[_Union[Robot, _Mapping]] = ..., architecture: _Optional[str] = ..., accuracy: _Optional[_Union[Accuracy, _Mapping]] = ..., compute_dtype: _Optional[str] = ..., device: _Optional[str] = ..., trained_box: _Optional[_Union[Box, _Mapping]] = ...) -> None: ...
+
+class Box(_message.Message):
+    __slots__ = ("lower", "upper")
+    LOWER_FIELD_NUMBER: _ClassVar[int]
+    UPPER_FIELD_NUMBER: _ClassVar[int]
+    lower: _containers.RepeatedScalarFieldContainer[float]
+    upper: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, lower: _Optional[_Iterable[float]] = ..., upper: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class Robot(_message.Message):
     __slots__ = ("name", "joints", "link_names")
