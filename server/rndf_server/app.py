@@ -151,9 +151,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             evaluators[model_id].workers,
             evaluators[model_id].chunk_samples,
             evaluators[model_id].jacobian_chunk_samples,
-            "no trained box recorded: every point evaluated by the network" if model.checkpoint.domain is None
-            else f"points outside the trained box {model.checkpoint.domain.lower} - "
-                 f"{model.checkpoint.domain.upper} m answered by its bound (rndf.domain)",
+            _describe_box(model.checkpoint.domain),
         )
         batchers[model_id] = Batcher(
             model_id,
@@ -242,3 +240,11 @@ def _shutdown(
             logger.warning("batcher %s did not stop in time", batcher.name)
     metrics.close()
     logger.info("stopped after draining for %.2f s", time.monotonic() - started)
+
+
+def _describe_box(domain) -> str:
+    """For the start-up log: what the server does with points beyond a model's trained box."""
+    if domain is None:
+        return "no trained box recorded: every point evaluated by the network"
+    box = " x ".join(f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(domain.lower, domain.upper, strict=True))
+    return f"points beyond the trained box {box} m answered by its bound (rndf.domain)"
