@@ -133,6 +133,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
     evaluators, batchers = {}, {}
     for model_id, model in registry.items():
         metrics.model_loaded(model_id, model.version)
+        observer = metrics.observer(model_id)  # the model's metric series, for evaluator and batcher
         evaluators[model_id] = compute.Evaluator(
             model.network,
             chunk_samples=config.chunk_samples,
@@ -140,7 +141,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             compute_path=config.compute_path,
             workers=config.compute_workers,
             domain=model.checkpoint.domain,
-            on_beyond_box=metrics.observer(model_id).beyond_box,
+            on_beyond_box=observer.beyond_box,
         )
         logger.info(
             "model %s: %s compute path (kernel: %s), %d worker thread(s), chunks of %d "
@@ -160,7 +161,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             max_delay_s=config.max_delay_us * 1e-6,
             max_queue_samples=config.max_queue_samples,
             max_queue_requests=config.max_queue_requests,
-            observer=metrics.observer(model_id),
+            observer=observer,
             intra_op_threads=evaluators[model_id].caller_intra_op_threads,
         ).start()
     limits = Limits(config.max_request_samples, config.max_message_bytes, config.strict_joint_limits)
