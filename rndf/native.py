@@ -15,8 +15,16 @@ eager network's values to float32 rounding: GELU and its derivative come from ta
 degree-4 polynomials picked by AVX-512 permutes (``scripts/gelu_table.py``; no division or
 exp, 2.4e-7 from exact GELU, where torch's own float32 GELU is 1e-6 off), or from erf
 formulas on CPUs without AVX-512. Tests hold the values to 1e-5 m and the Jacobians to
-1e-4 of their norm against autograd. Every product is an explicit FMA, so a row's answer
-does not depend on the other rows of its batch.
+1e-4 of their norm against autograd. Every product is an explicit FMA (or, without FMA
+units, an unfused multiply and add), so a row's answer does not depend on the other rows of
+its batch.
+
+Vectors are one register of the build's widest unit (``rndf_vector_width``): 16 floats with
+AVX-512 (tiles of 8 rows x 2 vectors), 8 with AVX2 (6 rows), 4 otherwise (SSE, NEON). Widths
+stay padded to 16 whatever the build. On an AVX2 EPYC (2 cores, one thread) the bundled
+K=64's values take 4.2 us a sample and a training step at batch 1,024 13.5 ms, against 8.3
+us and 28 ms for eager PyTorch and autograd; 16-float vectors there, twice the register,
+had made them 99 us and 406 ms (GCC spills such vectors through the stack).
 
 GELU's cost, K=64, one thread, 16,384 rows (alternating in one process): the values pass
 took 2.13 us/sample with the rational erf, 1.92 with the tables, and 1.55 with GELU left
@@ -79,10 +87,10 @@ logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
-_ABI_VERSION = 8
+_ABI_VERSION = 9
 _MAX_LAYERS = 8
 _MAX_WIDTH = 1024
-_VW = 16  # the kernel's vector tile: output widths are padded to a multiple of this
+_PAD = 16  # output widths are padded to a multiple of this (the C kernel's PAD; its vectors divide it)
 _FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared",
           "-pthread"]
 
@@ -206,6 +214,7 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
     lib.rndf_abi_version.restype = ctypes.c_int
     if lib.rndf_abi_version() != _ABI_VERSION:
         raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
+    lib.rndf_vector_width.restype = ctypes.c_int
     lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                                  ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
     lib.rndf_forward.restype = ctypes.c_int
@@ -260,7 +269,7 @@ def _build(cc: str, target: Path, flags: list[str]) -> None:
 
 
 def _pad(n: int) -> int:
-    return -(-n // _VW) * _VW
+    return -(-n // _PAD) * _PAD
 
 
 class NativeForward:

@@ -34,24 +34,55 @@
 #include <stdlib.h>
 #include <stdint.h>
 #include <string.h>
-#ifdef __AVX512F__
+#if defined(__AVX512F__) || defined(__AVX__)
 #include <immintrin.h>
 #endif
 
-#define VW 16          /* floats per vector tile (one AVX-512 register, two AVX2) */
-#define TILE_ROWS 8    /* rows that share one load of a weight row */
-#define BLOCK_ROWS 64  /* rows that go through the whole network together (values) */
-#define JAC_BLOCK_ROWS 32 /* the same with derivatives: about 80 saved arrays per block */
+/* Floats per vector: one register of the widest vector unit the build targets. A generic
+   vector wider than the machine's registers is legal C, but GCC 12 moves such values
+   through the stack piece by piece: with 16-float vectors on an AVX2 EPYC the bundled
+   K=64's values took 99 us a sample (eager PyTorch: 8.3) and a training step at batch
+   1,024 406 ms (autograd: 28); with 8, 5.2 us and 13.5 ms. */
+#if defined(__AVX512F__)
+#define VW 16
+#elif defined(__AVX__)
+#define VW 8
+#else
+#define VW 4           /* SSE, NEON and other 128-bit units */
+#endif
+#define PAD 16         /* widths are padded to a multiple of this (native.py's _PAD), VW divides it */
+/* TILE_ROWS: rows that share one load of a weight row. A tile's 2 x TILE_ROWS accumulators,
+   two weight vectors and a broadcast fit the registers: 32 with AVX-512, 16 with AVX2 (6
+   rows there, 4.2 against 5.3 us a sample for the bundled K=64's values on an AVX2 EPYC).
+   BLOCK_ROWS: rows that go through the whole network together (values); JAC_BLOCK_ROWS: the
+   same with derivatives (about 80 saved arrays per block). Both multiples of TILE_ROWS.
+   Each may be set with -D (experiments). */
+#if VW == 16
+#define DEFAULT_TILE_ROWS 8
+#define DEFAULT_BLOCK_ROWS 64
+#else
+#define DEFAULT_TILE_ROWS 6
+#define DEFAULT_BLOCK_ROWS 60
+#endif
+#ifndef TILE_ROWS
+#define TILE_ROWS DEFAULT_TILE_ROWS
+#endif
+#ifndef BLOCK_ROWS
+#define BLOCK_ROWS DEFAULT_BLOCK_ROWS
+#endif
+#ifndef JAC_BLOCK_ROWS
+#define JAC_BLOCK_ROWS (BLOCK_ROWS / 2)
+#endif
 #define MAX_LAYERS 8
 #define MAX_WIDTH 1024 /* widest activation */
 
-#define RNDF_ABI_VERSION 8
+#define RNDF_ABI_VERSION 9
 
 struct rndf_dense {
     int n_in;           /* true input width */
     int n_out;          /* true output width */
-    int n_pad;          /* n_out rounded up to a multiple of VW */
-    int n_in_pad;       /* n_in rounded up to a multiple of VW */
+    int n_pad;          /* n_out rounded up to a multiple of PAD */
+    int n_in_pad;       /* n_in rounded up to a multiple of PAD */
     const float *w;     /* (n_in, n_pad) row-major; for heads: L such matrices back to back */
     const float *b;     /* (n_pad); for heads: (L, n_pad) */
     const float *wt;    /* W transposed, (n_out, n_in_pad); for heads: L back to back */
@@ -73,6 +104,7 @@ struct rndf_net {
 };
 
 int rndf_abi_version(void) { return RNDF_ABI_VERSION; }
+int rndf_vector_width(void) { return VW; } /* floats per vector in this build */
 
 /* One vector of VW floats (GCC and Clang vector extensions: AVX-512 registers where the
    CPU has them, pairs of AVX2 registers or other SIMD otherwise). */
@@ -86,6 +118,8 @@ typedef float vf_unaligned __attribute__((vector_size(VW * sizeof(float)), align
 static inline vf fmadd(vf a, vf b, vf c) {
 #if defined(__AVX512F__) && VW == 16
     return (vf)_mm512_fmadd_ps((__m512)a, (__m512)b, (__m512)c);
+#elif defined(__FMA__) && VW == 8
+    return (vf)_mm256_fmadd_ps((__m256)a, (__m256)b, (__m256)c);
 #else
     return a * b + c; /* compiled with -ffp-contract=off: never fused */
 #endif
@@ -94,6 +128,8 @@ static inline vf fmadd(vf a, vf b, vf c) {
 static inline vf fmadd_scalar(vf a, float b, vf c) { /* a * b + c, b broadcast */
 #if defined(__AVX512F__) && VW == 16
     return (vf)_mm512_fmadd_ps((__m512)a, _mm512_set1_ps(b), (__m512)c);
+#elif defined(__FMA__) && VW == 8
+    return (vf)_mm256_fmadd_ps((__m256)a, _mm256_set1_ps(b), (__m256)c);
 #else
     return a * b + c;
 #endif
@@ -310,7 +346,7 @@ static void encode(const float *q, long q_stride, const float *p, int m, int row
 #endif
 }
 
-static int pad(int n) { return (n + VW - 1) / VW * VW; }
+static int pad(int n) { return (n + PAD - 1) / PAD * PAD; }
 
 static const float zeros[MAX_WIDTH]; /* the bias of the reverse products */
 
@@ -932,7 +968,7 @@ static double train_reverse_block(const struct rndf_net *net, int rows, const fl
             size_t at = (size_t)r * n_links + l;
             float e = d[at] - y[at], we = w ? w[at] * e : e;
             sse += (double)we * e;
-            memset(g + (size_t)r * ld, 0, VW * sizeof(float));
+            memset(g + (size_t)r * ld, 0, PAD * sizeof(float));
             g[(size_t)r * ld] = we;
         }
         int cur = 0;

@@ -71,19 +71,38 @@ def served_inputs(checkpoint, n: int):
     return lower + (u / 6 + 0.5) * (upper - lower), box_lower + (v / 2 + 0.5) * (box_upper - box_lower)
 
 
+# Builds for the CPUs without AVX-512 (x86 flags; elsewhere they skip): AVX2 with FMA (8-float
+# vectors) and SSE (4-float vectors, as on Arm's NEON; products and sums unfused). Both take
+# GELU by the erf formulas instead of the tables.
+NARROWER_BUILDS = {"avx2": ("-mno-avx512f",), "sse": ("-mno-avx",)}
+BUILDS = ["native", *NARROWER_BUILDS]
+
+
 @pytest.fixture(scope="module")
-def generic_library(tmp_path_factory):
-    """The kernel built without AVX-512, as on CPUs without it (AVX2, Arm): GELU by the
-    erf formulas instead of the tables."""
-    try:
-        return native.build_library(tmp_path_factory.mktemp("native"), ("-mno-avx512f",))
-    except NativeUnavailable as e:  # e.g. a compiler that does not take the flag
-        pytest.skip(f"no generic-vector build here: {e}")
+def narrower_libraries(tmp_path_factory):
+    return {}
+
+
+def library_for(build, narrower_libraries, tmp_path_factory):
+    """The kernel as loaded here ("native") or built for a narrower vector unit."""
+    if build == "native":
+        return native.load_library()
+    if build not in narrower_libraries:
+        try:
+            narrower_libraries[build] = native.build_library(tmp_path_factory.mktemp("native"),
+                                                             NARROWER_BUILDS[build])
+        except NativeUnavailable as e:  # e.g. a compiler that does not take the flag
+            narrower_libraries[build] = e
+    library = narrower_libraries[build]
+    if isinstance(library, NativeUnavailable):
+        pytest.skip(f"no {build} build here: {library}")
+    return library
 
 
 @needs_native
+@pytest.mark.parametrize("build", list(NARROWER_BUILDS))
 @pytest.mark.parametrize("model", ["iiwa-rndf-k64", "iiwa-rndf-k128"])
-def test_generic_vector_build_within_bounds(generic_library, model):
+def test_narrower_vector_builds_within_bounds(build, model, narrower_libraries, tmp_path_factory):
     import importlib.resources
 
     from rndf.checkpoint import load_checkpoint
@@ -92,7 +111,9 @@ def test_generic_vector_build_within_bounds(generic_library, model):
     checkpoint = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors"))
     net = checkpoint.network
     q, p = served_inputs(checkpoint, 500)
-    kernel = NativeForward(net, library=generic_library)
+    library = library_for(build, narrower_libraries, tmp_path_factory)
+    assert library.rndf_vector_width() == {"avx2": 8, "sse": 4}[build]
+    kernel = NativeForward(net, library=library)
     assert (kernel(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
     d, dd_dq = torch.empty(500, L), torch.empty(500, L, M)
     kernel.jacobian(q, p, d, dd_dq, None)
@@ -101,11 +122,11 @@ def test_generic_vector_build_within_bounds(generic_library, model):
 
 
 @needs_native
-@pytest.mark.parametrize("build", ["native", "generic"])
-def test_gelu_is_as_exact_as_torchs(build, request):
+@pytest.mark.parametrize("build", BUILDS)
+def test_gelu_is_as_exact_as_torchs(build, narrower_libraries, tmp_path_factory):
     import ctypes
 
-    library = native.load_library() if build == "native" else request.getfixturevalue("generic_library")
+    library = library_for(build, narrower_libraries, tmp_path_factory)
     x = torch.cat([torch.linspace(-30, 30, 160_000),
                    torch.tensor([-1e30, -1e10, -0.0, 0.0, 1e-30, -1e-30, 1e10, 1e30] * 2)])
     y, y_d, dy = torch.empty_like(x), torch.empty_like(x), torch.empty_like(x)
@@ -114,23 +135,26 @@ def test_gelu_is_as_exact_as_torchs(build, request):
     exact = torch.nn.functional.gelu(x64)
     (exact_d,) = torch.autograd.grad(exact.sum(), x64)
     exact = exact.detach()
-    torchs = (torch.nn.functional.gelu(x).double() - exact).abs().max().item()  # 1.0e-6 here
+    # torch's own float32 GELU: 1.0e-6 from exact on an AVX-512 Xeon (at x = 2.98), 3.7e-7 on
+    # an AVX2 EPYC; the bounds are the Xeon's, where they were set
+    torchs = 1.0e-6
+    tables = library.rndf_vector_width() == 16  # AVX-512 builds: GELU from polynomial tables
     for ours in (y, y_d):  # values path, derivatives' path
         error = (ours.double() - exact).abs().max().item()  # absolute: what the next layer sees
-        # the generic build multiplies and adds unfused (one more rounding): 1.03e-6 at
-        # x = 5.25 there, against torch's 1.0e-6 (at 2.98) and the tables' 2.4e-7
-        assert error <= torchs * (1.0 if build == "native" else 1.1)
+        # the tables: 2.4e-7; the formulas: 8.3e-7 with FMAs (AVX2), 1.03e-6 at x = 5.25
+        # where the build multiplies and adds unfused (-mno-avx512f on the Xeon: one more rounding)
+        assert error <= (0.3 * torchs if tables else 1.1 * torchs)
         assert ours[-16:].tolist() == pytest.approx(exact[-16:].tolist(), rel=1e-6, abs=1e-30)
     assert (y - y_d).abs().max().item() <= 1e-6
     assert (dy.double() - exact_d).abs().max().item() <= 1e-6
 
 
 @needs_native
-@pytest.mark.parametrize("build", ["native", "generic"])
-def test_encoding_sin_cos_within_two_ulps(build, request):
+@pytest.mark.parametrize("build", BUILDS)
+def test_encoding_sin_cos_within_two_ulps(build, narrower_libraries, tmp_path_factory):
     import ctypes
 
-    library = native.load_library() if build == "native" else request.getfixturevalue("generic_library")
+    library = library_for(build, narrower_libraries, tmp_path_factory)
     rows, m = 1001, 7  # a block's rows: the last vector of x values is part-filled
     x = torch.cat([torch.linspace(-8200, 8200, rows * (m + 3) - 12),
                    torch.tensor([0.0, -0.0, 1e-30, 8192.0, -8192.5, 1e5, -3e7, 1e30,
