@@ -31,7 +31,7 @@ for recipe in $RECIPES; do
   if [ ! -f "$out/summary.json" ]; then  # written when a run ends
     "$BIN/rndf-train" fit --data data/iiwa-train --arch rndf --k 64 --out "$out" \
       --epochs "$EPOCHS" --epoch-samples 4000000 --batch-size "$batch" --lr "$lr" \
-      --device "$DEVICE" --threads "$THREADS" --model-id "$name" --quiet "${resume[@]}"
+      --clip-grad-norm 0 --device "$DEVICE" --threads "$THREADS" --model-id "$name" --quiet "${resume[@]}"
   fi
   "$BIN/rndf-train" eval --model "$out/best.safetensors" --data data/iiwa-test \
     --out "$out/eval" --threads "$THREADS" --iso-configs 0 > /dev/null

@@ -185,7 +185,7 @@ def test_clip_grad_norm_bounds_the_steps_gradient(tiny_data, tmp_path, capsys):
 
     start = trained("untrained", "--lr", "1e-30")  # the same seed's initial weights, as good as untouched
     for native in ("on", "off"):
-        free = trained(f"free-{native}", "--native", native)
+        free = trained(f"free-{native}", "--native", native, "--clip-grad-norm", "0")
         clipped = trained(f"clipped-{native}", "--native", native, "--clip-grad-norm", "1e-14")
         moved = {name: float((free[name] - start[name]).abs().max()) for name in start}
         moved_clipped = {name: float((clipped[name] - start[name]).abs().max()) for name in start}
@@ -240,3 +240,18 @@ def test_a_resumed_run_continues_exactly_with_or_without_the_kernel(tiny_data, t
             assert logged[0] == straight[0] and logged == pytest.approx(straight, rel=1e-3)
     state = torch.load(tmp_path / "straight" / "state.pt", weights_only=False)
     assert len(state["optimizer"]["state"]) == len(state["network"])  # one entry per parameter
+
+
+def test_fit_defaults_are_the_training_configs():
+    """The CLI's defaults are TrainConfig's (the parser does not import torch to read them)."""
+    import dataclasses
+
+    from rndf_training.cli import build_parser
+    from rndf_training.train import TrainConfig
+
+    args = build_parser().parse_args(["fit", "--data", "d", "--out", "o"])
+    defaults = TrainConfig()
+    for field in dataclasses.fields(TrainConfig):
+        if hasattr(args, field.name) and field.name not in ("model_id",):  # "" there, None here
+            assert getattr(args, field.name) == getattr(defaults, field.name), field.name
+

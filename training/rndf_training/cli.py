@@ -225,15 +225,15 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--arch", choices=["rndf", "multihead", "njsdf"], default="rndf")
     fit.add_argument("--k", type=int, default=64, help="RNDF feature size K (64 or 128)")
     fit.add_argument("--epochs", type=int, default=100)
-    # batch and lr defaults: TrainConfig's (why these, there)
-    fit.add_argument("--batch-size", type=int, default=4096)
-    fit.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (cosine decay)")
+    # batch, lr and clipping defaults: TrainConfig's (why these, there; a test holds them equal)
+    fit.add_argument("--batch-size", type=int, default=1024)
+    fit.add_argument("--lr", type=float, default=5e-3, help="peak learning rate (cosine decay)")
     fit.add_argument("--final-lr-ratio", type=float, default=0.01)
     fit.add_argument("--warmup-steps", type=int, default=500)
     fit.add_argument("--weight-decay", type=float, default=0.0)
-    fit.add_argument("--clip-grad-norm", type=float, default=0.0, metavar="N",
-                     help="rescale each step's gradient to a global L2 norm of at most N (0: off, the "
-                          "default). May change on --resume")
+    fit.add_argument("--clip-grad-norm", type=float, default=0.5, metavar="N",
+                     help="rescale each step's gradient to a global L2 norm of at most N (0: off; "
+                          "default 0.5). May change on --resume")
     fit.add_argument("--close-weight", type=float, default=1.0, metavar="W",
                      help="loss weight of the outputs whose true distance is within 100 mm (the others: "
                           "1); 1 is the paper's plain RMSE (default). May change on --resume")

@@ -57,16 +57,17 @@ class TrainConfig:
     arch: str = "rndf"  # rndf | multihead | njsdf
     k: int = 64  # RNDF feature size
     epochs: int = 100  # upper bound; early stopping may end sooner
-    # batch and peak rate: the 1.x bundled stages' (K=64 to 1.6.0, K=128 to 1.16.0), stable over
-    # 1,900 epochs but slow; K=64 2.0.0 trained with 1024 at 5e-3 and --clip-grad-norm 0.5 (1.30
-    # mm close in 150 epochs), but K=128 spikes more at that rate (docs/models/README.md, "the
-    # training recipe"), so these stay the defaults until it has run a full schedule
-    batch_size: int = 4096  # (q, p) samples per step
-    lr: float = 2e-3  # peak learning rate (Adam), cosine-decayed to lr * final_lr_ratio
+    # batch, peak rate and clipping: both 2.0.0 bundled models' recipe (K=64 1.30 mm close in 150
+    # epochs, K=128 1.10). The 1.x stages' 4,096 at 2e-3 unclipped was stable but far too slow;
+    # 1,024 at 5e-3 unclipped spiked until the validation error was lost for tens of epochs;
+    # clipped, K=64 spiked twice in 150 epochs and K=128 16 times, recovering each time
+    # (docs/models/README.md, "Batch size and learning rate")
+    batch_size: int = 1024  # (q, p) samples per step
+    lr: float = 5e-3  # peak learning rate (Adam), cosine-decayed to lr * final_lr_ratio
     final_lr_ratio: float = 0.01
     warmup_steps: int = 500  # linear warm-up from 0
     weight_decay: float = 0.0
-    clip_grad_norm: float = 0.0  # rescale a step's gradient to at most this global L2 norm; 0 = off
+    clip_grad_norm: float = 0.5  # rescale a step's gradient to at most this global L2 norm; 0 = off
     close_weight: float = 1.0  # loss weight of outputs with |d| <= 100 mm (others 1); 1 = plain RMSE
     link_weights: tuple[float, ...] = ()  # per-link factor on the loss weights; () = all 1
     epoch_samples: int = 0  # samples per epoch; 0 = the whole training split
