@@ -163,10 +163,13 @@ def test_workers_give_the_same_answers(workers, n, native):
     assert torch.get_num_threads() == threads  # the pool leaves the caller's setting alone
     q, p = inputs(n)
     inline = FastRNDF(net, workers=1, chunk_samples=n + 1, jacobian_chunk_samples=n + 1, native=native)
-    torch.testing.assert_close(fast.distance(q, p), inline.distance(q, p), atol=1e-6, rtol=0)
+    # the C kernel's rows do not depend on their neighbours; torch's products round by the
+    # batch's shape (MKL on an AVX2 EPYC: 1.4e-6 between chunks of 129 and 200 rows)
+    atol = 1e-6 if native is None else 3e-6
+    torch.testing.assert_close(fast.distance(q, p), inline.distance(q, p), atol=atol, rtol=0)
     got, want = (e.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True) for e in (fast, inline))
     for a, b in zip(got, want, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-6, rtol=0)
+        torch.testing.assert_close(a, b, atol=atol, rtol=0)
     if workers > 1 and n >= 2 * 128:
         assert len(fast._ranges(n, fast.chunk_samples)) >= 2  # the batch is spread over workers
 
