@@ -27,6 +27,7 @@ convert, so a run may resume with or without the kernel.
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import torch
@@ -43,10 +44,13 @@ class NativeLoss:
     rndf.native.NativeUnavailable where the kernel cannot be built or take the network.
     Makes ``network``'s parameters views into ``self.flat`` (see the module's docstring)."""
 
-    def __init__(self, network: RNDF, threads: int = 1) -> None:
+    def __init__(self, network: RNDF, threads: int = 1, library: ctypes.CDLL | None = None) -> None:
+        """``library``: a kernel build of one's own (rndf.native.build_library; the tests'
+        narrower vector builds); default the one for this machine."""
         self.network = network
         self.threads = threads
-        self.kernel = NativeForward(network, amx=False)  # gradients: float32 only; no bf16 parts per step
+        # gradients: float32 only; no bf16 parts per step
+        self.kernel = NativeForward(network, amx=False, library=library)
         named = dict(network.named_parameters())
         # per kernel layer: the parameter names of each copy (head), and W's (heads, out, in) shape
         layer_names = [[(f"{prefix}.weight", f"{prefix}.bias") for prefix in prefixes]
