@@ -21,10 +21,10 @@ its batch.
 
 Vectors are one register of the build's widest unit (``rndf_vector_width``): 16 floats with
 AVX-512 (tiles of 8 rows x 2 vectors), 8 with AVX2 (6 rows), 4 otherwise (SSE, NEON). Widths
-stay padded to 16 whatever the build. On an AVX2 EPYC (2 cores, one thread) the bundled
-K=64's values take 4.2 us a sample and a training step at batch 1,024 13.5 ms, against 8.3
-us and 28 ms for eager PyTorch and autograd; 16-float vectors there, twice the register,
-had made them 99 us and 406 ms (GCC spills such vectors through the stack).
+stay padded to 16 whatever the build. On an AVX2 EPYC (one thread) the bundled K=64's
+values take 4.2 us a sample (4,096 rows) and a training step at batch 1,024 12.6 ms
+(autograd: 26.5); with 16-float vectors there, twice the register, they took 99 us (16,384
+rows; eager PyTorch: 8.3) and 406 ms (GCC moves such vectors through the stack).
 
 GELU's cost, K=64, one thread, 16,384 rows (alternating in one process): the values pass
 took 2.13 us/sample with the rational erf, 1.92 with the tables, and 1.55 with GELU left

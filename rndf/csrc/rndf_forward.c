@@ -42,7 +42,7 @@
    vector wider than the machine's registers is legal C, but GCC 12 moves such values
    through the stack piece by piece: with 16-float vectors on an AVX2 EPYC the bundled
    K=64's values took 99 us a sample (eager PyTorch: 8.3) and a training step at batch
-   1,024 406 ms (autograd: 28); with 8, 5.2 us and 13.5 ms. */
+   1,024 406 ms (autograd: 28); with 8 and 6-row tiles, 4.2 us and 12.6 ms. */
 #if defined(__AVX512F__)
 #define VW 16
 #elif defined(__AVX__)
