@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from kernel_builds import NARROWER_BUILDS
 from random_rndf import L, M, inputs, relative, rndf
 
 import rndf.native as native
@@ -71,38 +72,13 @@ def served_inputs(checkpoint, n: int):
     return lower + (u / 6 + 0.5) * (upper - lower), box_lower + (v / 2 + 0.5) * (box_upper - box_lower)
 
 
-# Builds for the CPUs without AVX-512 (x86 flags; elsewhere they skip): AVX2 with FMA (8-float
-# vectors) and SSE (4-float vectors, as on Arm's NEON; products and sums unfused). Both take
-# GELU by the erf formulas instead of the tables.
-NARROWER_BUILDS = {"avx2": ("-mno-avx512f",), "sse": ("-mno-avx",)}
 BUILDS = ["native", *NARROWER_BUILDS]
-
-
-@pytest.fixture(scope="module")
-def narrower_libraries(tmp_path_factory):
-    return {}
-
-
-def library_for(build, narrower_libraries, tmp_path_factory):
-    """The kernel as loaded here ("native") or built for a narrower vector unit."""
-    if build == "native":
-        return native.load_library()
-    if build not in narrower_libraries:
-        try:
-            narrower_libraries[build] = native.build_library(tmp_path_factory.mktemp("native"),
-                                                             NARROWER_BUILDS[build])
-        except NativeUnavailable as e:  # e.g. a compiler that does not take the flag
-            narrower_libraries[build] = e
-    library = narrower_libraries[build]
-    if isinstance(library, NativeUnavailable):
-        pytest.skip(f"no {build} build here: {library}")
-    return library
 
 
 @needs_native
 @pytest.mark.parametrize("build", list(NARROWER_BUILDS))
 @pytest.mark.parametrize("model", ["iiwa-rndf-k64", "iiwa-rndf-k128"])
-def test_narrower_vector_builds_within_bounds(build, model, narrower_libraries, tmp_path_factory):
+def test_narrower_vector_builds_within_bounds(build, model, kernel_build):
     import importlib.resources
 
     from rndf.checkpoint import load_checkpoint
@@ -111,8 +87,8 @@ def test_narrower_vector_builds_within_bounds(build, model, narrower_libraries, 
     checkpoint = load_checkpoint(str(importlib.resources.files("rndf") / "models" / f"{model}.safetensors"))
     net = checkpoint.network
     q, p = served_inputs(checkpoint, 500)
-    library = library_for(build, narrower_libraries, tmp_path_factory)
-    assert library.rndf_vector_width() == {"avx2": 8, "sse": 4}[build]
+    library = kernel_build(build)
+    assert library.rndf_vector_width() == NARROWER_BUILDS[build][1]
     kernel = NativeForward(net, library=library)
     assert (kernel(q, p) - eager(net, q, p)).abs().max().item() <= 1e-5
     d, dd_dq = torch.empty(500, L), torch.empty(500, L, M)
@@ -123,10 +99,10 @@ def test_narrower_vector_builds_within_bounds(build, model, narrower_libraries, 
 
 @needs_native
 @pytest.mark.parametrize("build", BUILDS)
-def test_gelu_is_as_exact_as_torchs(build, narrower_libraries, tmp_path_factory):
+def test_gelu_is_as_exact_as_torchs(build, kernel_build):
     import ctypes
 
-    library = library_for(build, narrower_libraries, tmp_path_factory)
+    library = kernel_build(build)
     x = torch.cat([torch.linspace(-30, 30, 160_000),
                    torch.tensor([-1e30, -1e10, -0.0, 0.0, 1e-30, -1e-30, 1e10, 1e30] * 2)])
     y, y_d, dy = torch.empty_like(x), torch.empty_like(x), torch.empty_like(x)
@@ -151,10 +127,10 @@ def test_gelu_is_as_exact_as_torchs(build, narrower_libraries, tmp_path_factory)
 
 @needs_native
 @pytest.mark.parametrize("build", BUILDS)
-def test_encoding_sin_cos_within_two_ulps(build, narrower_libraries, tmp_path_factory):
+def test_encoding_sin_cos_within_two_ulps(build, kernel_build):
     import ctypes
 
-    library = library_for(build, narrower_libraries, tmp_path_factory)
+    library = kernel_build(build)
     rows, m = 1001, 7  # a block's rows: the last vector of x values is part-filled
     x = torch.cat([torch.linspace(-8200, 8200, rows * (m + 3) - 12),
                    torch.tensor([0.0, -0.0, 1e-30, 8192.0, -8192.5, 1e5, -3e7, 1e30,

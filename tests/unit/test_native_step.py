@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from kernel_builds import NARROWER_BUILDS
 from random_rndf import L, M, inputs, rndf
 
 import rndf.native as native
@@ -66,32 +67,18 @@ def test_gradients_match_autograd(k, n_joints, n_links, n):
     check_gradients(net, want)
 
 
-@pytest.fixture(scope="module")
-def narrower_builds(tmp_path_factory):
-    """The kernel built for AVX2 (8-float vectors, blocks of 30 rows) and SSE (4 floats): what
-    CPUs without AVX-512 train with. x86 flags; elsewhere, or without them, skipped."""
-    builds = {}
-    for name, flags in (("avx2", ("-mno-avx512f",)), ("sse", ("-mno-avx",))):
-        try:
-            builds[name] = native.build_library(tmp_path_factory.mktemp(name), flags)
-        except NativeUnavailable:
-            pass
-    return builds
-
-
-@pytest.mark.parametrize("build", ["avx2", "sse"])
+@pytest.mark.parametrize("build", list(NARROWER_BUILDS))
 @pytest.mark.parametrize("n", [1, 30, 31, 61])  # block boundaries of 30 rows
-def test_narrower_builds_give_autograds_gradients(build, n, narrower_builds):
+def test_narrower_builds_give_autograds_gradients(build, n, kernel_build):
+    """What CPUs without AVX-512 train with (AVX2: blocks of 30 rows)."""
     from rndf_training.native_step import NativeLoss
 
-    if build not in narrower_builds:
-        pytest.skip(f"no {build} build here")
     net = rndf(64, 2.0).train()
     q, p = inputs(n)
     y = targets(n)
     w = torch.rand(n, L, generator=torch.Generator().manual_seed(5)) + 0.5
     want_loss, want = autograd_loss(net, q, p, y, w)
-    loss = NativeLoss(net, threads=2, library=narrower_builds[build])(q, p, y, w)
+    loss = NativeLoss(net, threads=2, library=kernel_build(build))(q, p, y, w)
     assert loss.item() == pytest.approx(want_loss, rel=1e-5)
     check_gradients(net, want)
 
