@@ -255,3 +255,28 @@ def test_fit_defaults_are_the_training_configs():
         if hasattr(args, field.name) and field.name not in ("model_id",):  # "" there, None here
             assert getattr(args, field.name) == getattr(defaults, field.name), field.name
 
+
+
+def test_oversampled_links_are_recorded_and_bad_ones_refused(tiny_data, tmp_path, capsys):
+    """--oversample-links trains (the pool is sampled, not the loss weighted: the objective
+    stays the plain RMSE), is recorded in the checkpoint and may not change on --resume; a
+    link index out of range or a factor below 2 is refused by name."""
+    run = tmp_path / "over"
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "1",
+                 "--oversample-links", "5,6,7", "--oversample-factor", "3", *FIT]) == 0
+    assert "samples near links 5, 6, 7 drawn 3x" in capsys.readouterr().out
+    config = load_checkpoint(run / "best.safetensors").training["config"]
+    assert list(config["oversample_links"]) == [5, 6, 7] and config["oversample_factor"] == 3
+    rows = _rows(run / "log.csv")
+    assert [r["val_objective_mm"] for r in rows] == [r["val_rmse_mm"] for r in rows]
+    assert main(["fit", "--data", str(tiny_data), "--out", str(run), "--epochs", "2", "--resume",
+                 "--oversample-factor", "4", "--oversample-links", "5,6,7", *FIT]) == 2
+    assert "oversample_factor" in capsys.readouterr().err
+    bad_fit = ["fit", "--data", str(tiny_data), "--out", str(tmp_path / "bad"), "--epochs", "1", *FIT]
+    for extra, message in ((["--oversample-links", "8", "--oversample-factor", "2"], "link indices in 0..7"),
+                           (["--oversample-links", "6", "--oversample-factor", "1"], "at least 2")):
+        assert main([*bad_fit, *extra]) == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse's usage error
+        main([*bad_fit, "--oversample-links", "5.5"])
+    assert "takes comma-separated whole numbers, got '5.5'" in capsys.readouterr().err

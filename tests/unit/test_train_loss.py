@@ -1,5 +1,6 @@
-"""The trainer's loss weights (--close-weight, --link-weights) and the validation objective
-that chooses the best checkpoint: both are the weighted RMSE sqrt(sum w e^2 / sum w)."""
+"""The trainer's loss weights (--close-weight, --link-weights), its sampling pool
+(--oversample-links), and the validation objective that chooses the best checkpoint: both
+are the weighted RMSE sqrt(sum w e^2 / sum w)."""
 
 from __future__ import annotations
 
@@ -60,3 +61,25 @@ def test_weighted_objective_is_the_weighted_rmse():
                             link_weights=link_weights)
         assert got["objective_mm"] == pytest.approx(want, rel=1e-6)
         assert got["rmse_mm"] == pytest.approx(1e3 * err.mean().sqrt().item(), rel=1e-6)
+
+
+def test_sampling_pool_repeats_the_samples_near_the_chosen_links():
+    """--oversample-links 1,2 --oversample-factor 3: a sample within 100 mm of link 1 or 2
+    is in the pool 3 times, every other training sample once, validation samples never."""
+    from rndf_training.train import sampling_pool
+
+    class Data:  # the TrainingData interface sampling_pool uses
+        sdf = torch.tensor([[0.0, 0.5, 0.5], [0.5, 0.1, 0.5], [0.5, 0.5, -0.05],
+                            [0.5, 0.2, -0.3], [0.5, -0.01, 0.0], [0.01, 0.5, 0.5]])
+
+    train_index = torch.tensor([0, 1, 2, 3, 5])  # sample 4 is held out
+    assert sampling_pool(Data(), train_index, (), 1) is train_index
+    counts = torch.bincount(sampling_pool(Data(), train_index, (1, 2), 3), minlength=6)
+    assert counts.tolist() == [1, 3, 3, 1, 0, 1]
+    counts = torch.bincount(sampling_pool(Data(), train_index, (0,), 2), minlength=6)
+    assert counts.tolist() == [2, 1, 1, 1, 0, 2]
+    for links, factor, message in (((1,), 1, "at least 2"), ((1,), 2.5, "whole number"),
+                                   ((3,), 2, r"link indices in 0\.\.2"), ((1, 1), 2, "distinct"),
+                                   ((-1,), 2, "link indices")):
+        with pytest.raises(ValueError, match=message):
+            sampling_pool(Data(), train_index, links, factor)

@@ -12,7 +12,7 @@ import argparse
 import json
 import logging
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 __all__ = ["main"]
@@ -30,12 +30,14 @@ def _package_map(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
     return tuple(pairs)
 
 
-def _float_list(text: str) -> tuple[float, ...]:
-    """--link-weights: "1,1,2.5" -> (1.0, 1.0, 2.5)."""
-    try:
-        return tuple(float(item) for item in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"takes comma-separated numbers, got {text!r}") from None
+def _number_list(kind: type, what: str) -> Callable[[str], tuple]:
+    """An argparse type for comma-separated numbers: "1,1,2.5" -> (1.0, 1.0, 2.5) with float."""
+    def parse(text: str) -> tuple:
+        try:
+            return tuple(kind(item) for item in text.split(","))
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"takes comma-separated {what}, got {text!r}") from None
+    return parse
 
 
 def _add_robot_arguments(parser: argparse.ArgumentParser) -> None:
@@ -115,7 +117,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
         final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, clip_grad_norm=args.clip_grad_norm, close_weight=args.close_weight,
-        link_weights=args.link_weights, epoch_samples=args.epoch_samples,
+        link_weights=args.link_weights, oversample_links=args.oversample_links,
+        oversample_factor=args.oversample_factor, epoch_samples=args.epoch_samples,
         val_fraction=args.val_fraction, patience=args.patience, seed=args.seed,
         device=args.device, threads=args.threads, max_minutes=args.max_minutes,
         run_minutes=args.run_minutes,
@@ -128,6 +131,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         objective += f" (close outputs weighted {config.close_weight:g})"
     if config.link_weights:
         objective += " (links weighted " + ", ".join(f"{w:g}" for w in config.link_weights) + ")"
+    if config.oversample_links:
+        objective += (f" (samples near links {', '.join(map(str, config.oversample_links))} drawn "
+                      f"{config.oversample_factor}x)")
     print(f"{summary['model_id']}: best validation {objective} {summary['best_val_rmse_mm']:.3f} mm at epoch "
           f"{summary['best_epoch']} of {summary['epochs_done']} ({summary['stop_reason']}); "
           f"{summary['train_seconds'] / 60:.1f} min on {summary['hardware']}")
@@ -237,9 +243,16 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--close-weight", type=float, default=1.0, metavar="W",
                      help="loss weight of the outputs whose true distance is within 100 mm (the others: "
                           "1); 1 is the paper's plain RMSE (default). May change on --resume")
-    fit.add_argument("--link-weights", type=_float_list, default=(), metavar="W0,W1,...",
+    fit.add_argument("--link-weights", type=_number_list(float, "numbers"), default=(), metavar="W0,W1,...",
                      help="one factor per link on its outputs' loss weights, comma-separated "
                           "(default: all 1). May change on --resume")
+    fit.add_argument("--oversample-links", type=_number_list(int, "whole numbers"), default=(),
+                     metavar="I,J,...",
+                     help="link indices, comma-separated: the samples within 100 mm of any of them are "
+                          "drawn --oversample-factor times as often (default: none, uniform)")
+    fit.add_argument("--oversample-factor", type=int, default=1, metavar="F",
+                     help="how many times as often those samples are drawn (at least 2 with "
+                          "--oversample-links)")
     fit.add_argument("--epoch-samples", type=int, default=0,
                      help="samples per epoch (default: the whole training split)")
     fit.add_argument("--val-fraction", type=float, default=0.02)

@@ -70,6 +70,10 @@ class TrainConfig:
     clip_grad_norm: float = 0.5  # rescale a step's gradient to at most this global L2 norm; 0 = off
     close_weight: float = 1.0  # loss weight of outputs with |d| <= 100 mm (others 1); 1 = plain RMSE
     link_weights: tuple[float, ...] = ()  # per-link factor on the loss weights; () = all 1
+    # sampling: the (q, p) samples within 100 mm of any of these links (indices) appear
+    # oversample_factor times in each epoch's pool, the others once; () = uniform sampling
+    oversample_links: tuple[int, ...] = ()
+    oversample_factor: int = 1
     epoch_samples: int = 0  # samples per epoch; 0 = the whole training split
     val_fraction: float = 0.02  # of configurations, held out for validation
     val_max_samples: int = 400_000  # cap on validation samples per evaluation
@@ -88,6 +92,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:  # any sequence of numbers -> a tuple of floats, comparable on resume
         object.__setattr__(self, "link_weights", tuple(float(w) for w in self.link_weights))
+        object.__setattr__(self, "oversample_links", tuple(int(i) for i in self.oversample_links))
 
     def network_config(self, n_joints: int, n_links: int) -> NetworkConfig:
         return NetworkConfig(arch=self.arch, n_joints=n_joints, n_links=n_links, k=self.k)
@@ -163,6 +168,30 @@ def link_weight_tensor(link_weights: tuple[float, ...], n_links: int) -> torch.T
     if all(w == 1.0 for w in link_weights):
         return None
     return torch.tensor(link_weights, dtype=torch.float64)
+
+
+def sampling_pool(data: TrainingData, train_index: torch.Tensor, links: tuple[int, ...],
+                  factor: int) -> torch.Tensor:
+    """The sample indices each epoch draws from, (N,) int64: train_index, plus factor - 1 more
+    copies of the samples whose true distance to any of ``links`` is within 100 mm (so that
+    they are drawn about factor times as often); train_index itself without links."""
+    n_links = data.sdf.shape[1]
+    if not links:
+        return train_index
+    if isinstance(factor, bool) or not isinstance(factor, int) or factor < 2:
+        raise ValueError(f"oversample_factor must be a whole number of at least 2 with "
+                         f"oversample_links, got {factor!r}")
+    if not all(0 <= i < n_links for i in links) or len(set(links)) != len(links):
+        raise ValueError(f"oversample_links must be distinct link indices in 0..{n_links - 1}, "
+                         f"got {list(links)}")
+    close = torch.zeros(len(train_index), dtype=torch.bool)
+    for start in range(0, len(train_index), 1 << 22):  # in chunks: sdf rows gathered (n, L) at a time
+        chunk = train_index[start:start + (1 << 22)].to(data.sdf.device)
+        close[start:start + len(chunk)] = (data.sdf[chunk][:, list(links)].abs() <= CLOSE_M).any(1).cpu()
+    favoured = train_index[close]
+    logger.info("oversampling %d of %d training samples (within 100 mm of links %s) %dx",
+                len(favoured), len(train_index), list(links), factor)
+    return torch.cat([train_index, favoured.repeat(factor - 1)])
 
 
 @torch.no_grad()
@@ -277,6 +306,7 @@ def fit(
     # with the C kernel, one flat tensor holding every parameter (rndf_training.native_step)
     parameters = list(network.parameters()) if native_loss is None else native_loss.parameters()
     optimizer = torch.optim.Adam(parameters, lr=config.lr, weight_decay=config.weight_decay, fused=fused)
+    pool = sampling_pool(data, train_index, config.oversample_links, config.oversample_factor)  # (N,)
     epoch_samples = config.epoch_samples or len(train_index)
     steps_per_epoch = max(1, epoch_samples // config.batch_size)
     total_steps = steps_per_epoch * config.epochs
@@ -359,7 +389,7 @@ def fit(
             stop_reason = "early stop"
             break
         t0 = time.perf_counter()
-        order = train_index[torch.randperm(len(train_index), generator=generator)[:epoch_samples]]
+        order = pool[torch.randperm(len(pool), generator=generator)[:epoch_samples]]
         sq_sum, n_seen = 0.0, 0
         bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
                    disable=not progress, leave=False, unit="step")
