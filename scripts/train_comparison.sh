@@ -15,6 +15,14 @@
 #   NAME=e150-r2 EPOCHS=150 BATCH=1024 LR=5e-3 CLIP=0.5 CLOSE_WEIGHT=4 PATIENCE=1000 COMPILE=1 \
 #     ARCHS="multihead njsdf" REPORTS=docs/models/iiwa-rndf-k64/report.json scripts/train_comparison.sh
 #
+# OVERSAMPLE=LINKS:FACTOR (e.g. 4,5,6,7:6) draws the samples within 100 mm of those links FACTOR
+# times as often (--oversample-links, --oversample-factor; default: uniform). K=64 2.0.0's recipe
+# with links 4-7 drawn 6x, beside 2.0.0 itself (docs/models/README.md, "Sampling that favours links"):
+#
+#   NAME=e150-r2-l4567-x6 EPOCHS=150 BATCH=1024 LR=5e-3 CLIP=0.5 CLOSE_WEIGHT=4 PATIENCE=1000 \
+#     ARCHS=rndf OVERSAMPLE=4,5,6,7:6 REPORTS=docs/models/iiwa-rndf-k64/report.json \
+#     scripts/train_comparison.sh
+#
 # Runs go to runs/compare-$NAME-<arch> (NAME: e$EPOCHS); re-running resumes unfinished ones,
 # including those stopped by RUN_MINUTES (--run-minutes, a session's share; 0: no limit).
 # COMPILE=1 trains with --compile (torch.compile: the baselines' autograd step about 1.3x
@@ -35,6 +43,7 @@ CLOSE_WEIGHT=${CLOSE_WEIGHT:-1}
 PATIENCE=${PATIENCE:-15}
 RUN_MINUTES=${RUN_MINUTES:-0}
 COMPILE=${COMPILE:-0}
+OVERSAMPLE=${OVERSAMPLE:-}
 read -r -a reports <<< "${REPORTS:-}"
 
 "$BIN/rndf-train" data --robot iiwa --configs 100000 --seed 0 --out data/iiwa-train
@@ -50,6 +59,8 @@ PY
 
 compile=()
 [ "$COMPILE" = 1 ] && compile=(--compile)
+oversample=()
+[ -n "$OVERSAMPLE" ] && oversample=(--oversample-links "${OVERSAMPLE%%:*}" --oversample-factor "${OVERSAMPLE#*:}")
 unfinished=0
 for arch in $ARCHS; do
   out=runs/compare-$NAME-$arch
@@ -58,7 +69,7 @@ for arch in $ARCHS; do
   if ! finished "$out"; then
     "$BIN/rndf-train" fit --data data/iiwa-train --arch "$arch" --k 64 --out "$out" \
       --epochs "$EPOCHS" --epoch-samples 4000000 --batch-size "$BATCH" --lr "$LR" \
-      --clip-grad-norm "$CLIP" --close-weight "$CLOSE_WEIGHT" --patience "$PATIENCE" \
+      --clip-grad-norm "$CLIP" --close-weight "$CLOSE_WEIGHT" --patience "$PATIENCE" "${oversample[@]}" \
       --run-minutes "$RUN_MINUTES" --device "$DEVICE" --threads "$THREADS" "${compile[@]}" \
       --model-id "compare-$NAME-$arch" --quiet "${resume[@]}"
   fi
