@@ -175,19 +175,20 @@ def sampling_pool(data: TrainingData, train_index: torch.Tensor, links: tuple[in
     """The sample indices each epoch draws from, (N,) int64: train_index, plus factor - 1 more
     copies of the samples whose true distance to any of ``links`` is within 100 mm (so that
     they are drawn about factor times as often); train_index itself without links."""
-    n_links = data.sdf.shape[1]
     if not links:
         return train_index
+    n_links = data.sdf.shape[1]
     if isinstance(factor, bool) or not isinstance(factor, int) or factor < 2:
         raise ValueError(f"oversample_factor must be a whole number of at least 2 with "
                          f"oversample_links, got {factor!r}")
     if not all(0 <= i < n_links for i in links) or len(set(links)) != len(links):
         raise ValueError(f"oversample_links must be distinct link indices in 0..{n_links - 1}, "
                          f"got {list(links)}")
+    columns, chunk_size = list(links), 1 << 22  # chunks: (chunk_size, L) sdf rows gathered at a time
     close = torch.zeros(len(train_index), dtype=torch.bool)
-    for start in range(0, len(train_index), 1 << 22):  # in chunks: sdf rows gathered (n, L) at a time
-        chunk = train_index[start:start + (1 << 22)].to(data.sdf.device)
-        close[start:start + len(chunk)] = (data.sdf[chunk][:, list(links)].abs() <= CLOSE_M).any(1).cpu()
+    for start in range(0, len(train_index), chunk_size):
+        chunk = train_index[start:start + chunk_size].to(data.sdf.device)
+        close[start:start + len(chunk)] = (data.sdf[chunk][:, columns].abs() <= CLOSE_M).any(1).cpu()
     favoured = train_index[close]
     logger.info("oversampling %d of %d training samples (within 100 mm of links %s) %dx",
                 len(favoured), len(train_index), list(links), factor)
