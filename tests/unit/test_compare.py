@@ -57,25 +57,35 @@ def test_budgets_from_the_checkpoints(tmp_path):
     from rndf_server.testing import make_checkpoint
 
     paths = []
-    for name, epochs, batch in (("a", 10, 4096), ("b", 10, 4096), ("c", 20, 1024)):
+    # (name, scheduled epochs, best epoch, batch, oversampled links)
+    for name, epochs, best, batch, links in (("a", 10, 9, 4096, []), ("b", 10, 10, 4096, []),
+                                             ("c", 20, 18, 1024, []), ("d", 10, 7, 4096, [4, 5])):
         path = make_checkpoint(tmp_path / f"{name}.safetensors", model_id=name)
-        training = {"config": {"epoch_samples": 4_000_000, "batch_size": batch, "lr": 2e-3},
-                    "epochs_done": epochs, "train_seconds": 600.0, "hardware": "x86_64, 1 torch threads"}
+        config = {"epochs": epochs, "epoch_samples": 4_000_000, "batch_size": batch, "lr": 2e-3,
+                  "oversample_links": links, "oversample_factor": 3}
+        training = {"config": config, "epochs_done": best, "train_seconds": 600.0,
+                    "hardware": "x86_64, 1 torch threads"}
         save_checkpoint(dataclasses.replace(load_checkpoint(path), training=training), path)
         paths.append(path)
     rows = load_rows([report(tmp_path, "a", "rndf", 2.0, model_path=paths[0]),
                       report(tmp_path, "b", "njsdf", 6.0, model_path=paths[1])])
-    assert rows[0]["epochs"] == 10 and rows[0]["samples_seen"] == 40_000_000
-    assert rows[0]["train_minutes"] == 10
+    assert rows[0]["epochs"] == 10 and rows[0]["scheduled_samples"] == 40_000_000
+    assert rows[0]["best_epoch"] == 9 and rows[0]["train_minutes"] == 10
     text = comparison_markdown(rows)
-    assert "same budget: 10 epochs, 40,000,000 samples seen" in text
-    assert "10 epochs, 10 min, x86_64, 1 torch threads" in text
-    rows.append(load_rows([report(tmp_path, "c", "rndf", 1.5, model_path=paths[2])])[0])
-    text = comparison_markdown(rows)
+    # the best checkpoints' epochs differ (9, 10), the schedules do not
+    assert "same budget: 10 epochs, 40,000,000 samples" in text
+    assert "The training budgets differ" not in text and "drawn differently" not in text
+    assert "| 10 epochs, best at 9 after 10 min, x86_64, 1 torch threads" in text
+    with_longer = rows + load_rows([report(tmp_path, "c", "rndf", 1.5, model_path=paths[2])])
+    text = comparison_markdown(with_longer)
     assert "The training budgets differ" in text
     # each row then says how it was trained
-    assert "| 20 epochs, batch 1024, peak learning rate 0.002, 10 min, x86_64" in text
-    assert "| 10 epochs, batch 4096, peak learning rate 0.002, 10 min, x86_64" in text
+    assert "| 20 epochs, best at 18 after 10 min, batch 1024, peak learning rate 0.002, x86_64" in text
+    assert "| 10 epochs, best at 9 after 10 min, batch 4096, peak learning rate 0.002, x86_64" in text
+    with_oversampled = rows + load_rows([report(tmp_path, "d", "rndf", 1.5, model_path=paths[3])])
+    text = comparison_markdown(with_oversampled)
+    assert "The training budgets differ" not in text and "drawn differently" in text
+    assert "| 10 epochs, best at 7 after 10 min, links 4,5 drawn 3x, x86_64" in text
 
 
 def test_bad_reports_name_the_file(tmp_path, capsys):

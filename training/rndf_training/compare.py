@@ -3,10 +3,11 @@
     rndf-train compare runs/a/eval/report.json runs/b/eval/report.json --out table.md
 
 Each input is a ``report.json`` from ``rndf-train eval``. The training budget of each model
-(epochs, samples seen, time, hardware) is read from the training record in its checkpoint,
-so that a reader can see whether the models were trained alike; the table says so when the
-datasets, evaluation sets or budgets differ. The paper's figures for each architecture are
-given beside ours.
+(the scheduled epochs and samples, batch, learning rate, sampling, time, hardware) is read from
+the training record in its checkpoint, so that a reader can see whether the models were trained
+alike; the table says so when the datasets, evaluation sets or budgets differ. The budget is the
+schedule a run was given, not the epoch its best checkpoint came from. The paper's figures for
+each architecture are given beside ours.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ def load_rows(report_paths: list[str | Path]) -> list[dict[str, Any]]:
         except CheckpointError:  # the checkpoint moved: the table still has the figures
             training = {}
         config = training.get("config", {})
-        samples_seen = (config.get("epoch_samples") or 0) * (training.get("epochs_done") or 0)
+        scheduled_samples = (config.get("epoch_samples") or 0) * (config.get("epochs") or 0)
         network = model["network"]
         distance = report["distance"]
         per_link = distance["per_link"]
@@ -48,8 +49,10 @@ def load_rows(report_paths: list[str | Path]) -> list[dict[str, Any]]:
             "arch": network["arch"],
             "k": network.get("k") if network["arch"] == "rndf" else None,
             "parameters": model["parameters"],
-            "epochs": training.get("epochs_done"),
-            "samples_seen": samples_seen or None,
+            "epochs": config.get("epochs"),  # the schedule: what the comparison holds equal
+            "best_epoch": training.get("epochs_done"),  # the epoch the checkpoint was saved at
+            "scheduled_samples": scheduled_samples or None,
+            "sampling": _sampling(config),
             "train_minutes": (training["train_seconds"] / 60) if "train_seconds" in training else None,
             "hardware": training.get("hardware"),
             "batch_size": config.get("batch_size"),
@@ -72,6 +75,14 @@ def load_rows(report_paths: list[str | Path]) -> list[dict[str, Any]]:
     return rows
 
 
+def _sampling(config: dict[str, Any]) -> str | None:
+    """How the training samples were drawn, when not uniformly (``--oversample-links``)."""
+    links = config.get("oversample_links") or []
+    if not links:
+        return None
+    return f"links {','.join(str(i) for i in links)} drawn {config.get('oversample_factor')}x"
+
+
 def _fmt(value: Any, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
@@ -87,16 +98,19 @@ def comparison_markdown(rows: list[dict[str, Any]], title: str = "Architecture c
     for key, what in (("training_dataset", "training sets"), ("test_dataset", "evaluation sets")):
         if len({r[key] for r in rows}) > 1:
             notes.append(f"**The models were not evaluated alike: their {what} differ.**")
-    budgets_differ = len({(r["epochs"], r["samples_seen"], r["batch_size"], r["lr"]) for r in rows}) > 1
+    budgets_differ = len({(r["epochs"], r["scheduled_samples"], r["batch_size"], r["lr"]) for r in rows}) > 1
     if budgets_differ:
-        notes.append("**The training budgets differ** (epochs, samples, batch or learning rate; each "
-                     "row's training column gives its own).")
+        notes.append("**The training budgets differ** (scheduled epochs, samples, batch or learning rate; "
+                     "each row's training column gives its own).")
+    if len({r["sampling"] for r in rows}) > 1:
+        notes.append("**The training samples were drawn differently** (each row's training column "
+                     "says how, where not uniformly).")
     if not notes:
         r = rows[0]
         notes.append(
             f"Same training set (manifest {str(r['training_dataset'])[:12]}), same evaluation set "
             f"({str(r['test_dataset'])[:12]}), same budget: {r['epochs']} epochs, "
-            f"{_fmt(r['samples_seen'], ',')} samples seen, batch {r['batch_size']}, peak learning "
+            f"{_fmt(r['scheduled_samples'], ',')} samples, batch {r['batch_size']}, peak learning "
             f"rate {r['lr']}.")
     lines += notes + [
         "",
@@ -113,7 +127,9 @@ def comparison_markdown(rows: list[dict[str, Any]], title: str = "Architecture c
         paper_text = (f"{paper['rmse_close_mm']} / {paper['rmse_far_mm']}, {paper['link_1_close_mm']} / "
                       f"{paper['link_8_close_mm']}, {paper['accuracy']}") if paper else "-"
         settings = f"batch {r['batch_size']}, peak learning rate {r['lr']}, " if budgets_differ else ""
-        training = (f"{r['epochs']} epochs, {settings}{_fmt(r['train_minutes'], '.0f')} min, {r['hardware']}"
+        sampling = f"{r['sampling']}, " if r["sampling"] else ""
+        training = (f"{r['epochs']} epochs, best at {r['best_epoch']} after "
+                    f"{_fmt(r['train_minutes'], '.0f')} min, {settings}{sampling}{r['hardware']}"
                     if r["epochs"] is not None else "-")
         lines.append(
             f"| {_name(r)} (`{r['model_id']}`) | {r['parameters']:,} | {r['rmse_close_mm']:.2f} / "
