@@ -106,8 +106,9 @@ class Accuracy:
     """Errors of the signed distance against exact ground truth, metres.
 
     Attributes:
-        rmse, mae, max_abs_error: metres, over every (q, point, link) sample.
-        num_samples: (q, point) samples evaluated.
+        rmse, mae, max_abs_error: metres, over every (q, point, link) sample; mae and
+            max_abs_error are 0.0 where the model's evaluation did not record them.
+        num_samples: (q, point) samples evaluated; 0 where not recorded.
         dataset: identifier (manifest hash) of the evaluation set.
         extra: further figures by name; the name ends with its unit (``_m``).
     """

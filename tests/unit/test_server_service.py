@@ -70,3 +70,16 @@ def test_compute_calls_are_unavailable_until_ready_and_while_draining():
 
 def test_public_api_is_pinned():
     assert rndf_server.__all__ == ["RunningServer", "ServerConfig", "StartupError", "run_server"]
+
+
+def test_accuracy_figures_the_evaluation_did_not_record_are_left_unset():
+    from rndf_server.codec import _accuracy
+
+    assert _accuracy({"mae_m": 0.001}) is None  # no RMSE: no Accuracy at all
+    only_rmse = _accuracy({"rmse_m": 0.002, "mae_m": float("nan"), "max_abs_error": True})
+    assert only_rmse.rmse == 0.002
+    assert (only_rmse.mae, only_rmse.max_abs_error, only_rmse.num_samples) == (0.0, 0.0, 0)
+    full = _accuracy({"rmse": 0.002, "mae": 0.001, "max_abs_error_m": 0.03, "num_samples": 5,
+                      "dataset_manifest_sha256": "abc", "rmse_close_m": 0.0015, "seed_m": "x"})
+    assert (full.mae, full.max_abs_error, full.num_samples, full.dataset) == (0.001, 0.03, 5, "abc")
+    assert dict(full.extra) == {"rmse_close_m": 0.0015}  # numbers named in metres only
