@@ -23,6 +23,13 @@
 #     ARCHS=rndf OVERSAMPLE=4,5,6,7:6 REPORTS=docs/models/iiwa-rndf-k64/report.json \
 #     scripts/train_comparison.sh
 #
+# K (64) is RNDF's feature size (the baselines have none). K=128 2.0.0's recipe with links 4-7
+# drawn 6x, beside 2.0.0 itself, one thread beside another run:
+#
+#   NAME=e150-r2-k128-l4567-x6 K=128 EPOCHS=150 BATCH=1024 LR=5e-3 CLIP=0.5 CLOSE_WEIGHT=4 \
+#     PATIENCE=1000 ARCHS=rndf OVERSAMPLE=4,5,6,7:6 REPORTS=docs/models/iiwa-rndf-k128/report.json \
+#     scripts/train_comparison.sh
+#
 # Runs go to runs/compare-$NAME-<arch> (NAME: e$EPOCHS); re-running resumes unfinished ones,
 # including those stopped by RUN_MINUTES (--run-minutes, a session's share; 0: no limit).
 # COMPILE=1 trains with --compile (torch.compile: the baselines' autograd step about 1.3x
@@ -34,6 +41,7 @@ BIN=${VENV:-.venv}/bin
 DEVICE=${DEVICE:-auto}
 THREADS=${THREADS:-1}
 EPOCHS=${EPOCHS:-10}
+K=${K:-64}
 NAME=${NAME:-e$EPOCHS}
 ARCHS=${ARCHS:-rndf multihead njsdf}
 BATCH=${BATCH:-4096}
@@ -67,7 +75,7 @@ for arch in $ARCHS; do
   resume=()
   [ -f "$out/state.pt" ] && resume=(--resume)
   if ! finished "$out"; then
-    "$BIN/rndf-train" fit --data data/iiwa-train --arch "$arch" --k 64 --out "$out" \
+    "$BIN/rndf-train" fit --data data/iiwa-train --arch "$arch" --k "$K" --out "$out" \
       --epochs "$EPOCHS" --epoch-samples 4000000 --batch-size "$BATCH" --lr "$LR" \
       --clip-grad-norm "$CLIP" --close-weight "$CLOSE_WEIGHT" --patience "$PATIENCE" "${oversample[@]}" \
       --run-minutes "$RUN_MINUTES" --device "$DEVICE" --threads "$THREADS" "${compile[@]}" \
