@@ -40,6 +40,7 @@ def test_table_with_ratios_against_the_paper(tmp_path):
     assert "Neural-JSDF / RNDF K=64 close RMSE: 3.00x (paper: 4.94x)" in text
     assert "Lowest close RMSE: RNDF K=64 (2.00 mm)" in text
     assert rows[0]["link_last_close_mm"] == pytest.approx(3.4)
+    assert "| first link close | last link close |" in text  # not "link 1": ours count from 0
     assert rows[0]["iso_iou_mean"] == pytest.approx(0.85)
     assert rows[0]["epochs"] is None  # the checkpoint is gone: figures only, no budget
 

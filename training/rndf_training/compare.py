@@ -115,11 +115,12 @@ def comparison_markdown(rows: list[dict[str, Any]], title: str = "Architecture c
     lines += notes + [
         "",
         "RMSE in mm, mean over links; close: |d| <= 100 mm. Accuracy: d < 30 mm classified "
-        "right (collided vs free). Paper: Chen et al., Table I.",
+        "right (collided vs free). First link: the base (our link 0, the paper's link 1). "
+        "Paper: Chen et al., Table I.",
         "",
-        "| model | parameters | close / far RMSE | link 1 close | last link close | worst / first link "
+        "| model | parameters | close / far RMSE | first link close | last link close | worst / first link "
         "| accuracy (min link) | max error | dd/dq cosine (median) | isosurface IoU | training "
-        "| paper: close / far, link 1 / last, accuracy |",
+        "| paper: close / far, first / last link, accuracy |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
