@@ -6,7 +6,7 @@
 #   scripts/train_comparison.sh                 # EPOCHS=10 x 4 M samples each, CPU, 1 thread
 #   DEVICE=cuda EPOCHS=70 scripts/train_comparison.sh
 #   ARCHS="rndf njsdf" EPOCHS=20 scripts/train_comparison.sh &    # two cores: split the archs,
-#   ARCHS=multihead EPOCHS=20 scripts/train_comparison.sh         # then run it once more for the table
+#   ARCHS=multihead EPOCHS=20 scripts/train_comparison.sh         # the later one writes the whole table
 #
 # The recipe: BATCH (4096), LR (peak, 2e-3), CLIP (--clip-grad-norm, 0: off), CLOSE_WEIGHT (1) and
 # PATIENCE (15), the first comparisons' (e10, e20, e60). The bundled K=64 2.0.0's recipe, for
@@ -34,7 +34,8 @@
 # including those stopped by RUN_MINUTES (--run-minutes, a session's share; 0: no limit).
 # COMPILE=1 trains with --compile (torch.compile: the baselines' autograd step about 1.3x
 # faster on CPU; the same samples and schedule). The table is written to
-# docs/models/comparison-$NAME.md (rndf-train compare), with any REPORTS (report.json files) first.
+# docs/models/comparison-$NAME.md (rndf-train compare), with any REPORTS (report.json files) first,
+# then every finished run of this NAME, whichever call trained it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 BIN=${VENV:-.venv}/bin
@@ -88,7 +89,11 @@ for arch in $ARCHS; do
   fi
   "$BIN/rndf-train" eval --model "$out/best.safetensors" --data data/iiwa-test \
     --out "$out/eval" --threads "$THREADS" > /dev/null
-  reports+=("$out/eval/report.json")
 done
 [ $unfinished = 0 ] || exit 3
+# the table: REPORTS, then every finished run of this NAME, including those of earlier calls
+for arch in rndf multihead njsdf; do
+  out=runs/compare-$NAME-$arch
+  if [ -f "$out/eval/report.json" ] && finished "$out"; then reports+=("$out/eval/report.json"); fi
+done
 "$BIN/rndf-train" compare "${reports[@]}" --out "docs/models/comparison-$NAME.md"
