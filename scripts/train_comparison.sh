@@ -87,8 +87,10 @@ for arch in $ARCHS; do
     unfinished=1
     continue
   fi
-  "$BIN/rndf-train" eval --model "$out/best.safetensors" --data data/iiwa-test \
-    --out "$out/eval" --threads "$THREADS" > /dev/null
+  if [ ! "$out/eval/report.json" -nt "$out/best.safetensors" ]; then  # not evaluated since it last changed
+    "$BIN/rndf-train" eval --model "$out/best.safetensors" --data data/iiwa-test \
+      --out "$out/eval" --threads "$THREADS" > /dev/null
+  fi
 done
 [ $unfinished = 0 ] || exit 3
 # the table: REPORTS, then every finished run of this NAME, including those of earlier calls
