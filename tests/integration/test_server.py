@@ -471,14 +471,26 @@ def test_limits_are_checked_only_when_strict(stub):
     assert decode(response.distance).shape == (4, 4, L)
 
 
-def test_tiny_deadline_is_deadline_exceeded(server, stub):
+def test_tiny_deadline_is_deadline_exceeded(server, stub, monkeypatch):
     with pytest.raises(grpc.RpcError) as info:
         stub.Distance(distance_request(Q, P, CLOUD), timeout=1e-4)
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-    # a deadline shorter than the compute: the server gives up on it too, between passes
+    # a deadline shorter than the compute: the server gives up on it too, between passes.
+    # Each pass is slowed to 0.1 s so that this holds on a machine of any speed.
+    passes = []
+    for batcher in server.servicer._batchers.values():
+        evaluate = batcher._evaluate
+
+        def slow_evaluate(kind, q, p, evaluate=evaluate):
+            passes.append(q.shape[0])
+            time.sleep(0.1)
+            return evaluate(kind, q, p)
+
+        monkeypatch.setattr(batcher, "_evaluate", slow_evaluate)
+    n_passes = -(-OK_Q.shape[0] * OK_P.shape[0] // server.config.max_batch_samples)  # 4
     with pytest.raises(grpc.RpcError) as info:
         stub.Distance(
-            distance_request(OK_Q, OK_P, CLOUD, return_jacobian=True, min_over_links=True), timeout=0.05
+            distance_request(OK_Q, OK_P, CLOUD, return_jacobian=True, min_over_links=True), timeout=0.15
         )
     assert info.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
     labels = {"method": "Distance", "code": "DEADLINE_EXCEEDED"}
@@ -486,6 +498,12 @@ def test_tiny_deadline_is_deadline_exceeded(server, stub):
     while not server.metrics.registry.get_sample_value("rndf_requests_total", labels):
         assert time.monotonic() < deadline, "the server did not count the call as DEADLINE_EXCEEDED"
         time.sleep(0.01)
+    # the pass running when the call ended finishes; the batcher starts no further one
+    while any(b._busy or b._queue for b in server.servicer._batchers.values()):
+        assert time.monotonic() < deadline, "the batcher did not go idle"
+        time.sleep(0.01)
+    assert 1 <= len(passes) < n_passes, f"{len(passes)} of {n_passes} passes ran"
+    monkeypatch.undo()
     assert decode(stub.Distance(distance_request(Q, P, PAIRED), timeout=10).distance).shape == (4, L)
 
 
