@@ -478,7 +478,8 @@ def test_tiny_deadline_is_deadline_exceeded(server, stub, monkeypatch):
     # a deadline shorter than the compute: the server gives up on it too, between passes.
     # Each pass is slowed to 0.1 s so that this holds on a machine of any speed.
     passes = []
-    for batcher in server.servicer._batchers.values():
+    batchers = list(server.servicer._batchers.values())
+    for batcher in batchers:
         evaluate = batcher._evaluate
 
         def slow_evaluate(kind, q, p, evaluate=evaluate):
@@ -499,7 +500,7 @@ def test_tiny_deadline_is_deadline_exceeded(server, stub, monkeypatch):
         assert time.monotonic() < deadline, "the server did not count the call as DEADLINE_EXCEEDED"
         time.sleep(0.01)
     # the pass running when the call ended finishes; the batcher starts no further one
-    while any(b._busy or b._queue for b in server.servicer._batchers.values()):
+    while any(b._busy or b._queue for b in batchers):
         assert time.monotonic() < deadline, "the batcher did not go idle"
         time.sleep(0.01)
     assert 1 <= len(passes) < n_passes, f"{len(passes)} of {n_passes} passes ran"
