@@ -57,16 +57,20 @@ class Robot(_message.Message):
     def __init__(self, name: _Optional[str] = ..., joints: _Optional[_Iterable[_Union[Joint, _Mapping]]] = ..., link_names: _Optional[_Iterable[str]] = ...) -> None: ...
 
 class Joint(_message.Message):
-    __slots__ = ("name", "type", "lower", "upper")
+    __slots__ = ("name", "type", "lower", "upper", "trained_lower", "trained_upper")
     NAME_FIELD_NUMBER: _ClassVar[int]
     TYPE_FIELD_NUMBER: _ClassVar[int]
     LOWER_FIELD_NUMBER: _ClassVar[int]
     UPPER_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_LOWER_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_UPPER_FIELD_NUMBER: _ClassVar[int]
     name: str
     type: JointType
     lower: float
     upper: float
-    def __init__(self, name: _Optional[str] = ..., type: _Optional[_Union[JointType, str]] = ..., lower: _Optional[float] = ..., upper: _Optional[float] = ...) -> None: ...
+    trained_lower: float
+    trained_upper: float
+    def __init__(self, name: _Optional[str] = ..., type: _Optional[_Union[JointType, str]] = ..., lower: _Optional[float] = ..., upper: _Optional[float] = ..., trained_lower: _Optional[float] = ..., trained_upper: _Optional[float] = ...) -> None: ...
 
 class Accuracy(_message.Message):
     __slots__ = ("rmse", "mae", "max_abs_error", "num_samples", "dataset", "extra")

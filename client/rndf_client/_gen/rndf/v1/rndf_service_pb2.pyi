@@ -63,20 +63,22 @@ class DistanceRequest(_message.Message):
     def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_mode: _Optional[_Union[PointMode, str]] = ..., return_jacobian: _Optional[bool] = ..., return_point_gradient: _Optional[bool] = ..., min_over_links: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ...) -> None: ...
 
 class DistanceResponse(_message.Message):
-    __slots__ = ("model_id", "model_version", "distance", "closest_link", "jacobian", "point_gradient")
+    __slots__ = ("model_id", "model_version", "distance", "closest_link", "jacobian", "point_gradient", "q_clamped")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     CLOSEST_LINK_FIELD_NUMBER: _ClassVar[int]
     JACOBIAN_FIELD_NUMBER: _ClassVar[int]
     POINT_GRADIENT_FIELD_NUMBER: _ClassVar[int]
+    Q_CLAMPED_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     model_version: str
     distance: _tensor_pb2.Tensor
     closest_link: _tensor_pb2.Tensor
     jacobian: _tensor_pb2.Tensor
     point_gradient: _tensor_pb2.Tensor
-    def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., jacobian: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_gradient: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    q_clamped: bool
+    def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., jacobian: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_gradient: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., q_clamped: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionRequest(_message.Message):
     __slots__ = ("model_id", "q", "obstacle_points", "safety_margin", "return_link_collided", "strict_joint_limits")
@@ -95,7 +97,7 @@ class CheckCollisionRequest(_message.Message):
     def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obstacle_points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., safety_margin: _Optional[float] = ..., return_link_collided: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionResponse(_message.Message):
-    __slots__ = ("model_id", "model_version", "collided", "min_distance", "closest_link", "closest_point", "link_collided")
+    __slots__ = ("model_id", "model_version", "collided", "min_distance", "closest_link", "closest_point", "link_collided", "q_clamped")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     COLLIDED_FIELD_NUMBER: _ClassVar[int]
@@ -103,6 +105,7 @@ class CheckCollisionResponse(_message.Message):
     CLOSEST_LINK_FIELD_NUMBER: _ClassVar[int]
     CLOSEST_POINT_FIELD_NUMBER: _ClassVar[int]
     LINK_COLLIDED_FIELD_NUMBER: _ClassVar[int]
+    Q_CLAMPED_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     model_version: str
     collided: _tensor_pb2.Tensor
@@ -110,7 +113,8 @@ class CheckCollisionResponse(_message.Message):
     closest_link: _tensor_pb2.Tensor
     closest_point: _tensor_pb2.Tensor
     link_collided: _tensor_pb2.Tensor
-    def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., min_distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_point: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., link_collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    q_clamped: bool
+    def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., min_distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_point: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., link_collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., q_clamped: _Optional[bool] = ...) -> None: ...
 
 class StreamDistanceRequest(_message.Message):
     __slots__ = ("request_id", "distance", "check_collision")
