@@ -16,8 +16,17 @@ Metadata (``metadata["rndf"]``, a JSON object):
                              which the server answers a bound instead of the extrapolation
     training, evaluation     free-form records (settings, time, hardware; figures)
     created, rndf_version
+    integrity                {"algorithm": "sha256", "tensors": {name: digest},
+                             "metadata": {key: digest}}: a digest of every weight tensor
+                             (its dtype, shape and bytes) and of every other metadata field
+                             (canonical JSON), written last
 
-Loading checks all of it and raises :class:`CheckpointError` saying what is wrong.
+Loading checks all of it and raises :class:`CheckpointError` saying what is wrong: a
+flipped byte in a weight, or an edited version, accuracy figure, joint limit or box, is
+refused with the name of the tensor or field that does not match. The digests catch
+corruption and careless edits; they are not a signature (whoever can rewrite the file can
+rewrite its digests too). Checkpoints of format version 1 have no digests: loading refuses
+them unless ``require_integrity=False``; ``seal_checkpoint`` adds the digests to one.
 One file means weights and metadata can never be separated or mismatched.
 """
 
@@ -45,10 +54,12 @@ __all__ = [
     "record_domain",
     "record_evaluation",
     "save_checkpoint",
+    "seal_checkpoint",
 ]
 
-CHECKPOINT_FORMAT_VERSION = 1
+CHECKPOINT_FORMAT_VERSION = 2  # 2: with integrity digests; 1 (no digests) loads only when asked
 _METADATA_KEY = "rndf"
+_INTEGRITY_KEY = "integrity"
 _REQUIRED = ("format", "format_version", "model_id", "model_version", "network", "robot",
              "units", "sign", "parameters")
 
@@ -155,18 +166,72 @@ class Checkpoint:
         }
 
 
-def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike) -> Path:
-    """Write ``checkpoint`` atomically to ``path`` (a ``.safetensors`` file)."""
+def _tensor_digest(tensor: torch.Tensor) -> str:
+    """sha256 of a CPU tensor's dtype, shape and bytes as stored."""
+    tensor = tensor.detach().to("cpu").contiguous()
+    h = hashlib.sha256(f"{tensor.dtype}:{list(tensor.shape)}:".encode())
+    h.update(tensor.view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    return h.hexdigest()
+
+
+def _field_digest(value: Any) -> str:
+    """sha256 of a metadata field as canonical JSON (sorted keys, no spaces)."""
+    return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _integrity(tensors: dict[str, torch.Tensor], metadata: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "algorithm": "sha256",
+        "tensors": {name: _tensor_digest(t) for name, t in sorted(tensors.items())},
+        "metadata": {k: _field_digest(v) for k, v in sorted(metadata.items()) if k != _INTEGRITY_KEY},
+    }
+
+
+def _check_integrity(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, Any]) -> None:
+    """Raise CheckpointError naming the first tensor or metadata field whose digest differs."""
+    record = metadata.get(_INTEGRITY_KEY)
+    if not isinstance(record, dict) or record.get("algorithm") != "sha256":
+        raise CheckpointError(f"{path}: the integrity record is missing or malformed")
+    expected = _integrity(tensors, metadata)
+    for section, what in (("tensors", "weight"), ("metadata", "metadata field")):
+        recorded, actual = record.get(section), expected[section]
+        if not isinstance(recorded, dict):
+            raise CheckpointError(f"{path}: the integrity record has no {section!r} section")
+        for name in sorted(set(recorded) | set(actual)):
+            if name not in actual:
+                raise CheckpointError(f"{path}: {what} {name!r} is recorded in the integrity record "
+                                      "but missing from the file")
+            if name not in recorded:
+                raise CheckpointError(f"{path}: {what} {name!r} was added after the checkpoint was "
+                                      "written (not in its integrity record)")
+            if recorded[name] != actual[name]:
+                raise CheckpointError(
+                    f"{path}: {what} {name!r} does not match its recorded sha256 digest: the file was "
+                    "altered or corrupted after it was written; refusing it")
+
+
+def _write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, Any]) -> Path:
+    """Write tensors and metadata, with a fresh integrity record, atomically to ``path``."""
     from safetensors.torch import save_file
 
-    path = Path(path)
+    metadata = {k: v for k, v in metadata.items() if k != _INTEGRITY_KEY}
+    metadata["format_version"] = CHECKPOINT_FORMAT_VERSION
+    # a JSON round trip first, so that the digests are of exactly what loading will read
+    metadata = json.loads(json.dumps(metadata))
+    metadata[_INTEGRITY_KEY] = _integrity(tensors, metadata)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().to("cpu", torch.float32).contiguous()
-               for k, v in checkpoint.network.state_dict().items()}
     tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={_METADATA_KEY: json.dumps(checkpoint.metadata())})
+    save_file(tensors, str(tmp), metadata={_METADATA_KEY: json.dumps(metadata)})
+    os.chmod(tmp, 0o644)  # a model file is not a secret (safetensors writes 0600 in some setups)
     os.replace(tmp, path)
     return path
+
+
+def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike) -> Path:
+    """Write ``checkpoint`` atomically to ``path`` (a ``.safetensors`` file)."""
+    tensors = {k: v.detach().to("cpu", torch.float32).contiguous()
+               for k, v in checkpoint.network.state_dict().items()}
+    return _write(Path(path), tensors, checkpoint.metadata())
 
 
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
@@ -198,10 +263,13 @@ def load_checkpoint(
     dtype: torch.dtype = torch.float32,
     expect_robot: str | None = None,
     expect_urdf_sha256: str | None = None,
+    require_integrity: bool = True,
 ) -> Checkpoint:
     """Load and validate a checkpoint; the network is in eval mode on ``device``.
 
     expect_robot / expect_urdf_sha256: fail unless the checkpoint is for this robot.
+    require_integrity: refuse a checkpoint without digests (format version 1); a
+    checkpoint with digests is always checked against them.
     """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
@@ -211,10 +279,16 @@ def load_checkpoint(
     missing = [k for k in _REQUIRED if k not in metadata]
     if metadata.get("format") != "rndf-checkpoint":
         raise CheckpointError(f"{path}: not an rndf checkpoint (format {metadata.get('format')!r})")
-    if metadata.get("format_version") != CHECKPOINT_FORMAT_VERSION:
+    version = metadata.get("format_version")
+    if version == 1 and require_integrity:
         raise CheckpointError(
-            f"{path}: checkpoint format version {metadata.get('format_version')!r} is not supported "
-            f"(this rndf reads version {CHECKPOINT_FORMAT_VERSION}); upgrade rndf or re-export it")
+            f"{path}: checkpoint format version 1 has no integrity digests, so corruption cannot be "
+            "detected; after checking where it came from, add them with "
+            "rndf.checkpoint.seal_checkpoint(path)")
+    if version not in (1, CHECKPOINT_FORMAT_VERSION):
+        raise CheckpointError(
+            f"{path}: checkpoint format version {version!r} is not supported "
+            f"(this rndf reads versions 1 and {CHECKPOINT_FORMAT_VERSION}); upgrade rndf or re-export it")
     if missing:
         raise CheckpointError(f"{path}: metadata lacks {missing}")
     if metadata["units"] != {"length": "m", "angle": "rad"} or metadata["sign"] != "negative inside":
@@ -260,6 +334,8 @@ def load_checkpoint(
     if count_parameters(network) != metadata["parameters"]:
         raise CheckpointError(f"{path}: metadata says {metadata['parameters']} parameters, "
                               f"the network has {count_parameters(network)}")
+    if version != 1:  # last: a file that is consistent may still have been altered
+        _check_integrity(path, tensors, metadata)
     network = network.to(device=device, dtype=dtype).eval()
     return Checkpoint(
         network=network,
@@ -291,13 +367,22 @@ def record_domain(path: str | os.PathLike, domain: Domain) -> None:
     _replace_metadata(path, "domain", domain.to_dict())
 
 
+def seal_checkpoint(path: str | os.PathLike) -> None:
+    """Add integrity digests to a checkpoint of format version 1 (or renew them), in place,
+    after validating everything else. Only for files whose origin you trust: the digests
+    vouch for the file as it is now."""
+    load_checkpoint(path, require_integrity=False)
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    _write(path, load_file(str(path)), read_metadata(path))
+
+
 def _replace_metadata(path: str | os.PathLike, key: str, value: Any) -> None:
-    from safetensors.torch import load_file, save_file
+    from safetensors.torch import load_file
 
     path = Path(path)
     metadata = read_metadata(path)
     load_checkpoint(path)  # refuse to touch a checkpoint that does not validate
     metadata[key] = value
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(load_file(str(path)), str(tmp), metadata={_METADATA_KEY: json.dumps(metadata)})
-    os.replace(tmp, path)
+    _write(path, load_file(str(path)), metadata)

@@ -142,3 +142,76 @@ def test_domain_round_trip_and_record(tmp_path, robot_info):
     assert after.domain == box and after.evaluation == before.evaluation
     for name, tensor in before.network.state_dict().items():
         assert torch.equal(after.network.state_dict()[name], tensor)
+
+
+# --- integrity digests -------------------------------------------------------------------
+
+
+def _flip_weight_byte(src, dst, offset_from_end=5):
+    """Copy a checkpoint with one byte of its weight data altered (the header untouched)."""
+    data = bytearray(src.read_bytes())
+    data[-offset_from_end] ^= 0x40
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+def test_flipped_weight_byte_is_refused_naming_the_tensor(tmp_path, robot_info):
+    good = save_checkpoint(_checkpoint(robot_info), tmp_path / "good.safetensors")
+    bad = _flip_weight_byte(good, tmp_path / "bad.safetensors")
+    with pytest.raises(CheckpointError, match=r"weight '.*' does not match its recorded sha256"):
+        load_checkpoint(bad)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda m: m.update(model_version="9.9.9"), "model_version"),
+    (lambda m: m.update(evaluation={"rmse_mm": 0.1}), "evaluation"),
+    (lambda m: m["robot"]["joint_limits"][0].__setitem__(1, 3.5), "robot"),
+    (lambda m: m.update(domain={"frame": "base", "lower": [-9, -9, -9], "upper": [9, 9, 9]}), "domain"),
+    (lambda m: m.update(model_id="other"), "model_id"),
+])
+def test_tampered_metadata_is_refused_naming_the_field(tmp_path, robot_info, edit, field):
+    ckpt = _checkpoint(robot_info)
+    from rndf.domain import Domain
+
+    ckpt = Checkpoint(**{**ckpt.__dict__, "domain": Domain((-1, -1, -1), (1, 1, 1))})
+    good = save_checkpoint(ckpt, tmp_path / "good.safetensors")
+    bad = _rewrite_metadata(good, tmp_path / "bad.safetensors", edit)
+    with pytest.raises(CheckpointError, match=f"metadata field '{field}' does not match"):
+        load_checkpoint(bad)
+
+
+def test_added_or_removed_metadata_is_refused(tmp_path, robot_info):
+    good = save_checkpoint(_checkpoint(robot_info), tmp_path / "good.safetensors")
+    added = _rewrite_metadata(good, tmp_path / "added.safetensors", lambda m: m.update(extra=1))
+    with pytest.raises(CheckpointError, match="'extra' was added after"):
+        load_checkpoint(added)
+    unsealed = _rewrite_metadata(good, tmp_path / "unsealed.safetensors", lambda m: m.pop("integrity"))
+    with pytest.raises(CheckpointError, match="integrity record is missing"):
+        load_checkpoint(unsealed)
+
+
+def test_version_1_needs_sealing(tmp_path, robot_info):
+    from rndf.checkpoint import seal_checkpoint
+
+    good = save_checkpoint(_checkpoint(robot_info), tmp_path / "good.safetensors")
+
+    def as_version_1(m):
+        m.pop("integrity")
+        m["format_version"] = 1
+
+    old = _rewrite_metadata(good, tmp_path / "old.safetensors", as_version_1)
+    with pytest.raises(CheckpointError, match="version 1 has no integrity digests"):
+        load_checkpoint(old)
+    assert load_checkpoint(old, require_integrity=False).model_version == "1.2.3"
+    seal_checkpoint(old)
+    assert read_metadata(old)["format_version"] == 2
+    assert load_checkpoint(old).model_version == "1.2.3"
+    assert (old.stat().st_mode & 0o777) == 0o644
+
+
+def test_record_evaluation_renews_the_digests(tmp_path, robot_info):
+    from rndf.checkpoint import record_evaluation
+
+    path = save_checkpoint(_checkpoint(robot_info), tmp_path / "m.safetensors")
+    record_evaluation(path, {"rmse_m": 0.001})
+    assert load_checkpoint(path).evaluation == {"rmse_m": 0.001}
