@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.resources
 import os
 import re
 import types
@@ -25,6 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rndf.bundled import bundled_model_dir
 from rndf_server.errors import StartupError
 
 __all__ = ["ServerConfig", "build_parser", "bundled_model_dir", "config_from_args"]
@@ -42,11 +42,6 @@ def _opt(default: Any, help_text: str, **kwargs: Any) -> Any:
 
 def _help(text: str) -> dict[str, str]:
     return {"help": text}
-
-
-def bundled_model_dir() -> Path:
-    """The models shipped inside the installed ``rndf`` package (``rndf/models/``)."""
-    return Path(str(importlib.resources.files("rndf") / "models"))
 
 
 @dataclass(frozen=True)

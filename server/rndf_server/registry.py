@@ -31,18 +31,13 @@ JOINT_TYPES = ("revolute", "continuous", "prismatic")
 
 def resolve_device(name: str) -> torch.device:
     """``auto`` -> cuda:N when available, else cpu; ``cuda`` without a GPU is a StartupError."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(name)
-    if device.type != "cuda":
-        return device
-    if not torch.cuda.is_available():
-        raise StartupError(f"device {name!r} asked for, but torch sees no CUDA device")
-    index = torch.cuda.current_device() if device.index is None else device.index
-    if index >= torch.cuda.device_count():
-        count = torch.cuda.device_count()
-        raise StartupError(f"device {name!r} asked for, but torch sees {count} CUDA devices")
-    return torch.device("cuda", index)  # with its index, so that logs and Model.device say "cuda:0"
+    from rndf.device import DeviceUnavailable
+    from rndf.device import resolve_device as resolve
+
+    try:
+        return resolve(name)  # with its index, so that logs and Model.device say "cuda:0"
+    except DeviceUnavailable as exc:
+        raise StartupError(str(exc)) from exc
 
 
 def _joint_types(robot: RobotInfo) -> tuple[str, ...]:

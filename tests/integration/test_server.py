@@ -4,7 +4,6 @@ server keeps serving; streaming, health, reflection and metrics."""
 
 from __future__ import annotations
 
-import socket
 import threading
 import time
 import urllib.request
@@ -18,6 +17,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 
 from rndf.checkpoint import load_checkpoint
 from rndf.networks import distance_and_jacobian
+from rndf.ports import free_port
 from rndf_client._arrays import decode, encode
 from rndf_client._gen.rndf.v1 import model_pb2, tensor_pb2
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
@@ -30,12 +30,6 @@ M, L = 7, 8
 PAIRED, CLOUD = pb.POINT_MODE_PAIRED, pb.POINT_MODE_CLOUD
 I32, BOOL = tensor_pb2.DATA_TYPE_INT32, tensor_pb2.DATA_TYPE_BOOL
 MAX_REQUEST_SAMPLES = 20_000
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import pickle
 import random
 import shutil
-import socket
 import subprocess
 import sys
 import textwrap
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 
 import rndf_client
+from rndf.ports import free_port
 from rndf_client import (
     DeadlineExceeded,
     DistanceClient,
@@ -420,9 +420,7 @@ def test_round_robin_across_two_servers():
 
 
 def test_a_dead_address_is_skipped_by_the_retry(server, service):
-    with socket.socket() as s:  # a port with nobody listening
-        s.bind(("127.0.0.1", 0))
-        dead = f"127.0.0.1:{s.getsockname()[1]}"
+    dead = f"127.0.0.1:{free_port()}"  # a port with nobody listening
     with DistanceClient(f"{dead},{server.address}", retry=FAST_RETRY) as c:
         for _ in range(4):
             c.distance(np.zeros(3), np.zeros(3))

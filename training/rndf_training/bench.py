@@ -195,7 +195,7 @@ def accuracy(pred: np.ndarray, truth: np.ndarray) -> dict[str, Any]:
 def _model_paths(models: Sequence[Path]) -> tuple[Path, ...]:
     if models:
         return tuple(models)
-    from rndf_server.config import bundled_model_dir
+    from rndf.bundled import bundled_model_dir
 
     return tuple(sorted(bundled_model_dir().glob("*.safetensors")))
 

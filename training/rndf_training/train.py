@@ -39,15 +39,15 @@ import numpy as np
 import torch
 
 from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
+from rndf.device import resolve_device
 from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
 from rndf_training.dataset import Dataset
+from rndf_training.thresholds import CLOSE_M
 
 __all__ = ["TrainConfig", "TrainingData", "describe_hardware", "fit", "select_device"]
 
 logger = logging.getLogger(__name__)
-
-CLOSE_M = 0.1  # "close" points: |d| <= 100 mm (the paper's split)
 
 
 @dataclass(frozen=True)
@@ -102,12 +102,9 @@ class TrainConfig:
 
 
 def select_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} asked for, but CUDA is not available")
-    return device
+    """``auto`` -> cuda:N when available, else cpu (:func:`rndf.device.resolve_device`, the
+    server's too); a CUDA device that is not there raises DeviceUnavailable, a ValueError."""
+    return resolve_device(name)
 
 
 class TrainingData:
