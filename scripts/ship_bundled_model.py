@@ -1,14 +1,16 @@
 """Ship a finished training stage as a bundled iiwa model: the mechanical steps.
 
-    python scripts/ship_bundled_model.py 128     # runs/iiwa-rndf-k128 -> rndf/models, docs, state
+    python scripts/ship_bundled_model.py 128     # runs/iiwa-rndf-k128 -> rndf/models, docs/models
 
 1. copies the run's best checkpoint to rndf/models/iiwa-rndf-k<K>.safetensors, refusing one
    whose model id is not that file's or whose version is already bundled with other weights;
 2. evaluates it on the held-out set into docs/models/iiwa-rndf-k<K> and records the figures
    in the checkpoint (``rndf-train eval --record``), which the server reports;
-3. copies the run's log.csv, state.pt and summary.json to training/runs/iiwa-rndf-k<K>, so
-   that the next stage resumes from a fresh clone (a run trained from scratch replaces the
-   committed state; its stage is then all its epochs);
+3. copies the run's log.csv and summary.json beside that report, as training-log.csv and
+   training-summary.json: the record of how the model was trained, from which the next
+   shipment tells the epochs it adds (a run trained from scratch replaces the record; its
+   stage is then all its epochs). The resumable state.pt stays in the run's folder, outside
+   git (docs/models/README.md, "Reproducing the bundled models");
 4. runs scripts/link6_recess.py on every bundled model;
 5. prints the figures docs/models/README.md quotes, beside the previous bundled model's.
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
 import shlex
 import shutil
 import statistics
@@ -34,7 +37,8 @@ from rndf.checkpoint import CheckpointError, load_checkpoint
 from rndf_training.cli import main as rndf_train
 
 ROOT = Path(__file__).resolve().parent.parent
-STATE_FILES = ("log.csv", "state.pt", "summary.json")  # a run's training state, committed
+# a run's file -> its name in the model's report folder, committed with the model
+TRAINING_RECORDS = {"log.csv": "training-log.csv", "summary.json": "training-summary.json"}
 
 
 def _from_root(relative: str) -> Path:
@@ -115,8 +119,8 @@ def figures(report: dict) -> dict:
 
 
 def continued_epochs(committed: list[dict[str, str]], run: list[dict[str, str]]) -> int:
-    """The epochs of the committed state that the run continues: all of them where the run's log
-    begins with the committed log, 0 where the run is a new one (trained from scratch)."""
+    """The epochs of the committed training log that the run continues: all of them where the
+    run's log begins with the committed log, 0 where the run is a new one (trained from scratch)."""
     return len(committed) if committed and run[:len(committed)] == committed else 0
 
 
@@ -161,7 +165,7 @@ def format_comparison(new: dict, old: dict | None) -> str:
 def format_training(stage: dict) -> str:
     first, last = stage["epochs"]
     if last <= first:
-        return f"stage: no epochs beyond the committed state's {first}"
+        return f"stage: no epochs beyond the committed log's {first}"
     lines = [f"stage: epochs {first + 1}-{last} (stopped by {stage['stop_reason']}), best at "
              f"{stage['best_epoch']}: train / val objective {stage['train_objective_mm']:.3f} / "
              f"{stage['val_objective_mm']:.3f} mm",
@@ -176,27 +180,27 @@ def format_training(stage: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("k", type=int, help="feature size of the bundled model (64 or 128)")
-    parser.add_argument("--run", type=Path, help="training run (default: runs/iiwa-rndf-k<K>)")
+    parser.add_argument("--run", type=Path,
+                        help="training run (default: $RNDF_RUNS/iiwa-rndf-k<K>, RNDF_RUNS=runs)")
     parser.add_argument("--data", type=Path, default=_from_root("data/iiwa-test"), help="held-out set")
     parser.add_argument("--models-dir", type=Path, default=_from_root("rndf/models"))
     parser.add_argument("--reports-dir", type=Path, default=_from_root("docs/models"))
-    parser.add_argument("--state-dir", type=Path, default=_from_root("training/runs"))
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--eval-args", default="", help="more rndf-train eval options, one string")
     args = parser.parse_args(argv)
 
     model_id = f"iiwa-rndf-k{args.k}"
-    run = args.run or _from_root("runs") / model_id
+    run = args.run or Path(os.environ.get("RNDF_RUNS") or _from_root("runs")) / model_id
     bundled = args.models_dir / f"{model_id}.safetensors"
     reports = args.reports_dir / model_id
-    state = args.state_dir / model_id
     try:
         check_shippable(run / "best.safetensors", bundled, model_id)
     except ShipError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     previous_report = _read_json(reports / "report.json")
-    previous_epochs = continued_epochs(_log_rows(state / "log.csv"), _log_rows(run / "log.csv"))
+    previous_epochs = continued_epochs(_log_rows(reports / TRAINING_RECORDS["log.csv"]),
+                                       _log_rows(run / "log.csv"))
 
     shutil.copyfile(run / "best.safetensors", bundled)
     status = rndf_train(["eval", "--model", str(bundled), "--data", str(args.data), "--out", str(reports),
@@ -205,9 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: rndf-train eval exited {status}; {bundled} is copied but not recorded",
               file=sys.stderr)
         return status
-    state.mkdir(parents=True, exist_ok=True)
-    for name in STATE_FILES:
-        shutil.copyfile(run / name, state / name)
+    for name, record in TRAINING_RECORDS.items():
+        shutil.copyfile(run / name, reports / record)
     subprocess.run([sys.executable, str(ROOT / "scripts/link6_recess.py"),
                     *map(str, sorted(args.models_dir.glob("iiwa-*.safetensors"))),
                     "--data", str(args.data), "--threads", str(args.threads)], check=True)

@@ -30,8 +30,9 @@
 #     PATIENCE=1000 ARCHS=rndf OVERSAMPLE=4,5,6,7:6 REPORTS=docs/models/iiwa-rndf-k128/report.json \
 #     scripts/train_comparison.sh
 #
-# Runs go to runs/compare-$NAME-<arch> (NAME: e$EPOCHS); re-running resumes unfinished ones,
-# including those stopped by RUN_MINUTES (--run-minutes, a session's share; 0: no limit).
+# Runs go to $RNDF_RUNS/compare-$NAME-<arch> (NAME: e$EPOCHS; RNDF_RUNS: runs, ignored by git,
+# by default); re-running resumes unfinished ones, including those stopped by RUN_MINUTES
+# (--run-minutes, a session's share; 0: no limit).
 # COMPILE=1 trains with --compile (torch.compile: the baselines' autograd step about 1.3x
 # faster on CPU; the same samples and schedule). The table is written to
 # docs/models/comparison-$NAME.md (rndf-train compare), with any REPORTS (report.json files) first,
@@ -41,6 +42,7 @@ cd "$(dirname "$0")/.."
 BIN=${VENV:-.venv}/bin
 DEVICE=${DEVICE:-auto}
 THREADS=${THREADS:-1}
+RUNS=${RNDF_RUNS:-runs}
 EPOCHS=${EPOCHS:-10}
 K=${K:-64}
 NAME=${NAME:-e$EPOCHS}
@@ -72,7 +74,7 @@ oversample=()
 [ -n "$OVERSAMPLE" ] && oversample=(--oversample-links "${OVERSAMPLE%%:*}" --oversample-factor "${OVERSAMPLE#*:}")
 unfinished=0
 for arch in $ARCHS; do
-  out=runs/compare-$NAME-$arch
+  out=$RUNS/compare-$NAME-$arch
   resume=()
   [ -f "$out/state.pt" ] && resume=(--resume)
   if ! finished "$out"; then
@@ -95,7 +97,7 @@ done
 [ $unfinished = 0 ] || exit 3
 # the table: REPORTS, then every finished run of this NAME, including those of earlier calls
 for arch in rndf multihead njsdf; do
-  out=runs/compare-$NAME-$arch
+  out=$RUNS/compare-$NAME-$arch
   if [ -f "$out/eval/report.json" ] && finished "$out"; then reports+=("$out/eval/report.json"); fi
 done
 "$BIN/rndf-train" compare "${reports[@]}" --out "docs/models/comparison-$NAME.md"

@@ -1,5 +1,5 @@
-"""scripts/ship_bundled_model.py: a tiny run shipped into temporary model, report and state
-folders, and the refusals that protect a bundled model."""
+"""scripts/ship_bundled_model.py: a tiny run shipped into temporary model and report folders,
+and the refusals that protect a bundled model."""
 
 from __future__ import annotations
 
@@ -37,12 +37,12 @@ def tiny_run(tmp_path_factory):
 
 
 def _folders(tmp_path):
-    return {name: tmp_path / name for name in ("models", "reports", "state")}
+    return {name: tmp_path / name for name in ("models", "reports")}
 
 
 def _ship_args(data, run, folders):
     return ["64", "--run", str(run), "--data", str(data), "--models-dir", str(folders["models"]),
-            "--reports-dir", str(folders["reports"]), "--state-dir", str(folders["state"]),
+            "--reports-dir", str(folders["reports"]),
             "--threads", "1", "--eval-args", "--iso-configs 0 --jacobian-samples 10 --chunk-size 4096"]
 
 
@@ -56,8 +56,9 @@ def test_ships_a_run_and_prints_its_figures(ship, tiny_run, tmp_path, capfd):
     assert load_checkpoint(bundled).model_id == "iiwa-rndf-k64"
     assert read_metadata(bundled)["evaluation"]["num_samples"] > 0  # recorded for the server
     assert (folders["reports"] / "iiwa-rndf-k64" / "report.json").exists()
-    for name in ship.STATE_FILES:
-        assert (folders["state"] / "iiwa-rndf-k64" / name).read_bytes() == (run / name).read_bytes()
+    for name, record in ship.TRAINING_RECORDS.items():
+        assert (folders["reports"] / "iiwa-rndf-k64" / record).read_bytes() == (run / name).read_bytes()
+    assert not (folders["reports"] / "iiwa-rndf-k64" / "state.pt").exists()  # states stay in the run
     out = capfd.readouterr().out
     assert "iiwa-rndf-k64 1.0.0, link 6 close points" in out  # the recess table ran
     assert "model version 1.0.0 (was" not in out  # nothing was bundled before
@@ -67,7 +68,7 @@ def test_ships_a_run_and_prints_its_figures(ship, tiny_run, tmp_path, capfd):
     assert ship.main(_ship_args(data, run, folders)) == 0
     out = capfd.readouterr().out
     assert "model version 1.0.0 (was 1.0.0)" in out and "+0.0 %" in out
-    assert "stage: no epochs beyond the committed state's 2" in out
+    assert "stage: no epochs beyond the committed log's 2" in out
 
 
 def test_a_run_from_scratch_is_a_stage_of_all_its_epochs(ship):
