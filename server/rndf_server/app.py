@@ -1,20 +1,23 @@
-"""Assembling a server: registry, batchers, gRPC server, health, reflection, metrics.
+"""Assembling a server: model host, gRPC server, health, reflection, metrics.
 
     with run_server(ServerConfig(address="127.0.0.1:0", model_dir=path)) as server:
         channel = grpc.insecure_channel(server.address)
         ...
 
-Start: load models -> start batchers -> bind and start gRPC with health NOT_SERVING (compute
-calls answer UNAVAILABLE) -> warm every model up with one small forward and Jacobian ->
-health SERVING. Stop (leaving the block, e.g. on SIGTERM): health NOT_SERVING, compute
-calls UNAVAILABLE, open streams finish their queries and end, in-flight calls get
-``grace_s`` to finish, then batchers drain and stop.
+Start: bind and start gRPC with health NOT_SERVING (compute calls answer UNAVAILABLE) ->
+load, check and warm up every model (``hosting.ModelHost``) -> health SERVING (if a model
+loaded, or ``allow_no_models``). While running, the model directory is rescanned and
+changes are swapped in. Stop (leaving the block, e.g. on SIGTERM): health NOT_SERVING for
+``drain_notice_s`` while calls are still served, then health watches end, compute calls
+get UNAVAILABLE, open streams answer what they took in and end UNAVAILABLE, in-flight
+calls get ``grace_s`` to finish, then batchers drain and stop.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import threading
 import time
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -26,17 +29,16 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
-from rndf_server import compute
 from rndf_server.auth import BearerTokenInterceptor
-from rndf_server.batcher import Batcher
 from rndf_server.codec import Limits
 from rndf_server.config import ServerConfig
 from rndf_server.errors import StartupError
+from rndf_server.hosting import ModelHost
 from rndf_server.metrics import Metrics
-from rndf_server.registry import ModelRegistry, ServedModel, resolve_device
-from rndf_server.service import RndfServicer
+from rndf_server.registry import ModelRegistry, resolve_device
+from rndf_server.service import RndfServicer, ServingSet
 
-__all__ = ["SERVICE_NAME", "RunningServer", "run_server"]
+__all__ = ["SERVICE_NAME", "DrainingHealthServicer", "RunningServer", "run_server"]
 
 logger = logging.getLogger(__name__)
 
@@ -51,11 +53,16 @@ class RunningServer:
     port: int
     address: str
     metrics_port: int  # 0 when metrics are off
-    registry: ModelRegistry
+    host: ModelHost
     metrics: Metrics
-    health: health.HealthServicer
+    health: DrainingHealthServicer
     servicer: RndfServicer
     grpc_server: grpc.Server
+
+    @property
+    def registry(self) -> ModelRegistry:
+        """The models served now (the model directory is rescanned while the server runs)."""
+        return self.servicer.models.registry
 
 
 def _grpc_options(config: ServerConfig) -> list[tuple[str, int]]:
@@ -85,6 +92,9 @@ def _credentials(config: ServerConfig) -> grpc.ServerCredentials | None:
     )
 
 
+_PORT_HINT = "; pick another with --address HOST:PORT (or RNDF_ADDRESS), e.g. --address 127.0.0.1:50052"
+
+
 def _bind(server: grpc.Server, config: ServerConfig) -> int:
     credentials = _credentials(config)
     try:
@@ -93,79 +103,67 @@ def _bind(server: grpc.Server, config: ServerConfig) -> int:
         else:
             port = server.add_secure_port(config.address, credentials)
     except RuntimeError as exc:
-        raise StartupError(f"cannot listen on {config.address}: {exc}") from exc
+        raise StartupError(f"cannot listen on {config.address}: {exc}{_PORT_HINT}") from exc
     if port == 0:
-        raise StartupError(f"cannot listen on {config.address}")
+        raise StartupError(f"cannot listen on {config.address} (is the port in use?){_PORT_HINT}")
     return port
 
 
-def _warm_up(model: ServedModel, evaluator: compute.Evaluator) -> None:
-    """One small forward and one Jacobian, so that the first request pays no lazy setup."""
-    q = torch.zeros(2, model.n_joints, device=model.device)
-    p = torch.full((2, 3), 0.5, device=model.device)
-    work = compute.DistanceWork(q, p, n_links=model.n_links, cloud=False, jacobian=True, point_gradient=True)
-    for kind in (compute.Kind(False, False), work.kind):
-        outputs = evaluator(kind, *work.inputs(0, 2))
-        if not bool(torch.isfinite(outputs.d).all()):
-            raise StartupError(f"model {model.id} gives non-finite distances at q = 0")
+class DrainingHealthServicer(health.HealthServicer):
+    """grpc.health.v1 whose status follows the server: SERVING once its models are warmed
+    up (and, unless allowed otherwise, while at least one is loaded); NOT_SERVING from the
+    first moment of a drain, on Check as on Watch; ``end_watches`` ends every open Watch
+    (status OK), so that no health stream holds the shutdown for its grace period."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        for name in ("", SERVICE_NAME):
+            self.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+
+    def serve(self, serving: bool) -> None:
+        statuses = health_pb2.HealthCheckResponse
+        status = statuses.SERVING if serving else statuses.NOT_SERVING
+        for name in ("", SERVICE_NAME):
+            self.set(name, status)  # ignored once the drain has begun
+
+    def end_watches(self) -> None:
+        with self._lock:
+            callbacks = [cb for group in self._send_response_callbacks.values() for cb in group]
+        for callback in callbacks:
+            callback(None)  # ends that Watch call with status OK
 
 
 @contextlib.contextmanager
 def run_server(config: ServerConfig) -> Iterator[RunningServer]:
     """Start a server for ``config``; stop it (draining for up to ``grace_s``) on exit.
 
+    The port is bound first (so that a port in use fails at once), with health NOT_SERVING
+    and compute calls UNAVAILABLE; then the models load and are probed; then health turns
+    SERVING.
+
     Raises:
         StartupError: no device, unreadable TLS files, port in use, no models with
-            require_models, duplicate model ids, a model that fails to warm up.
+            require_models, a configured default model that did not load.
     """
     started = time.monotonic()
     if config.torch_threads:
         torch.set_num_threads(config.torch_threads)
     device = resolve_device(config.device)
-    registry = ModelRegistry.load(
-        config.resolved_model_dir, device=device, default_id=config.resolved_default_model
-    )
-    if config.require_models and not registry:
-        raise StartupError(f"no model loaded from {config.resolved_model_dir} and require_models is set")
-
     tokens = config.tokens()
     metrics = Metrics()
-    evaluators, batchers = {}, {}
-    for model_id, model in registry.items():
-        metrics.model_loaded(model_id, model.version)
-        observer = metrics.observer(model_id)  # the model's metric series, for evaluator and batcher
-        evaluators[model_id] = compute.Evaluator(
-            model.network,
-            chunk_samples=config.chunk_samples,
-            jacobian_chunk_samples=config.jacobian_chunk_samples,
-            compute_path=config.compute_path,
-            workers=config.compute_workers,
-            domain=model.checkpoint.domain,
-            on_beyond_box=observer.beyond_box,
-        )
-        logger.info(
-            "model %s: %s compute path (kernel: %s), %d worker thread(s), chunks of %d "
-            "(derivatives %d) samples; %s",
-            model_id,
-            evaluators[model_id].compute_path,
-            evaluators[model_id].values_kernel,
-            evaluators[model_id].workers,
-            evaluators[model_id].chunk_samples,
-            evaluators[model_id].jacobian_chunk_samples,
-            _describe_box(model.checkpoint.domain),
-        )
-        batchers[model_id] = Batcher(
-            model_id,
-            evaluators[model_id],
-            max_batch_samples=config.max_batch_samples,
-            max_delay_s=config.max_delay_us * 1e-6,
-            max_queue_samples=config.max_queue_samples,
-            max_queue_requests=config.max_queue_requests,
-            observer=observer,
-            intra_op_threads=evaluators[model_id].caller_intra_op_threads,
-        ).start()
-    limits = Limits(config.max_request_samples, config.max_message_bytes, config.strict_joint_limits)
-    servicer = RndfServicer(registry, batchers, limits, metrics)
+    limits = Limits(
+        config.max_request_samples, config.max_message_bytes, config.strict_joint_limits, config.joint_domain
+    )
+    servicer = RndfServicer(ModelRegistry({}), {}, limits, metrics, max_streams=config.resolved_max_streams)
+    health_servicer = DrainingHealthServicer()
+    ready = threading.Event()
+
+    def on_swap(serving: ServingSet) -> None:
+        servicer.swap_models(serving)
+        if ready.is_set():
+            health_servicer.serve(bool(serving.registry) or config.allow_no_models)
+
+    host = ModelHost(config, device, metrics, on_swap)
 
     interceptors = []
     if tokens:
@@ -174,17 +172,21 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
             metrics.rejected(method.rsplit("/", 1)[-1], "UNAUTHENTICATED")
 
         interceptors.append(BearerTokenInterceptor(tokens, on_reject=rejected))
+        if config.tls_cert is None:
+            logger.warning(
+                "bearer tokens are checked, but over plaintext: anyone on the network path can read "
+                "them; give --tls-cert and --tls-key outside a trusted network"
+            )
     server = grpc.server(
         ThreadPoolExecutor(max_workers=config.grpc_threads, thread_name_prefix="rndf-grpc"),
         interceptors=interceptors,
         options=_grpc_options(config),
     )
     rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(servicer, server)
-    health_servicer = health.HealthServicer()
-    for name in ("", SERVICE_NAME):
-        health_servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
-    reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)
+    if config.reflection:
+        services = (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)
+        reflection.enable_server_reflection(services, server)
 
     metrics_port = 0
     try:
@@ -193,59 +195,59 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
         address = f"{config.host}:{port}"
         if config.metrics_port:
             try:
-                metrics_port = metrics.serve(
-                    config.metrics_host or config.host.strip("[]"), config.metrics_port
-                )
+                metrics_port = metrics.serve(config.metrics_host, config.metrics_port)
             except OSError as exc:
                 raise StartupError(f"cannot serve metrics on port {config.metrics_port}: {exc}") from exc
-        for model_id, model in registry.items():
-            _warm_up(model, evaluators[model_id])
+        serving = host.start()
+        if config.require_models and not serving.registry:
+            raise StartupError(f"no model loaded from {config.resolved_model_dir} and require_models is set")
         servicer.mark_ready()
-        for name in ("", SERVICE_NAME):
-            health_servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+        ready.set()
+        health_servicer.serve(bool(servicer.models.registry) or config.allow_no_models)
+        registry = servicer.models.registry
         logger.info(
-            "rndf-server listening on %s (%s, %d model%s: %s; default %s; metrics %s; auth %s) after %.2f s",
+            "rndf-server listening on %s (%s, %d model%s: %s; default %s; metrics %s; auth %s; "
+            "reflection %s) after %.2f s",
             address,
             "TLS" if config.tls_cert else "insecure",
             len(registry),
             "" if len(registry) == 1 else "s",
             ", ".join(registry) or "none",
             registry.default_id or "none",
-            f"port {metrics_port}" if metrics_port else "off",
+            f"{config.metrics_host}:{metrics_port}" if metrics_port else "off",
             f"{len(tokens)} bearer tokens" if tokens else "off",
+            "on" if config.reflection else "off",
             time.monotonic() - started,
         )
         logger.debug("settings: %s", config.public_dict())
         yield RunningServer(
-            config, port, address, metrics_port, registry, metrics, health_servicer, servicer, server
+            config, port, address, metrics_port, host, metrics, health_servicer, servicer, server
         )
     finally:
-        _shutdown(config, server, servicer, health_servicer, batchers, metrics)
+        _shutdown(config, server, servicer, health_servicer, host, metrics)
 
 
 def _shutdown(
     config: ServerConfig,
     server: grpc.Server,
     servicer: RndfServicer,
-    health_servicer: health.HealthServicer,
-    batchers: dict[str, Batcher],
+    health_servicer: DrainingHealthServicer,
+    host: ModelHost,
     metrics: Metrics,
 ) -> None:
+    """Drain: health NOT_SERVING while calls are still served (``drain_notice_s``, so that
+    balancers and probes see it), then end health watches, refuse new compute calls, let open
+    streams answer what they took in and end UNAVAILABLE, give in-flight calls ``grace_s``,
+    and drain the batchers."""
     started = time.monotonic()
-    logger.info("draining: health NOT_SERVING, up to %.1f s for in-flight calls", config.grace_s)
     health_servicer.enter_graceful_shutdown()
+    notice = config.drain_notice_s if servicer.ready else 0.0
+    logger.info("draining: health NOT_SERVING; %.1f s notice, then up to %.1f s for in-flight calls",
+                notice, config.grace_s)
+    time.sleep(notice)
+    health_servicer.end_watches()
     servicer.start_draining()
     server.stop(config.grace_s).wait()
-    for batcher in batchers.values():
-        if not batcher.stop(timeout=max(config.grace_s - (time.monotonic() - started), 0.1)):
-            logger.warning("batcher %s did not stop in time", batcher.name)
+    host.stop(timeout=max(config.grace_s - (time.monotonic() - started), 0.1))
     metrics.close()
     logger.info("stopped after draining for %.2f s", time.monotonic() - started)
-
-
-def _describe_box(domain) -> str:
-    """For the start-up log: what the server does with points beyond a model's trained box."""
-    if domain is None:
-        return "no trained box recorded: every point evaluated by the network"
-    box = " x ".join(f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(domain.lower, domain.upper, strict=True))
-    return f"points beyond the trained box {box} m answered by its bound (rndf.domain)"

@@ -12,7 +12,9 @@ Policy (per model):
    what is queued at that moment, so a lone request starts at once and the requests that
    arrive while a pass runs share the next one.
 3. Items whose deadline has passed, or whose future was cancelled, are dropped before any
-   compute (``DeadlineExceeded`` on the future).
+   compute (``DeadlineExceeded`` on the future); an item whose deadline passes, or whose
+   caller goes away (``is_active()`` false: the client cancelled), between the passes of a
+   large item is dropped there too, so abandoned work stops within one pass.
 4. Items of one ``kind`` (which derivatives they need) share passes: their sample ranges are
    concatenated into passes of at most ``max_batch_samples`` (a large item spans several
    passes, a pass may hold pieces of many items), each evaluated by one ``evaluate(kind,
@@ -43,7 +45,8 @@ from typing import Any, Protocol
 import torch
 from torch import Tensor
 
-from rndf_server.errors import DeadlineExceeded, QueueFull, ServiceError, Unavailable
+from rndf_server.errors import Cancelled, DeadlineExceeded, QueueFull, ServiceError, Unavailable
+from rndf_server.logs import log_every
 
 __all__ = ["BatchMismatch", "BatchObserver", "Batcher", "Work"]
 
@@ -93,9 +96,13 @@ class _Item:
     next_start: int = 0  # samples before this have been put in a pass
     accepted: int = 0  # samples whose outputs came back
     failed: bool = field(default=False)
+    is_active: Callable[[], bool] | None = None  # False once the caller has gone away
 
     def expired(self, now: float) -> bool:
         return self.deadline is not None and now >= self.deadline
+
+    def abandoned(self) -> bool:
+        return self.is_active is not None and not self.is_active()
 
 
 _Evaluate = Callable[[Hashable, Tensor, Tensor], Any]
@@ -151,13 +158,22 @@ class Batcher:
         self._thread.start()
         return self
 
-    def submit(self, work: Work, deadline: float | None = None, *, inline: bool = False) -> Future:
+    def submit(
+        self,
+        work: Work,
+        deadline: float | None = None,
+        *,
+        inline: bool = False,
+        is_active: Callable[[], bool] | None = None,
+    ) -> Future:
         """Queue ``work``; its future gets ``work.result()`` or a ServiceError.
 
         ``deadline`` is a time.monotonic() time. Raises QueueFull (queue at its bounds) or
         Unavailable (stopping) at once instead of queueing. ``inline``: compute it in this
         thread if the batcher is idle (greedy batching only); the future is then done on
-        return.
+        return. ``is_active``: called before each pass of the item; once it returns False
+        (the client cancelled or went away) the rest of the item is not computed and its
+        future fails with Cancelled.
         """
         future: Future = Future()
         if work.n_samples == 0:  # nothing to compute: answer without queueing
@@ -179,7 +195,7 @@ class Batcher:
                     f"{work.n_samples} more would pass the limit of {self.max_queue_samples}; "
                     "back off and retry"
                 )
-            item = _Item(work, future, deadline, time.monotonic())
+            item = _Item(work, future, deadline, time.monotonic(), is_active=is_active)
             run_here = inline and self.max_delay_s <= 0 and not self._busy and not self._queue
             if run_here:
                 self._busy = True
@@ -270,6 +286,9 @@ class Batcher:
         if not item.future.set_running_or_notify_cancel():
             return False  # cancelled by the client while queued
         self._observer.queued(now - item.queued_at)
+        if item.abandoned():
+            self._fail(item, Cancelled("the call was cancelled before compute"))
+            return False
         if item.expired(now):
             self._fail(
                 item,
@@ -307,6 +326,10 @@ class Batcher:
                 self._fail(item, DeadlineExceeded("deadline passed during compute"))
                 pending.popleft()
                 continue
+            if item.next_start > 0 and item.abandoned():  # cancelled between its passes
+                self._fail(item, Cancelled("the call was cancelled during compute"))
+                pending.popleft()
+                continue
             take = min(item.work.n_samples - item.next_start, room)
             segments.append((item, item.next_start, item.next_start + take))
             item.next_start += take
@@ -328,6 +351,12 @@ class Batcher:
             rows = {t.shape[0] for t in outputs if t is not None}
             if rows != {n}:
                 raise BatchMismatch(f"a pass of {n} samples returned outputs with {sorted(rows)} rows")
+        except ServiceError as exc:  # an answer refused on purpose (e.g. non-finite outputs)
+            log_every(logger, (self.name, type(exc).__name__), logging.ERROR,
+                      "batcher %s: a %d-sample pass failed: %s", self.name, n, exc.message)
+            for item, _, _ in segments:
+                self._fail(item, exc)
+            return
         except Exception as exc:
             logger.exception("batcher %s: a %d-sample pass failed", self.name, n)
             error = exc if isinstance(exc, ServiceError) else ServiceError("internal error while computing")

@@ -34,6 +34,11 @@ __all__ = [
 
 _PAIRED, _CLOUD = rndf_service_pb2.POINT_MODE_PAIRED, rndf_service_pb2.POINT_MODE_CLOUD
 _MESSAGE_OVERHEAD = 4096  # bytes kept for the response's non-tensor fields and framing
+# Largest |coordinate| of a point, metres. A robot's workspace is metres across: a point a
+# thousand kilometres away is a unit or frame mistake of the caller, and far beyond it the
+# float32 arithmetic of the trained box's bound (rndf.domain) overflows into inf and NaN.
+MAX_COORDINATE_M = 1e6
+JOINT_DOMAIN_POLICIES = ("refuse", "clamp")
 
 
 @dataclass(frozen=True)
@@ -43,18 +48,29 @@ class Limits:
     max_request_samples: int = 2**20  # B (paired) or B * N (cloud, collision)
     max_message_bytes: int = 64 * 2**20  # a response must fit in one message
     strict_joint_limits: bool = False  # check q against the limits whatever the request says
+    # q beyond the trained joint domain (limits + training margin) when not strict:
+    # "refuse" (INVALID_ARGUMENT naming the joint) or "clamp" (into the domain, q_clamped set)
+    joint_domain: str = "refuse"
+
+    def __post_init__(self) -> None:
+        if self.joint_domain not in JOINT_DOMAIN_POLICIES:
+            raise ValueError(
+                f"joint_domain must be one of {JOINT_DOMAIN_POLICIES}, got {self.joint_domain!r}"
+            )
 
 
 @dataclass(frozen=True)
 class DistanceQuery:
     model: ServedModel
     work: DistanceWork
+    q_clamped: bool = False  # some configuration was clamped into the trained joint domain
 
 
 @dataclass(frozen=True)
 class CollisionQuery:
     model: ServedModel
     work: CollisionWork
+    q_clamped: bool = False
 
 
 # ---------------------------------------------------------------------------------------
@@ -88,17 +104,61 @@ def _check_finite(array: np.ndarray, name: str) -> None:
     )
 
 
-def _check_limits(q: np.ndarray, model: ServedModel, name: str) -> None:
-    """Reject any q[b, j] outside [lower_j, upper_j] (float32 rounding of the limits allowed)."""
-    tol = 1e-6
-    outside = (q < model.lower - tol) | (q > model.upper + tol)  # (B, m)
-    if outside.any():
-        b, j = (int(i) for i in np.argwhere(outside)[0])
+def _check_coordinates(points: np.ndarray, name: str) -> None:
+    """Reject points with a coordinate beyond +-MAX_COORDINATE_M (finite already)."""
+    far = np.abs(points) > MAX_COORDINATE_M
+    if far.any():
+        where = [int(i) for i in np.argwhere(far)[0]]
         raise InvalidArgument(
-            f"{name}: element [{b}, {j}] = {float(q[b, j]):.6g} is outside the limits "
-            f"[{model.lower[j]:.6g}, {model.upper[j]:.6g}] of joint {model.robot.joint_names[j]!r} "
-            f"(strict_joint_limits; {int(outside.sum())} values outside in all)"
+            f"{name}: element {where} is {float(points[tuple(where)]):.6g} m; every coordinate must be "
+            f"within +-{MAX_COORDINATE_M:.0e} m of the robot's base (metres, base frame; "
+            f"{int(far.sum())} of {points.size} are not)"
         )
+
+
+def _outside(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """(B, m) bool: q[b, j] outside [lower_j, upper_j] (float32 rounding of the bounds allowed)."""
+    tol = 1e-6
+    return (q < lower - tol) | (q > upper + tol)
+
+
+def _refuse_outside(
+    q: np.ndarray, outside: np.ndarray, lower: np.ndarray, upper: np.ndarray, model: ServedModel,
+    name: str, range_name: str, why: str,
+) -> None:
+    b, j = (int(i) for i in np.argwhere(outside)[0])
+    raise InvalidArgument(
+        f"{name}: element [{b}, {j}] = {float(q[b, j]):.6g} is outside the {range_name} "
+        f"[{lower[j]:.6g}, {upper[j]:.6g}] of joint {model.robot.joint_names[j]!r} "
+        f"({why}; {int(outside.sum())} values outside in all)"
+    )
+
+
+def _check_joints(q: np.ndarray, model: ServedModel, name: str, strict: bool, limits: Limits) -> bool:
+    """Apply the joint policy to q (B, m) in place; True when some value was clamped.
+
+    strict: refuse anything outside the joint limits. Otherwise refuse (or clamp, by
+    ``limits.joint_domain``) what lies beyond the trained domain, the limits widened by the
+    training margin, where the network's output has no bound.
+    """
+    if strict:
+        outside = _outside(q, model.lower, model.upper)
+        if outside.any():
+            lower, upper = model.lower, model.upper
+            _refuse_outside(q, outside, lower, upper, model, name, "limits", "strict_joint_limits")
+        return False
+    lower, upper = model.trained_lower, model.trained_upper
+    outside = _outside(q, lower, upper)
+    if not outside.any():
+        return False
+    if limits.joint_domain == "refuse":
+        _refuse_outside(
+            q, outside, lower, upper, model, name, "trained range",
+            "the joint limits widened by the training margin; beyond it the model extrapolates "
+            "without bound. Radians for revolute joints",
+        )
+    np.clip(q, lower.astype(np.float32), upper.astype(np.float32), out=q)
+    return True
 
 
 def _check_samples(samples: int, what: str, limits: Limits) -> None:
@@ -164,8 +224,9 @@ def decode_distance(
     _check_response_bytes(n_bytes, limits, "ask for fewer configurations or points, or min_over_links")
     _check_finite(q, prefix + "q")
     _check_finite(points, prefix + "points")
-    if request.strict_joint_limits or limits.strict_joint_limits:
-        _check_limits(q, model, prefix + "q")
+    _check_coordinates(points, prefix + "points")
+    strict = request.strict_joint_limits or limits.strict_joint_limits
+    clamped = _check_joints(q, model, prefix + "q", strict, limits)
     work = DistanceWork(
         _tensor_to(q, model),
         _tensor_to(points, model),
@@ -175,7 +236,7 @@ def decode_distance(
         point_gradient=request.return_point_gradient,
         min_over_links=request.min_over_links,
     )
-    return DistanceQuery(model, work)
+    return DistanceQuery(model, work, clamped)
 
 
 def decode_collision(
@@ -195,8 +256,9 @@ def decode_collision(
     _check_samples(n_configs * n_points, f"B x N = {n_configs} x {n_points}", limits)
     _check_finite(q, prefix + "q")
     _check_finite(obstacles, prefix + "obstacle_points")
-    if request.strict_joint_limits or limits.strict_joint_limits:
-        _check_limits(q, model, prefix + "q")
+    _check_coordinates(obstacles, prefix + "obstacle_points")
+    strict = request.strict_joint_limits or limits.strict_joint_limits
+    clamped = _check_joints(q, model, prefix + "q", strict, limits)
     work = CollisionWork(
         _tensor_to(q, model),
         _tensor_to(obstacles, model),
@@ -204,7 +266,7 @@ def decode_collision(
         n_links=model.n_links,
         link_collided=request.return_link_collided,
     )
-    return CollisionQuery(model, work)
+    return CollisionQuery(model, work, clamped)
 
 
 # ---------------------------------------------------------------------------------------
@@ -214,7 +276,10 @@ def decode_collision(
 def encode_distance(query: DistanceQuery, result: DistanceResult) -> rndf_service_pb2.DistanceResponse:
     """Shapes as in DistanceResult: distance (*P, L) | (*P), closest_link int32 (*P), ..."""
     response = rndf_service_pb2.DistanceResponse(
-        model_id=query.model.id, model_version=query.model.version, distance=encode(result.distance)
+        model_id=query.model.id,
+        model_version=query.model.version,
+        distance=encode(result.distance),
+        q_clamped=query.q_clamped,
     )
     if result.closest_link is not None:
         response.closest_link.CopyFrom(encode(result.closest_link, dtype=tensor_pb2.DATA_TYPE_INT32))
@@ -237,6 +302,7 @@ def encode_collision(
         min_distance=encode(result.min_distance),
         closest_link=encode(result.closest_link, dtype=tensor_pb2.DATA_TYPE_INT32),
         closest_point=encode(result.closest_point, dtype=tensor_pb2.DATA_TYPE_INT32),
+        q_clamped=query.q_clamped,
     )
     if result.link_collided is not None:
         response.link_collided.CopyFrom(encode(result.link_collided))
@@ -290,6 +356,8 @@ def model_message(model: ServedModel) -> model_pb2.Model:
         joint = model_pb2.Joint(name=name, type=_JOINT_TYPES.get(kind, model_pb2.JOINT_TYPE_UNSPECIFIED))
         if model.has_limits(j):
             joint.lower, joint.upper = float(model.lower[j]), float(model.upper[j])
+            joint.trained_lower = float(model.trained_lower[j])
+            joint.trained_upper = float(model.trained_upper[j])
         joints.append(joint)
     message = model_pb2.Model(
         id=model.id,

@@ -30,6 +30,7 @@ from torch import Tensor
 from rndf.domain import Domain
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
 from rndf.networks import DistanceNetwork
+from rndf_server.errors import NonFiniteOutput
 
 __all__ = [
     "COMPUTE_PATHS",
@@ -86,11 +87,14 @@ class Evaluator:
     (one forward, L reverse passes).
     Chunk sizes: rows per network call for values (``chunk_samples``) and for derivatives
     (``jacobian_chunk_samples``); 0 picks the defaults for the path and the device
-    (``rndf.fast.default_fast_chunks`` for the fast path, ``default_chunks`` for eager).
+    (``rndf.fast``'s defaults for each path).
     ``domain`` (the checkpoint's, ``rndf.domain``): points outside the box the model was
     trained in get the bound computed from the network at their projection on the box,
     not the network's extrapolation; None (a checkpoint without one) evaluates every point.
     ``on_beyond_box(n)`` is told how many samples of a pass were beyond it (metrics).
+    Every pass's outputs are checked: a non-finite value anywhere (a corrupt or diverged
+    model) fails the whole pass with ``NonFiniteOutput`` (INTERNAL) instead of an answer, so
+    that a NaN can never read as "free"; ``on_nonfinite(n)`` is told how many samples had one.
     """
 
     def __init__(
@@ -103,12 +107,14 @@ class Evaluator:
         workers: int = 0,
         domain: Domain | None = None,
         on_beyond_box: Callable[[int], None] | None = None,
+        on_nonfinite: Callable[[int], None] | None = None,
     ) -> None:
         if compute_path not in COMPUTE_PATHS:
             raise ValueError(f"compute_path must be one of {COMPUTE_PATHS}, got {compute_path!r}")
         self.network = network
         self.domain = domain
         self.on_beyond_box = on_beyond_box
+        self.on_nonfinite = on_nonfinite
         self.device = next(network.parameters()).device
         chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
         if compute_path == "fast":
@@ -129,6 +135,18 @@ class Evaluator:
         self.caller_intra_op_threads = 1 if own_threads else torch.get_num_threads()
 
     def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
+        outputs = self._bounded_outputs(kind, q, p)
+        if not _all_finite(outputs):
+            bad = _nonfinite_samples(outputs)
+            if self.on_nonfinite is not None:
+                self.on_nonfinite(bad)
+            raise NonFiniteOutput(
+                f"the model computed non-finite values for {bad} of {q.shape[0]} samples; "
+                "refusing to answer (the server's log names the model)"
+            )
+        return outputs
+
+    def _bounded_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
         if self.domain is not None:
             c, outside = self.domain.project(p)  # (K, 3), (K,)
             if bool(outside.any()):
@@ -143,10 +161,21 @@ class Evaluator:
         return Outputs(*self.impl.distance_and_jacobian(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
 
 
-def default_chunks(device: torch.device) -> tuple[int, int]:
-    """(values, Jacobian) samples per call of the *eager* network: small on CPU, where they
-    stay in cache (FACTS.md 6: 4096-sample chunks beat one 100k call), large on CUDA."""
-    return (8192, 2048) if device.type == "cpu" else (1 << 20, 16384)
+def _all_finite(outputs: Outputs) -> bool:
+    """Whether every output value is finite: one reduction (and one device sync) per pass.
+    A sum is non-finite iff some term is (NaN, +-inf) or the finite terms overflow, which
+    needs values near 1e38 m: refused too, rightly."""
+    total = sum(t.sum(dtype=torch.float32) for t in outputs if t is not None)
+    return bool(torch.isfinite(total))
+
+
+def _nonfinite_samples(outputs: Outputs) -> int:
+    """How many rows (samples) hold a non-finite value in any output (the failure path only)."""
+    bad = torch.zeros(outputs.d.shape[0], dtype=torch.bool, device=outputs.d.device)
+    for t in outputs:
+        if t is not None:
+            bad |= ~torch.isfinite(t).reshape(t.shape[0], -1).all(dim=1)
+    return int(bad.sum())
 
 
 def grid_inputs(q: Tensor, points: Tensor, start: int, stop: int) -> tuple[Tensor, Tensor]:

@@ -121,11 +121,41 @@ class ServerConfig:
     strict_joint_limits: bool = _opt(
         False, "reject every q outside the joint limits, whatever the request's strict_joint_limits says"
     )
+    joint_domain: str = _opt(
+        "refuse",
+        "refuse | clamp: what happens to a q beyond the range the model was trained on (its joint "
+        "limits widened by the training margin), where the network extrapolates without bound. "
+        "refuse: INVALID_ARGUMENT naming the joint, its value and the range; clamp: clamp q into "
+        "the range and set the response's q_clamped",
+    )
+    max_streams: int = _opt(
+        0,
+        "open StreamDistance calls at most; one more is refused with RESOURCE_EXHAUSTED, so "
+        "that streams never hold the threads that unary calls and health checks need; "
+        "0 = grpc_threads / 2",
+    )
     # --- lifecycle
     grace_s: float = _opt(
         10.0,
         "on SIGTERM, how long in-flight requests get to finish "
         "(keep it under Kubernetes' terminationGracePeriodSeconds, 30 s)",
+    )
+    drain_notice_s: float = _opt(
+        1.0,
+        "on SIGTERM, how long health answers NOT_SERVING while calls are still served, so that "
+        "load balancers and readiness probes take the replica out before it stops accepting "
+        "calls (set it to the probe period)",
+    )
+    model_poll_s: float = _opt(
+        2.0,
+        "how often the model directory is rescanned: a new or changed checkpoint is loaded and "
+        "swapped in (the old version serves until the new one has loaded and passed its checks), "
+        "a removed one is unloaded once its queued requests are answered; 0 = never",
+    )
+    allow_no_models: bool = _opt(
+        False,
+        "report SERVING even when no model is loaded (by default health stays NOT_SERVING "
+        "until a model loads)",
     )
     # --- observability
     metrics_port: int = _opt(
@@ -134,7 +164,12 @@ class ServerConfig:
         "Prometheus' own port, and several servers per machine would "
         "collide on any fixed default",
     )
-    metrics_host: str = _opt("", "metrics bind address; default: the host of --address")
+    metrics_host: str = _opt(
+        "127.0.0.1",
+        "metrics bind address; loopback by default, since /metrics is plain HTTP without auth "
+        "(0.0.0.0 exposes it to the network, e.g. for a Prometheus in the same pod network)",
+    )
+    reflection: bool = _opt(True, "serve gRPC server reflection (for grpcurl and other generic clients)")
     log_format: str = _opt("text", "text | json (one JSON object per line)")
     log_level: str = _opt("INFO", "DEBUG | INFO | WARNING | ERROR")
     # --- security
@@ -175,6 +210,9 @@ class ServerConfig:
             "jacobian_chunk_samples",
             "grace_s",
             "max_connection_age_s",
+            "max_streams",
+            "drain_notice_s",
+            "model_poll_s",
         ):
             if getattr(self, name) < 0:
                 raise StartupError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -182,6 +220,13 @@ class ServerConfig:
             raise StartupError(f"metrics_port must be in [0, 65535], got {self.metrics_port}")
         if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device):
             raise StartupError(f"device must be auto, cpu, cuda or cuda:N, got {self.device!r}")
+        if self.max_streams and self.max_streams > self.grpc_threads - 4:
+            raise StartupError(
+                f"max_streams ({self.max_streams}) must leave at least 4 of the grpc_threads "
+                f"({self.grpc_threads}) to unary calls and health checks"
+            )
+        if self.joint_domain not in ("refuse", "clamp"):
+            raise StartupError(f"joint_domain must be refuse or clamp, got {self.joint_domain!r}")
         if self.compute_path not in ("fast", "eager"):
             raise StartupError(f"compute_path must be fast or eager, got {self.compute_path!r}")
         if self.log_format not in ("text", "json"):
@@ -199,6 +244,11 @@ class ServerConfig:
     def host(self) -> str:
         """The host part of ``address`` (brackets of an IPv6 literal kept)."""
         return self.address.rsplit(":", 1)[0]
+
+    @property
+    def resolved_max_streams(self) -> int:
+        """``max_streams``, or half the gRPC threads (at least 1) for 0."""
+        return self.max_streams or max(self.grpc_threads // 2, 1)
 
     @property
     def resolved_model_dir(self) -> Path:

@@ -12,6 +12,7 @@ __all__ = [
     "Cancelled",
     "DeadlineExceeded",
     "InvalidArgument",
+    "NonFiniteOutput",
     "NotFound",
     "QueueFull",
     "ResourceExhausted",
@@ -57,6 +58,12 @@ class DeadlineExceeded(ServiceError):
     """The request's deadline passed before its result was ready."""
 
     code = "DEADLINE_EXCEEDED"
+
+
+class NonFiniteOutput(ServiceError):
+    """A model computed NaN or inf: answered INTERNAL, never passed on as a distance."""
+
+    code = "INTERNAL"
 
 
 class Cancelled(ServiceError):

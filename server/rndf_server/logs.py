@@ -9,9 +9,11 @@ import datetime as dt
 import json
 import logging
 import sys
-from collections.abc import Callable
+import threading
+import time
+from collections.abc import Callable, Hashable
 
-__all__ = ["JsonFormatter", "setup_logging"]
+__all__ = ["JsonFormatter", "log_every", "setup_logging"]
 
 _TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
 # LogRecord attributes that are not user extras
@@ -60,3 +62,28 @@ def setup_logging(log_format: str = "text", level: str = "INFO") -> Callable[[],
         root.setLevel(previous_level)
 
     return undo
+
+
+_LOG_INTERVAL_S = 10.0
+_last_logged: dict[Hashable, tuple[float, int]] = {}  # key -> (time logged, times suppressed since)
+_last_logged_lock = threading.Lock()
+
+
+def log_every(
+    logger: logging.Logger, key: Hashable, level: int, message: str, *args: object,
+    interval_s: float = _LOG_INTERVAL_S,
+) -> None:
+    """Log ``message % args`` as one line, at most once per ``interval_s`` per ``key`` (a
+    cause: e.g. the error kind and the method), saying how many were left out meanwhile,
+    so that a flood of bad requests cannot flood the log."""
+    now = time.monotonic()
+    with _last_logged_lock:
+        last, suppressed = _last_logged.get(key, (-float("inf"), 0))
+        if now - last < interval_s:
+            _last_logged[key] = (last, suppressed + 1)
+            return
+        _last_logged[key] = (now, 0)
+    if suppressed:
+        message += " (%d more like it in the last %.0f s not logged)"
+        args = (*args, suppressed, now - last)
+    logger.log(level, message, *args)

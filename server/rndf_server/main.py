@@ -1,4 +1,4 @@
-"""``rndf-server``: serve until SIGTERM or SIGINT, then drain and exit 0.
+"""``rndf-server``: serve until SIGTERM, SIGINT or SIGHUP, then drain and exit 0.
 
     rndf-server --model-dir models/ --address 0.0.0.0:50051 --metrics-port 9464
 
@@ -24,17 +24,27 @@ __all__ = ["main"]
 logger = logging.getLogger(__name__)
 
 
-def _install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
-    """SIGTERM and SIGINT set ``stop``; returns a function restoring the old handlers.
-    Signals can only be handled on the main thread; elsewhere nothing is installed."""
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+_POLL_S = 0.1  # how often the main thread looks for a received signal
+
+
+def _install_signal_handlers(received: list[int]) -> Callable[[], None]:
+    """SIGTERM, SIGINT and SIGHUP append their number to ``received``; returns a function
+    restoring the old handlers. Signals can only be handled on the main thread; elsewhere
+    nothing is installed.
+
+    The handler does nothing else: it runs on the main thread between two bytecodes,
+    possibly while that thread holds a lock (an Event's, a logging handler's), so taking
+    any lock there can deadlock (it did: ``stop.set()`` waited on the lock of the
+    ``stop.wait`` it had interrupted). ``list.append`` takes no lock.
+    """
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
 
     def handle(signum: int, _frame: object) -> None:
-        logger.info("received %s: stopping", signal.Signals(signum).name)
-        stop.set()
+        received.append(signum)
 
-    previous = {sig: signal.signal(sig, handle) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous = {sig: signal.signal(sig, handle) for sig in _STOP_SIGNALS}
 
     def restore() -> None:
         for sig, handler in previous.items():
@@ -44,7 +54,8 @@ def _install_signal_handlers(stop: threading.Event) -> Callable[[], None]:
 
 
 def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = None) -> int:
-    """Run the server until a signal (or ``stop``, for tests and embedding) arrives."""
+    """Run the server until SIGTERM, SIGINT or SIGHUP (or ``stop``, for tests and
+    embedding) arrives, then drain and return 0."""
     try:
         config = config_from_args(argv)
     except StartupError as exc:
@@ -52,11 +63,14 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
         return 2
     undo_logging = setup_logging(config.log_format, config.log_level)
     stop = stop or threading.Event()
-    restore_signals = _install_signal_handlers(stop)
+    received: list[int] = []
+    restore_signals = _install_signal_handlers(received)
     try:
         with run_server(config):
-            while not stop.wait(0.5):  # a timed wait, so that signal handlers run promptly
+            while not received and not stop.wait(_POLL_S):
                 pass
+            if received:
+                logger.info("received %s: draining, then stopping", signal.Signals(received[0]).name)
     except StartupError as exc:
         logger.error("cannot start: %s", exc)
         return 1

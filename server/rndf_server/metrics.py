@@ -8,6 +8,8 @@ tests can run several servers in one process).
     rndf_samples_total{model}           samples computed
     rndf_beyond_box_samples_total{model} samples whose point lay beyond the model's trained
                                         box, answered by rndf.domain's bound
+    rndf_nonfinite_samples_total{model} samples whose outputs were NaN or inf: their pass
+                                        was refused (INTERNAL), never answered
     rndf_queue_samples{model}           samples waiting now (gauge)
     rndf_model_info{model,version}      1 per loaded model
 """
@@ -19,6 +21,8 @@ import threading
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+from rndf_server.logs import log_every
 
 __all__ = ["Metrics"]
 
@@ -64,6 +68,12 @@ class Metrics:
             ["model"],
             registry=r,
         )
+        self.nonfinite_samples = Counter(
+            "rndf_nonfinite_samples_total",
+            "Samples whose outputs were NaN or infinite; their pass was refused with INTERNAL",
+            ["model"],
+            registry=r,
+        )
         self.queue_samples = Gauge(
             "rndf_queue_samples", "Samples waiting in the batch queue", ["model"], registry=r
         )
@@ -92,6 +102,12 @@ class Metrics:
     def model_loaded(self, model: str, version: str) -> None:
         self.model_info.labels(model, version).set(1)
 
+    def model_unloaded(self, model: str, version: str) -> None:
+        try:
+            self.model_info.remove(model, version)
+        except KeyError:  # never set
+            pass
+
     def observer(self, model: str) -> _ModelObserver:
         """Batcher hooks (batcher.BatchObserver) for ``model``."""
         return _ModelObserver(self, model)
@@ -118,6 +134,8 @@ class _ModelObserver:
         self._samples = metrics.samples.labels(model)
         self._beyond_box = metrics.beyond_box_samples.labels(model)
         self._depth = metrics.queue_samples.labels(model)
+        self._nonfinite = metrics.nonfinite_samples.labels(model)
+        self._model = model
 
     def queued(self, seconds: float) -> None:
         self._queue_seconds.observe(seconds)
@@ -128,6 +146,15 @@ class _ModelObserver:
 
     def depth(self, samples: int) -> None:
         self._depth.set(samples)
+
+    def nonfinite(self, samples: int) -> None:
+        """``samples`` of a pass had a NaN or infinite output: the pass was refused."""
+        self._nonfinite.inc(samples)
+        log_every(
+            logger, ("nonfinite", self._model), logging.ERROR,
+            "model %s computed non-finite values for %d samples: the pass was refused (INTERNAL); "
+            "the checkpoint may be corrupt", self._model, samples,
+        )
 
     def beyond_box(self, samples: int) -> None:
         """``samples`` of a pass had their point beyond the model's trained box."""

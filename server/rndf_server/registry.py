@@ -1,8 +1,7 @@
-"""The models a server holds: every ``*.safetensors`` checkpoint of one directory.
-
-A checkpoint that fails to load is logged with its error and skipped, so one bad file
-does not take the others down; two files claiming one model id stop the start, since
-either choice could serve the wrong model. Pure: knows nothing of gRPC.
+"""The models a server holds, by id: ``ServedModel`` (one checked checkpoint, ready to
+evaluate) and ``ModelRegistry`` (an immutable id -> model mapping with the default id).
+Loading a directory, and reloading it, is ``hosting.ModelHost``'s job. Pure: knows
+nothing of gRPC.
 """
 
 from __future__ import annotations
@@ -12,13 +11,12 @@ import math
 import xml.etree.ElementTree as ET
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
+from rndf.checkpoint import Checkpoint, RobotInfo
 from rndf.networks import DistanceNetwork
 from rndf_server.errors import NotFound, StartupError
 
@@ -53,6 +51,16 @@ def _joint_types(robot: RobotInfo) -> tuple[str, ...]:
     return tuple(t if (t := types.get(name, "")) in JOINT_TYPES else "" for name in robot.joint_names)
 
 
+def _limit_expansion(checkpoint: Checkpoint) -> float:
+    """The training sampler's joint-limit widening (a fraction of each range), 0 if unrecorded."""
+    sampler = checkpoint.dataset.get("sampler")
+    value = sampler.get("limit_expansion", 0.0) if isinstance(sampler, dict) else 0.0
+    if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
+        logger.warning("model %s: dataset limit_expansion %r ignored", checkpoint.model_id, value)
+        return 0.0
+    return float(value)
+
+
 @dataclass(frozen=True, eq=False)
 class ServedModel:
     """One loaded checkpoint, ready to evaluate.
@@ -64,6 +72,11 @@ class ServedModel:
         joint_types: (m,) "revolute" | "continuous" | "prismatic" | "" (unknown).
         lower, upper: (m,) float64 limits to check strictly; -inf/+inf where the joint has
             none (continuous joints, non-finite limits).
+        trained_lower, trained_upper: (m,) float64, the joint domain the model was trained
+            on: the limits widened by the sampler's ``limit_expansion`` (a fraction of each
+            range, split over both ends) recorded in the checkpoint's dataset record; the
+            limits themselves when none is recorded. Beyond it the network extrapolates
+            without bound, so the server refuses (or clamps) such configurations.
     """
 
     id: str
@@ -75,6 +88,8 @@ class ServedModel:
     checkpoint: Checkpoint = field(repr=False)
     lower: np.ndarray = field(repr=False)
     upper: np.ndarray = field(repr=False)
+    trained_lower: np.ndarray = field(repr=False)
+    trained_upper: np.ndarray = field(repr=False)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: Checkpoint, device: torch.device) -> ServedModel:
@@ -84,6 +99,8 @@ class ServedModel:
         unlimited = np.array([t == "continuous" for t in joint_types], dtype=bool)
         lower = np.where(unlimited | ~np.isfinite(limits[:, 0]), -np.inf, limits[:, 0])
         upper = np.where(unlimited | ~np.isfinite(limits[:, 1]), np.inf, limits[:, 1])
+        pad = 0.5 * _limit_expansion(checkpoint) * (upper - lower)  # inf - inf = nan where unlimited
+        pad = np.where(np.isfinite(pad), pad, 0.0)
         return cls(
             id=checkpoint.model_id,
             version=checkpoint.model_version,
@@ -94,6 +111,8 @@ class ServedModel:
             checkpoint=checkpoint,
             lower=lower,
             upper=upper,
+            trained_lower=lower - pad,
+            trained_upper=upper + pad,
         )
 
     @property
@@ -119,9 +138,11 @@ class ServedModel:
 class ModelRegistry(Mapping[str, ServedModel]):
     """Loaded models by id (iterates in id order), and the default model's id."""
 
-    def __init__(self, models: Mapping[str, ServedModel], default_id: str = "") -> None:
+    def __init__(
+        self, models: Mapping[str, ServedModel], default_id: str = "", *, require_default: bool = True
+    ) -> None:
         self._models = dict(sorted(models.items()))
-        if default_id and default_id not in self._models:
+        if require_default and default_id and default_id not in self._models:
             raise StartupError(
                 f"default model {default_id!r} is not loaded; loaded: {sorted(self._models) or 'none'}"
             )
@@ -144,44 +165,12 @@ class ModelRegistry(Mapping[str, ServedModel]):
         try:
             return self._models[key]
         except KeyError:
+            if not model_id:
+                raise NotFound(
+                    f"model_id: empty, and the default model {self.default_id!r} is not loaded now; "
+                    f"loaded: {', '.join(self._models)}"
+                ) from None
+            shown = model_id if len(model_id) <= 80 else model_id[:60] + f"... ({len(model_id)} characters)"
             raise NotFound(
-                f"model_id: unknown model {model_id!r}; loaded: {', '.join(self._models)}"
+                f"model_id: unknown model {shown!r}; loaded: {', '.join(self._models)}"
             ) from None
-
-    @classmethod
-    def load(cls, directory: Path, *, device: torch.device, default_id: str = "") -> ModelRegistry:
-        """Load every ``directory/*.safetensors``, skipping (and logging) the bad ones."""
-        models: dict[str, ServedModel] = {}
-        if not directory.is_dir():
-            logger.warning("model directory %s does not exist: serving no models", directory)
-            return cls(models, default_id)
-        paths = sorted(directory.glob("*.safetensors"))
-        for path in paths:
-            try:
-                checkpoint = load_checkpoint(path, device=device, dtype=torch.float32)
-            except CheckpointError as exc:
-                logger.error("skipping checkpoint %s: %s", path, exc)
-                continue
-            model = ServedModel.from_checkpoint(checkpoint, device)
-            if model.id in models:
-                other = models[model.id].checkpoint.path
-                raise StartupError(f"model id {model.id!r} is claimed by both {other} and {path}")
-            models[model.id] = model
-            logger.info(
-                "loaded model %s version %s (%s, %d joints, %d links) from %s on %s",
-                model.id,
-                model.version,
-                model.architecture,
-                model.n_joints,
-                model.n_links,
-                path,
-                device,
-            )
-        if not models:
-            logger.warning(
-                "no model loaded from %s (%d checkpoint files): serving no models; ListModels "
-                "is empty and every Distance call answers NOT_FOUND",
-                directory,
-                len(paths),
-            )
-        return cls(models, default_id)

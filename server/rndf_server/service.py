@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from concurrent.futures import CancelledError, Future
 from concurrent.futures import TimeoutError as FutureTimeout  # not the builtin before 3.11
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import grpc
@@ -26,19 +27,37 @@ from rndf_server.errors import (
     Cancelled,
     DeadlineExceeded,
     InvalidArgument,
+    ResourceExhausted,
     ServiceError,
     Unavailable,
 )
 from rndf_server.metrics import Metrics
 from rndf_server.registry import ModelRegistry
 
-__all__ = ["RndfServicer"]
+__all__ = ["RndfServicer", "ServingSet"]
 
 logger = logging.getLogger(__name__)
 
 T = TypeVar("T")
 _NO_DEADLINE_S = 1e7  # grpc reports a far-future deadline for calls without one
 _STREAM_POLL_S = 0.2  # how often an idle stream looks at the draining flag
+# Longest status message: messages may echo the client's input (a model id), and gRPC sends
+# them in trailing metadata, whose size is limited (8 KiB by default).
+_MAX_MESSAGE_CHARS = 1000
+
+
+def _truncated(message: str) -> str:
+    if len(message) <= _MAX_MESSAGE_CHARS:
+        return message
+    return message[: _MAX_MESSAGE_CHARS - 40] + f"... ({len(message)} characters in all)"
+
+
+@dataclass(frozen=True)
+class ServingSet:
+    """The models served at one moment and their batchers (one per model id)."""
+
+    registry: ModelRegistry
+    batchers: Mapping[str, Batcher]
 
 
 def _time_remaining(context: grpc.ServicerContext) -> float | None:
@@ -50,17 +69,49 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
     """Serves ``registry``'s models through one ``Batcher`` per model id."""
 
     def __init__(
-        self, registry: ModelRegistry, batchers: Mapping[str, Batcher], limits: codec.Limits, metrics: Metrics
+        self,
+        registry: ModelRegistry,
+        batchers: Mapping[str, Batcher],
+        limits: codec.Limits,
+        metrics: Metrics,
+        *,
+        max_streams: int = 32,
     ) -> None:
-        self._registry = registry
-        self._batchers = batchers
+        self._models = ServingSet(registry, batchers)
         self._limits = limits
         self._metrics = metrics
         self._ready = threading.Event()  # models warmed up
         self._draining = threading.Event()
+        self._max_streams = max_streams
+        self._streams = 0  # StreamDistance calls open now
+        self._streams_lock = threading.Lock()
+
+    @property
+    def models(self) -> ServingSet:
+        """The models served now (replaced as a whole when the model directory changes)."""
+        return self._models
+
+    def swap_models(self, models: ServingSet) -> ServingSet:
+        """Serve ``models`` from now on; returns the set it replaces. Calls that took the old
+        set keep it to their end (an attribute swap is atomic)."""
+        old, self._models = self._models, models
+        return old
+
+    @property
+    def open_streams(self) -> int:
+        return self._streams
+
+    # the registry of the models served now: decoding and ListModels read it
+    @property
+    def _registry(self) -> ModelRegistry:
+        return self._models.registry
 
     def mark_ready(self) -> None:
         self._ready.set()
+
+    @property
+    def ready(self) -> bool:
+        return self._ready.is_set()
 
     def start_draining(self) -> None:
         """New compute calls get UNAVAILABLE; open streams finish their queries and end."""
@@ -80,7 +131,7 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
             return fn()
         except ServiceError as exc:
             code = exc.code
-            context.abort(grpc.StatusCode[exc.code], exc.message)
+            context.abort(grpc.StatusCode[exc.code], _truncated(exc.message))
         except Exception:
             code = "INTERNAL"
             logger.exception("%s failed", method)
@@ -90,18 +141,25 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
         raise AssertionError("unreachable: context.abort raises")
 
     def _submit(
-        self, model_id: str, work: Any, context: grpc.ServicerContext, *, inline: bool = False
+        self,
+        models: ServingSet,
+        model_id: str,
+        work: Any,
+        context: grpc.ServicerContext,
+        *,
+        inline: bool = False,
     ) -> tuple[Future, float | None]:
         remaining = _time_remaining(context)
         if remaining is not None and remaining <= 0:
             raise DeadlineExceeded("the call's deadline passed before compute started")
         deadline = None if remaining is None else time.monotonic() + remaining
-        return self._batchers[model_id].submit(work, deadline, inline=inline), remaining
+        batcher = models.batchers[model_id]
+        return batcher.submit(work, deadline, inline=inline, is_active=context.is_active), remaining
 
-    def _compute(self, model_id: str, work: Any, context: grpc.ServicerContext) -> Any:
+    def _compute(self, models: ServingSet, model_id: str, work: Any, context: grpc.ServicerContext) -> Any:
         # a unary call's thread would only wait: it computes the pass itself when the
         # model's batcher is idle (a stream's reader must go on reading instead)
-        future, remaining = self._submit(model_id, work, context, inline=True)
+        future, remaining = self._submit(models, model_id, work, context, inline=True)
         if not future.done():  # computed inline, it is
             context.add_callback(future.cancel)  # the client went away: drop it if still queued
         try:
@@ -118,14 +176,14 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
     def ListModels(
         self, request: pb.ListModelsRequest, context: grpc.ServicerContext
     ) -> pb.ListModelsResponse:
-        return self._handle(
-            "ListModels",
-            context,
-            lambda: pb.ListModelsResponse(
-                models=[codec.model_message(m) for m in self._registry.values()],
-                default_model_id=self._registry.default_id,
-            ),
-        )
+        def handle() -> pb.ListModelsResponse:
+            registry = self._registry
+            return pb.ListModelsResponse(
+                models=[codec.model_message(m) for m in registry.values()],
+                default_model_id=registry.default_id,
+            )
+
+        return self._handle("ListModels", context, handle)
 
     def GetModel(self, request: pb.GetModelRequest, context: grpc.ServicerContext) -> pb.GetModelResponse:
         return self._handle(
@@ -137,8 +195,9 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
     def Distance(self, request: pb.DistanceRequest, context: grpc.ServicerContext) -> pb.DistanceResponse:
         def handle() -> pb.DistanceResponse:
             self._check_serving()
-            query = codec.decode_distance(request, self._registry, self._limits)
-            return codec.encode_distance(query, self._compute(query.model.id, query.work, context))
+            models = self._models
+            query = codec.decode_distance(request, models.registry, self._limits)
+            return codec.encode_distance(query, self._compute(models, query.model.id, query.work, context))
 
         return self._handle("Distance", context, handle)
 
@@ -147,8 +206,9 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
     ) -> pb.CheckCollisionResponse:
         def handle() -> pb.CheckCollisionResponse:
             self._check_serving()
-            query = codec.decode_collision(request, self._registry, self._limits)
-            return codec.encode_collision(query, self._compute(query.model.id, query.work, context))
+            models = self._models
+            query = codec.decode_collision(request, models.registry, self._limits)
+            return codec.encode_collision(query, self._compute(models, query.model.id, query.work, context))
 
         return self._handle("CheckCollision", context, handle)
 
@@ -158,14 +218,33 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
     ) -> Iterator[pb.StreamDistanceResponse]:
         try:
             self._check_serving()
+            self._open_stream()
         except ServiceError as exc:
+            self._metrics.observe_request("StreamDistance", exc.code, 0.0)
             context.abort(grpc.StatusCode[exc.code], exc.message)
-        stream = _Stream(self, context)
-        reader = threading.Thread(
-            target=stream.read, args=(request_iterator,), name="stream-reader", daemon=True
-        )
-        reader.start()
-        yield from stream.responses()
+        try:
+            stream = _Stream(self, context)
+            reader = threading.Thread(
+                target=stream.read, args=(request_iterator,), name="stream-reader", daemon=True
+            )
+            reader.start()
+            yield from stream.responses()
+        finally:
+            with self._streams_lock:
+                self._streams -= 1
+
+    def _open_stream(self) -> None:
+        """Take a stream slot: each open stream holds one of gRPC's handler threads for its
+        whole life, so they are bounded below the thread count and never starve unary calls
+        and health checks."""
+        with self._streams_lock:
+            if self._streams >= self._max_streams:
+                raise ResourceExhausted(
+                    f"{self._streams} StreamDistance calls are open, the server's limit "
+                    f"(--max-streams {self._max_streams}); close idle streams, share one per "
+                    "client, or use the unary methods"
+                )
+            self._streams += 1
 
 
 _READER_DONE = object()
@@ -182,16 +261,19 @@ class _Stream:
         self._lock = threading.Lock()
         self._received = 0  # queries taken in; each puts exactly one item in _answers
         self._closed = False  # draining: take no further queries
+        self._half_closed = False  # the client ended its requests (not the drain, not an error)
         self._pending: set[Future] = set()
 
     def read(self, requests: Iterator[pb.StreamDistanceRequest]) -> None:
         try:
             for request in requests:
                 with self._lock:
-                    if self._closed:
+                    if self._closed:  # not taken in: the client sends it again elsewhere
                         break
                     self._received += 1
                 self._start(request)
+            else:
+                self._half_closed = True
         except Exception:  # the call ended (cancelled, deadline): its iterator raises
             logger.debug("stream reader stopped", exc_info=True)
         finally:
@@ -199,18 +281,19 @@ class _Stream:
 
     def _start(self, request: pb.StreamDistanceRequest) -> None:
         t0, kind, servicer = time.perf_counter(), request.WhichOneof("query"), self._servicer
+        models = servicer.models
         try:
             if kind == "distance":
                 query: Any = codec.decode_distance(
-                    request.distance, servicer._registry, servicer._limits, "distance."
+                    request.distance, models.registry, servicer._limits, "distance."
                 )
             elif kind == "check_collision":
                 query = codec.decode_collision(
-                    request.check_collision, servicer._registry, servicer._limits, "check_collision."
+                    request.check_collision, models.registry, servicer._limits, "check_collision."
                 )
             else:
                 raise InvalidArgument("query: exactly one of distance or check_collision must be set")
-            future, _ = servicer._submit(query.model.id, query.work, self._context)
+            future, _ = servicer._submit(models, query.model.id, query.work, self._context)
         except Exception as exc:
             self._answers.put((request.request_id, kind, None, exc, t0))
             return
@@ -239,7 +322,9 @@ class _Stream:
                     continue
                 answered += 1
                 yield self._answer(*item)
-            if closed and not reader_done:
+            if closed and not self._half_closed:
+                # every query taken in is answered; any the client sent after the drain began
+                # was not taken in, and UNAVAILABLE tells the SDK to send those again elsewhere
                 self._context.abort(
                     grpc.StatusCode.UNAVAILABLE,
                     "the server is draining; reopen the stream on another replica",
@@ -266,7 +351,8 @@ class _Stream:
                 response.check_collision.CopyFrom(codec.encode_collision(query, result))
         except ServiceError as exc:
             code = exc.code
-            response.error.code, response.error.message = grpc.StatusCode[code].value[0], exc.message
+            response.error.code = grpc.StatusCode[code].value[0]
+            response.error.message = _truncated(exc.message)
         except CancelledError:
             code = "CANCELLED"
             response.error.code, response.error.message = grpc.StatusCode.CANCELLED.value[0], "cancelled"

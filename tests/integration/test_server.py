@@ -72,6 +72,7 @@ def server(models):
         max_request_samples=MAX_REQUEST_SAMPLES,
         max_message_bytes=2**20,
         metrics_port=free_port(),
+        drain_notice_s=0.0,
     )
     with run_server(config) as running:
         yield running
@@ -460,9 +461,18 @@ def test_errors_have_their_status_and_name_the_field(stub, case):
     assert decode(stub.Distance(distance_request(Q, P, PAIRED), timeout=10).distance).shape == (4, L)
 
 
-def test_limits_are_checked_only_when_strict(stub):
-    response = stub.Distance(distance_request(OUTSIDE, P, CLOUD), timeout=10)
-    assert decode(response.distance).shape == (4, 4, L)
+def test_beyond_the_trained_range_is_refused_by_default(stub):
+    # these fake models record no training margin: their trained range is their limits
+    with pytest.raises(grpc.RpcError) as info:
+        stub.Distance(distance_request(OUTSIDE, P, CLOUD), timeout=10)
+    assert info.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert "q: element [1, 2] = 3 is outside the trained range [-2.9, 2.9] of joint 'joint_3'" in (
+        info.value.details()
+    )
+    inside = OUTSIDE.copy()
+    inside[1, 2] = JOINT_LIMIT
+    response = stub.Distance(distance_request(inside, P, CLOUD), timeout=10)
+    assert decode(response.distance).shape == (4, 4, L) and not response.q_clamped
 
 
 def test_tiny_deadline_is_deadline_exceeded(server, stub, monkeypatch):
@@ -472,7 +482,7 @@ def test_tiny_deadline_is_deadline_exceeded(server, stub, monkeypatch):
     # a deadline shorter than the compute: the server gives up on it too, between passes.
     # Each pass is slowed to 0.1 s so that this holds on a machine of any speed.
     passes = []
-    batchers = list(server.servicer._batchers.values())
+    batchers = list(server.servicer.models.batchers.values())
     for batcher in batchers:
         evaluate = batcher._evaluate
 

@@ -33,6 +33,7 @@ P = np.full((2, 3), 0.3, np.float32)
 
 
 def config(model_dir: Path, **kwargs) -> ServerConfig:
+    kwargs.setdefault("drain_notice_s", 0.0)
     return ServerConfig(address="127.0.0.1:0", model_dir=model_dir, torch_threads=1, **kwargs)
 
 
@@ -55,21 +56,25 @@ def test_bad_checkpoints_are_logged_and_skipped(tmp_path, model_dir, caplog):
     (tmp_path / "truncated.safetensors").write_bytes(truncated)
     (tmp_path / "notes.txt").write_text("ignored: not a checkpoint name")
     with (
-        caplog.at_level(logging.ERROR, logger="rndf_server.registry"),
+        caplog.at_level(logging.ERROR, logger="rndf_server.hosting"),
         run_server(config(tmp_path)) as server,
     ):
         with grpc.insecure_channel(server.address) as channel:
             response = pb_grpc.RndfServiceStub(channel).ListModels(pb.ListModelsRequest(), timeout=10)
     assert [m.id for m in response.models] == ["arm"]
-    skipped = [r.getMessage() for r in caplog.records if "skipping checkpoint" in r.getMessage()]
+    skipped = [r.getMessage() for r in caplog.records if "refusing checkpoint" in r.getMessage()]
     assert len(skipped) == 2
     assert any("garbage.safetensors" in m for m in skipped) and any(
         "truncated.safetensors" in m for m in skipped
     )
 
 
-def test_no_models_serves_nothing_and_says_so(tmp_path, caplog):
-    with caplog.at_level(logging.WARNING), run_server(config(tmp_path / "missing")) as server:
+@pytest.mark.parametrize("allow_no_models", [False, True])
+def test_no_models_serves_nothing_and_says_so(tmp_path, caplog, allow_no_models):
+    with (
+        caplog.at_level(logging.WARNING),
+        run_server(config(tmp_path / "missing", allow_no_models=allow_no_models)) as server,
+    ):
         with grpc.insecure_channel(server.address) as channel:
             stub = pb_grpc.RndfServiceStub(channel)
             listing = stub.ListModels(pb.ListModelsRequest(), timeout=10)
@@ -78,7 +83,9 @@ def test_no_models_serves_nothing_and_says_so(tmp_path, caplog):
             health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
     assert list(listing.models) == [] and listing.default_model_id == ""
     assert info.value.code() == grpc.StatusCode.NOT_FOUND and "no model loaded" in info.value.details()
-    assert health.status == health_pb2.HealthCheckResponse.SERVING
+    statuses = health_pb2.HealthCheckResponse
+    # with no model a replica must not take traffic, unless asked to
+    assert health.status == (statuses.SERVING if allow_no_models else statuses.NOT_SERVING)
     assert any("serving no models" in r.getMessage() for r in caplog.records)
 
 
@@ -92,15 +99,11 @@ def test_the_bundled_models_default_to_k64_and_a_directory_to_its_first_id(model
     assert ServerConfig(default_model="iiwa-rndf-k128").resolved_default_model == "iiwa-rndf-k128"
 
 
-def test_require_models_and_duplicates_stop_the_start(tmp_path, model_dir):
+def test_require_models_and_a_missing_default_stop_the_start(tmp_path, model_dir):
     with (
         pytest.raises(StartupError, match="require_models"),
         run_server(config(tmp_path, require_models=True)),
     ):
-        pass
-    shutil.copy(model_dir / "arm.safetensors", tmp_path / "a.safetensors")
-    shutil.copy(model_dir / "arm.safetensors", tmp_path / "b.safetensors")
-    with pytest.raises(StartupError, match="claimed by both"), run_server(config(tmp_path)):
         pass
     with pytest.raises(StartupError, match="default model 'other' is not loaded"):
         with run_server(config(model_dir, default_model="other")):
@@ -265,6 +268,8 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
             "1",
             "--max-batch-samples",
             "2048",
+            "--drain-notice-s",
+            "0.6",
         ],
         stderr=subprocess.PIPE,
         stdout=subprocess.DEVNULL,
@@ -309,13 +314,21 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
         assert not all(f.done() for f in futures), "the load finished before SIGTERM: make it larger"
         signalled = time.monotonic()
         process.send_signal(signal.SIGTERM)
-        time.sleep(0.3)
-        with pytest.raises(grpc.RpcError) as info:  # new calls are turned away while draining
+        time.sleep(0.2)
+        # the drain's notice: health says NOT_SERVING on Check, and calls are still served
+        health = health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(), timeout=10)
+        assert health.status == health_pb2.HealthCheckResponse.NOT_SERVING
+        during_notice = stub.Distance.future(
+            pb.DistanceRequest(q=encode(Q), points=encode(P), point_mode=pb.POINT_MODE_PAIRED), timeout=60
+        )
+        time.sleep(max(0.0, signalled + 0.9 - time.monotonic()))
+        with pytest.raises(grpc.RpcError) as info:  # after the notice new calls are turned away
             distance(stub, timeout=10)
         assert info.value.code() == grpc.StatusCode.UNAVAILABLE
         for future in futures:  # every call in flight at SIGTERM completes
             response = future.result(timeout=60)
             assert decode(response.jacobian).shape == (n_configs, 300, 7)
+        assert decode(during_notice.result(timeout=60).distance).shape == (2, 8)
         assert process.wait(timeout=grace + 5) == 0
         assert time.monotonic() - signalled < grace
         channel.close()
@@ -326,5 +339,5 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
         reader.join(5)
         process.stderr.close()
     messages = [entry["message"] for entry in log]
-    assert "received SIGTERM: stopping" in messages
+    assert "received SIGTERM: draining, then stopping" in messages
     assert any(m.startswith("stopped after draining") for m in messages)
