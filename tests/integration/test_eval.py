@@ -135,7 +135,7 @@ def test_installed_urdf_must_match_the_checkpoint(tiny_data, model, iiwa, monkey
         def load(spec, geometry=None):
             return iiwa
 
-    monkeypatch.setattr(evaluate, "RobotDescription", Installed)
+    monkeypatch.setattr(evaluate.loading, "RobotDescription", Installed)
     ckpt = load_checkpoint(model)
     assert evaluate.load_robot_for(ckpt) is iiwa
     stale = dataclasses.replace(ckpt, robot=dataclasses.replace(ckpt.robot, urdf_sha256="f" * 64))

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from rndf.checkpoint import CheckpointError, read_metadata
+from rndf_training.thresholds import CLOSE_M
 
 __all__ = ["comparison_markdown", "load_rows"]
 
@@ -114,7 +115,7 @@ def comparison_markdown(rows: list[dict[str, Any]], title: str = "Architecture c
             f"rate {r['lr']}.")
     lines += notes + [
         "",
-        "RMSE in mm, mean over links; close: |d| <= 100 mm. Accuracy: d < 30 mm classified "
+        f"RMSE in mm, mean over links; close: |d| <= {CLOSE_M * 1e3:g} mm. Accuracy: d < 30 mm classified "
         "right (collided vs free). First link: the base (our link 0, the paper's link 1). "
         "Paper: Chen et al., Table I.",
         "",

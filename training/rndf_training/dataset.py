@@ -38,6 +38,7 @@ import numpy as np
 from rndf.robot import RobotDescription
 from rndf_training.ground_truth import RobotDistanceField
 from rndf_training.sampler import KIND_CODES, Sampler, SamplerConfig
+from rndf_training.thresholds import CLOSE_M
 
 __all__ = [
     "ARRAYS",
@@ -437,7 +438,7 @@ def dataset_statistics(dataset: Dataset, bins: int = 10) -> dict:
             "drawn_for_link": int((a["source_link"] == index).sum()),
             "closest_link": int((sdf.argmin(axis=-1) == index).sum()),
             "inside": int((d < 0).sum()),
-            "close_100mm": int((np.abs(d) <= 0.1).sum()),
+            "close_100mm": int((np.abs(d) <= CLOSE_M).sum()),
         })
     return {
         "n_configs": int(q.shape[0]),
@@ -445,7 +446,7 @@ def dataset_statistics(dataset: Dataset, bins: int = 10) -> dict:
         "n_links": L,
         "inside_fraction": float((d_min < 0).mean()),
         "within_30mm_fraction": float((np.abs(d_min) <= 0.03).mean()),
-        "within_100mm_fraction": float((np.abs(d_min) <= 0.1).mean()),
+        "within_100mm_fraction": float((np.abs(d_min) <= CLOSE_M).mean()),
         "kinds": kinds,
         "per_link": per_link,
         "joint_coverage": coverage,

@@ -1,0 +1,183 @@
+"""RNDF in the benchmark's process: eager and fast, values and values + dd/dq, per model, device
+and batch size; their accuracy, and the fast path's agreement with the eager one."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from rndf_training.bench.samples import accuracy
+from rndf_training.bench.settings import Settings
+from rndf_training.bench.timing import measure_side_by_side
+
+__all__ = ["bench_models"]
+
+
+def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[str], None]) -> dict:
+    """In-process timings (eager and fast, values and values + dd/dq), accuracy and the
+    fast path's agreement with the eager one, for every model and device."""
+    import torch
+
+    from rndf.checkpoint import load_checkpoint
+    from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
+    from rndf.networks import distance_and_jacobian
+
+    timing, acc, agreement, models = [], [], [], []
+    n_samples = samples["q"].shape[0]
+    for path in settings.models:
+        for device_name in settings.devices:
+            device = torch.device(device_name)
+            checkpoint = load_checkpoint(path, device=device)
+            net = checkpoint.network
+            config = checkpoint.config
+            name = (
+                f"{checkpoint.model_id} ({config.arch}, K={config.k})"
+                if config.arch == "rndf"
+                else f"{checkpoint.model_id} ({config.arch})"
+            )
+            if device_name == settings.devices[0]:
+                models.append(
+                    {
+                        "model_id": checkpoint.model_id,
+                        "path": str(path),
+                        "arch": config.arch,
+                        "k": config.k,
+                        "n_joints": config.n_joints,
+                        "n_links": config.n_links,
+                    }
+                )
+            q_all = torch.from_numpy(samples["q"]).to(device)
+            p_all = torch.from_numpy(samples["p"]).to(device)
+            if q_all.shape[1] != config.n_joints or samples["sdf"].shape[1] != config.n_links:
+                raise SystemExit(
+                    f"{path}: the model takes {config.n_joints} joints and gives "
+                    f"{config.n_links} links; the data set has {q_all.shape[1]} and "
+                    f"{samples['sdf'].shape[1]}"
+                )
+            fast = fast_evaluator(net, workers=settings.fast_workers)
+            eager_chunked = EagerEvaluator(net)
+            sync = torch.cuda.synchronize if device.type == "cuda" else None
+
+            def eager_values(q, p, net=net):
+                with torch.inference_mode():
+                    return net(q, p)
+
+            methods = {
+                ("eager", "values"): eager_values,  # the whole batch in one call
+                ("fast", "values"): fast.distance,
+                ("eager", "values+jacobian"): eager_chunked.distance_and_jacobian,
+                ("fast", "values+jacobian"): fast.distance_and_jacobian,
+            }
+            # Per batch size, eager values, fast values and fast values + dd/dq are timed
+            # side by side (alternating runs of calls), so that the ratios of the targets
+            # share the machine's state; the slow eager Jacobian is timed on its own.
+            groups = [
+                [("eager", "values"), ("fast", "values"), ("fast", "values+jacobian")],
+                [("eager", "values+jacobian")],
+            ]
+            if getattr(fast, "uses_amx", False):  # and what AMX gains, in the same runs
+                fast_fp32 = FastRNDF(net, workers=settings.fast_workers, amx=False)
+                methods[("fast-fp32", "values")] = fast_fp32.distance
+                groups[0].insert(2, ("fast-fp32", "values"))
+            rows: dict[tuple[str, str, int], dict] = {}
+            for batch in settings.batches:
+                if batch > n_samples:
+                    continue
+                q, p = q_all[:batch], p_all[:batch]
+                for group in groups:
+                    plans = {}
+                    for method, output in group:
+                        # the eager methods are slow: fewer repetitions at large batches
+                        slow = batch * (30 if method == "eager" else 1) >= 2e5
+                        plans[(method, output)] = (
+                            lambda fn=methods[(method, output)], q=q, p=p: fn(q, p),
+                            settings.min_time_s / 4 if slow else settings.min_time_s,
+                            1 if batch >= 16384 and method == "eager" else 3,
+                        )
+                    for (method, output), t in measure_side_by_side(plans, sync=sync).items():
+                        rows[(method, output, batch)] = {
+                            "model": name,
+                            "model_id": checkpoint.model_id,
+                            "arch": config.arch,
+                            "k": config.k,
+                            "device": device_name,
+                            "method": method,
+                            "output": output,
+                            "batch": batch,
+                            "us_per_sample": t["median_s"] / batch * 1e6,
+                            "us_per_sample_best": t["min_s"] / batch * 1e6,
+                            "samples_per_s": batch / t["median_s"],
+                            "reps": t["reps"],
+                        }
+            for (method, output), _ in methods.items():  # the table's order
+                for batch in settings.batches:
+                    if (method, output, batch) in rows:
+                        timing.append(rows[(method, output, batch)])
+                        record(
+                            f"{name} {device_name} {method} {output} batch {batch}: "
+                            f"{timing[-1]['us_per_sample']:.3f} us/sample"
+                        )
+            # accuracy against the exact labels, and fast against eager, on every sample
+            with torch.inference_mode():
+                d_eager = (
+                    torch.cat(
+                        [net(q_all[i : i + 8192], p_all[i : i + 8192]) for i in range(0, n_samples, 8192)]
+                    )
+                    .cpu()
+                    .numpy()
+                )
+            d_fast = fast.distance(q_all, p_all).cpu().numpy()
+            for method, d in (("eager", d_eager), ("fast", d_fast)):
+                acc.append(
+                    {
+                        "method": f"RNDF {method}",
+                        "model": name,
+                        "device": device_name,
+                        **accuracy(d, samples["sdf"]),
+                    }
+                )
+            n_jac = min(n_samples, 2048)
+            qj, pj = q_all[:n_jac], p_all[:n_jac]
+            with torch.no_grad():
+                ref = distance_and_jacobian(net, qj, pj, wrt_q=True, wrt_p=True)
+                net64 = load_checkpoint(path, device=device, dtype=torch.float64).network
+                exact = distance_and_jacobian(net64, qj.double(), pj.double(), wrt_q=True, wrt_p=True)
+            got = fast.distance_and_jacobian(qj, pj, wrt_q=True, wrt_p=True)
+            agreement.append(
+                {
+                    "model": name,
+                    "device": device_name,
+                    "fast_path": type(fast).__name__,
+                    "values_kernel": getattr(fast, "values_kernel", "torch"),
+                    "uses_amx": bool(getattr(fast, "uses_amx", False)),
+                    "workers": getattr(fast, "workers", 1),
+                    "values_max_abs_diff_m": float(np.abs(d_fast - d_eager).max()),
+                    # max over samples of |J_fast - J_autograd| / |J_autograd|, norms over all
+                    # links and inputs of a sample (the acceptance criterion)
+                    "dd_dq_max_rel_diff": _relative(got.dd_dq, ref.dd_dq),
+                    "dd_dp_max_rel_diff": _relative(got.dd_dp, ref.dd_dp),
+                    # the same per (sample, link): dominated by links whose dd/dq is nearly
+                    # zero (the base link's is exactly zero), where float32 rounding is all
+                    # there is; float32 autograd against float64 shows that floor
+                    "dd_dq_max_rel_diff_per_link": _relative(got.dd_dq, ref.dd_dq, per_link=True),
+                    "autograd_fp32_vs_fp64_dd_dq_max_rel_diff_per_link": _relative(
+                        ref.dd_dq.double(), exact.dd_dq, per_link=True
+                    ),
+                    "fast_vs_fp64_dd_dq_max_rel_diff": _relative(got.dd_dq.double(), exact.dd_dq),
+                    "jacobian_samples": n_jac,
+                }
+            )
+    return {"timing": timing, "accuracy": acc, "agreement": agreement, "models": models}
+
+
+def _relative(got, want, per_link: bool = False) -> float:
+    """max over samples (or over (sample, link) pairs) of |got - want| / |want|."""
+    if got.shape[0] == 0:
+        return 0.0
+    if per_link:
+        diff, norm = (got - want).norm(dim=-1), want.norm(dim=-1)
+    else:
+        diff, norm = (got - want).flatten(1).norm(dim=1), want.flatten(1).norm(dim=1)
+    return float((diff / norm.clamp_min(1e-12)).max())
