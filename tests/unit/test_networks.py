@@ -60,7 +60,7 @@ def test_iiwa_parameter_counts(arch, k, expected):
 
 
 def rndf_count(m: int, n_links: int, k: int) -> int:
-    """RNDF parameters from the layer list in FACTS.md section 2, counted independently."""
+    """RNDF parameters from the layer list in docs/design.md ("The networks"), counted independently."""
     e = encoding_size(m)
 
     def lin(a, b):
@@ -260,7 +260,7 @@ def test_jacobian_differentiable_in_grad_mode():
 
 
 def reference_rndf(net: RNDF, q, p):
-    """RNDF written out flat, from FACTS.md section 2, with the passing as a running sum:
+    """RNDF written out flat, from docs/design.md ("The networks"), with the passing as a running sum:
     h_k = sum_{j <= k} GELU(fc_in_j(res_j(f))), d_k = rest_k(h_k)."""
     enc = position_encoding(q, p)
     x = enc
