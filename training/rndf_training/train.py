@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -42,6 +43,7 @@ from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
 from rndf.device import resolve_device
 from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
+from rndf.robot import RobotDescription
 from rndf_training.dataset import Dataset
 from rndf_training.thresholds import CLOSE_M
 
@@ -250,6 +252,42 @@ def describe_hardware(device: torch.device) -> str:
     return f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch threads"
 
 
+@dataclass
+class _Progress:
+    """Where a run stands: saved in ``state.pt`` after every epoch, restored by ``--resume``."""
+
+    epoch: int = 0
+    best_rmse: float = math.inf  # the best validation objective (mm)
+    best_epoch: int = -1
+    train_seconds: float = 0.0  # training time of all runs so far
+    history: list[dict] = dataclasses.field(default_factory=list)
+
+
+@dataclass
+class _Optimisation:
+    """The network's optimiser and what drives it: the learning-rate schedule, the generator
+    of each epoch's sample order, and the C kernel's loss where it computes the gradients."""
+
+    native_loss: Any  # rndf_training.native_step.NativeLoss, or None: torch's autograd
+    parameters: list[torch.Tensor]  # what the optimiser steps (with the C kernel: one flat tensor)
+    optimizer: torch.optim.Adam
+    scheduler: torch.optim.lr_scheduler.LambdaLR
+    generator: torch.Generator
+    fused: bool
+
+    @property
+    def gradients(self) -> str:
+        """Which computes the gradients, for the reports."""
+        return "rndf C kernel" if self.native_loss is not None else "torch autograd"
+
+
+LOG_FIELDS = ["epoch", "lr", "train_rmse_mm", "val_rmse_mm", "val_rmse_close_mm", "val_rmse_far_mm",
+              "val_objective_mm", "seconds", "samples_per_s"]
+# the settings a --resume may change; any other change is refused
+RESUMABLE_CHANGES = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
+                     "model_version", "close_weight", "link_weights", "run_minutes", "clip_grad_norm"}
+
+
 def fit(
     data_dir: str | os.PathLike,
     out: str | os.PathLike,
@@ -262,6 +300,92 @@ def fit(
     """Train; returns the summary written to ``OUT/summary.json``."""
     out = Path(out)
     state_path = out / "state.pt"
+    _check_settings(out, state_path, config, resume)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = select_device(config.device)
+    dataset = Dataset(data_dir)
+    robot = _dataset_robot(dataset)
+    torch.manual_seed(config.seed)
+    data = TrainingData(dataset, config.val_fraction, config.seed, device)
+    domain = Domain.from_points(data.points)  # the box the model is trained in (rndf.domain)
+    train_index = data.sample_indices(data.train_configs)
+    val_index = _validation_index(data, config)
+
+    link_weights = link_weight_tensor(config.link_weights, robot.n_links)  # (L,) float64 or None
+    # the training steps' copy, on the labels' device and dtype (so loss_weights copies nothing)
+    step_link_weights = None if link_weights is None else link_weights.to(data.sdf.device, data.sdf.dtype)
+    network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
+    pool, epoch_samples, steps_per_epoch, opt = _optimisation(network, device, config, data, train_index)
+
+    run = _restore(state_path, device, config, dataset, data_dir, network, opt) if resume else _Progress()
+    out.mkdir(parents=True, exist_ok=True)
+
+    model_id = config.model_id or (f"{robot.name}-{config.arch}"
+                                   + (f"-k{config.k}" if config.arch == "rndf" else ""))
+    dataset_record = _dataset_record(dataset, data_dir)
+    writer = _tensorboard(out / "tb")
+    log_path = out / "log.csv"
+    fields = _open_log(log_path)
+
+    # The compiled module shares parameters with `network`; checkpoints use `network`.
+    train_forward = torch.compile(network) if config.compile else network
+    started = time.perf_counter()
+    seconds_before_this_run = run.train_seconds
+    stop_reason = "epochs"
+    network.train()
+    while run.epoch < config.epochs:
+        reason = _stop_reason(config, run, seconds_before_this_run)
+        if reason is not None:
+            stop_reason = reason
+            break
+        t0 = time.perf_counter()
+        sq_sum, n_seen = _train_epoch(train_forward, data, pool, epoch_samples, steps_per_epoch, config,
+                                      step_link_weights, opt, run.epoch, progress)
+        seconds = time.perf_counter() - t0
+        run.train_seconds += seconds
+        run.epoch += 1
+        val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight,
+                            link_weights=link_weights)
+        row = _epoch_row(run.epoch, opt, sq_sum, n_seen, seconds, val)
+        run.history.append({**row, "val_per_link_rmse_mm": val["per_link_rmse_mm"]})
+        _report_epoch(row, val, log_path, fields, writer, progress)
+        improved = val["objective_mm"] < run.best_rmse
+        if improved:
+            run.best_rmse, run.best_epoch = val["objective_mm"], run.epoch
+            training_record = _training_record(config, run, device, opt, network)
+            save_checkpoint(Checkpoint(
+                network=network, model_id=model_id, model_version=config.model_version,
+                robot=RobotInfo.from_description(robot), dataset=dataset_record, domain=domain,
+                training={**training_record, "validation": val},
+            ), out / "best.safetensors")
+        _save_state(state_path, _state(config, network, opt, run, dataset))
+        if on_epoch is not None:
+            on_epoch(row)
+    if writer is not None:
+        writer.close()
+    summary = {
+        "out": str(out),
+        "model_id": model_id,
+        "stop_reason": stop_reason,
+        "epochs_done": run.epoch,
+        "best_epoch": run.best_epoch,
+        "best_val_rmse_mm": run.best_rmse,
+        "train_seconds": run.train_seconds,
+        "wall_seconds_this_run": time.perf_counter() - started,
+        "hardware": describe_hardware(device),
+        "gradients": opt.gradients,
+        "parameters": count_parameters(network),
+        "config": config.to_dict(),
+        "dataset": dataset_record,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+# ------------------------------------------------------------------ setup and resume
+def _check_settings(out: Path, state_path: Path, config: TrainConfig, resume: bool) -> None:
+    """Refuse a run that would overwrite another, a --resume of nothing and bad loss settings."""
     if state_path.exists() and not resume:
         raise ValueError(f"{out} already holds a training run; pass --resume to continue it "
                          "or choose another --out")
@@ -271,36 +395,39 @@ def fit(
         raise ValueError(f"close_weight must be a positive number, got {config.close_weight}")
     if not (config.clip_grad_norm >= 0 and math.isfinite(config.clip_grad_norm)):
         raise ValueError(f"clip_grad_norm must be 0 (off) or a positive number, got {config.clip_grad_norm}")
-    if config.threads:
-        torch.set_num_threads(config.threads)
-    device = select_device(config.device)
-    dataset = Dataset(data_dir)
-    from rndf.robot import RobotDescription  # robot metadata is taken from the dataset's URDF
 
+
+def _dataset_robot(dataset: Dataset) -> RobotDescription:
+    """The robot of the dataset's URDF (its metadata goes into the checkpoint), checked to be the
+    URDF the dataset was made from."""
     robot_spec = dataset.manifest["robot"]["spec"]
     robot = RobotDescription.load(robot_spec, geometry=dataset.manifest["robot"].get("geometry"))
     if robot.urdf_sha256 != dataset.manifest["robot"]["urdf_sha256"]:
         raise ValueError(f"the dataset was made from another URDF of {robot_spec!r} than the one "
                          "installed here")
-    torch.manual_seed(config.seed)
-    data = TrainingData(dataset, config.val_fraction, config.seed, device)
-    domain = Domain.from_points(data.points)  # the box the model is trained in (rndf.domain)
-    train_index = data.sample_indices(data.train_configs)
+    return robot
+
+
+def _validation_index(data: TrainingData, config: TrainConfig) -> torch.Tensor:
+    """The validation configurations' sample indices, a seeded subset of at most
+    config.val_max_samples of them (in order)."""
     val_index = data.sample_indices(data.val_configs)
     if len(val_index) > config.val_max_samples:
         keep = torch.from_numpy(np.random.default_rng(config.seed + 1).choice(
             len(val_index), config.val_max_samples, replace=False))
         val_index = val_index[keep.sort().values]
+    return val_index
 
-    link_weights = link_weight_tensor(config.link_weights, robot.n_links)  # (L,) float64 or None
-    # the training steps' copy, on the labels' device and dtype (so loss_weights copies nothing)
-    step_link_weights = None if link_weights is None else link_weights.to(data.sdf.device, data.sdf.dtype)
-    network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
+
+def _optimisation(network: DistanceNetwork, device: torch.device, config: TrainConfig,
+                  data: TrainingData, train_index: torch.Tensor
+                  ) -> tuple[torch.Tensor, int, int, _Optimisation]:
+    """The optimiser, the epochs' sampling pool (N,) and their length: (pool, samples per epoch,
+    steps per epoch, optimisation)."""
     # fused: one kernel for all parameters (0.5 ms a step for K=64 on this CPU, against 7 ms
     # for the per-tensor loop: a fifth of a step with the C kernel's gradients)
     fused = device.type in ("cpu", "cuda")
     native_loss = _native_loss(network, device, config)
-    gradients = "rndf C kernel" if native_loss is not None else "torch autograd"  # for the reports
     # with the C kernel, one flat tensor holding every parameter (rndf_training.native_step)
     parameters = list(network.parameters()) if native_loss is None else native_loss.parameters()
     optimizer = torch.optim.Adam(parameters, lr=config.lr, weight_decay=config.weight_decay, fused=fused)
@@ -311,45 +438,49 @@ def fit(
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda step: _lr_factor(step, total_steps, config))
     generator = torch.Generator().manual_seed(config.seed)
+    return pool, epoch_samples, steps_per_epoch, _Optimisation(
+        native_loss=native_loss, parameters=parameters, optimizer=optimizer, scheduler=scheduler,
+        generator=generator, fused=fused)
 
-    history: list[dict] = []
-    epoch, best_rmse, best_epoch, train_seconds = 0, math.inf, -1, 0.0
-    if resume:
-        state = torch.load(state_path, map_location=device, weights_only=False)
-        saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
-        changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
-        allowed = {"epochs", "max_minutes", "patience", "threads", "device", "compile", "native",
-                   "model_version", "close_weight", "link_weights", "run_minutes", "clip_grad_norm"}
-        if set(changed) - allowed:
-            raise ValueError(f"--resume with other settings: {changed}; only {sorted(allowed)} "
-                             "may change")
-        trained_on = state.get("dataset_sha256")
-        if trained_on is not None and trained_on != dataset.manifest_sha256:
-            raise ValueError(f"--resume: {data_dir} is not the dataset this run was trained on "
-                             f"(manifest sha256 {dataset.manifest_sha256[:12]}, the run's "
-                             f"{trained_on[:12]}); regenerate it with the same command and seed")
-        network.load_state_dict(state["network"])
-        # saved per parameter of the network whichever computed the gradients
-        optimizer.load_state_dict(state["optimizer"] if native_loss is None
-                                  else native_loss.flat_optimizer_state(state["optimizer"]))
-        for group in optimizer.param_groups:  # a saved state brings its own (older runs: unfused)
-            group["fused"], group["foreach"] = fused or None, None
-        scheduler.load_state_dict(state["scheduler"])
-        generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        epoch, best_rmse, best_epoch = state["epoch"], state["best_rmse"], state["best_epoch"]
-        history, train_seconds = state["history"], state["train_seconds"]
-        logger.info("resumed %s at epoch %d (best %.3f mm)", out, epoch, best_rmse)
-        if {"close_weight", "link_weights"} & set(changed):  # another objective: its best starts afresh
-            logger.info("loss weights changed (close %g -> %g, links %s -> %s): the best "
-                        "checkpoint is chosen anew", saved["close_weight"], config.close_weight,
-                        list(saved["link_weights"]) or "all 1", list(config.link_weights) or "all 1")
-            best_rmse, best_epoch = math.inf, -1
-    out.mkdir(parents=True, exist_ok=True)
 
-    model_id = config.model_id or (f"{robot.name}-{config.arch}"
-                                   + (f"-k{config.k}" if config.arch == "rndf" else ""))
-    dataset_record = {
+def _restore(state_path: Path, device: torch.device, config: TrainConfig, dataset: Dataset,
+             data_dir: str | os.PathLike, network: DistanceNetwork, opt: _Optimisation) -> _Progress:
+    """Load ``state.pt`` into the network, optimiser, schedule and RNGs; refuses other settings
+    than those a resume may change, and another dataset. Returns where the run stood."""
+    state = torch.load(state_path, map_location=device, weights_only=False)
+    saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
+    changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
+    if set(changed) - RESUMABLE_CHANGES:
+        raise ValueError(f"--resume with other settings: {changed}; only {sorted(RESUMABLE_CHANGES)} "
+                         "may change")
+    trained_on = state.get("dataset_sha256")
+    if trained_on is not None and trained_on != dataset.manifest_sha256:
+        raise ValueError(f"--resume: {data_dir} is not the dataset this run was trained on "
+                         f"(manifest sha256 {dataset.manifest_sha256[:12]}, the run's "
+                         f"{trained_on[:12]}); regenerate it with the same command and seed")
+    network.load_state_dict(state["network"])
+    # saved per parameter of the network whichever computed the gradients
+    opt.optimizer.load_state_dict(state["optimizer"] if opt.native_loss is None
+                                  else opt.native_loss.flat_optimizer_state(state["optimizer"]))
+    for group in opt.optimizer.param_groups:  # a saved state brings its own (older runs: unfused)
+        group["fused"], group["foreach"] = opt.fused or None, None
+    opt.scheduler.load_state_dict(state["scheduler"])
+    opt.generator.set_state(state["generator"])
+    torch.set_rng_state(state["torch_rng"])
+    run = _Progress(epoch=state["epoch"], best_rmse=state["best_rmse"], best_epoch=state["best_epoch"],
+                    train_seconds=state["train_seconds"], history=state["history"])
+    logger.info("resumed %s at epoch %d (best %.3f mm)", state_path.parent, run.epoch, run.best_rmse)
+    if {"close_weight", "link_weights"} & set(changed):  # another objective: its best starts afresh
+        logger.info("loss weights changed (close %g -> %g, links %s -> %s): the best "
+                    "checkpoint is chosen anew", saved["close_weight"], config.close_weight,
+                    list(saved["link_weights"]) or "all 1", list(config.link_weights) or "all 1")
+        run.best_rmse, run.best_epoch = math.inf, -1
+    return run
+
+
+def _dataset_record(dataset: Dataset, data_dir: str | os.PathLike) -> dict:
+    """What the checkpoint and the summary say about the training data."""
+    return {
         "manifest_sha256": dataset.manifest_sha256,
         "path": str(data_dir),
         "seed": dataset.manifest["seed"],
@@ -357,143 +488,133 @@ def fit(
         "n_samples": dataset.n_samples,
         "sampler": dataset.manifest["sampler"],
     }
-    writer = _tensorboard(out / "tb")
-    log_path = out / "log.csv"
-    fields = ["epoch", "lr", "train_rmse_mm", "val_rmse_mm", "val_rmse_close_mm", "val_rmse_far_mm",
-              "val_objective_mm", "seconds", "samples_per_s"]
-    if log_path.exists():  # a resumed run keeps its log's columns (older logs have fewer)
+
+
+# -------------------------------------------------------------------------- epochs
+def _stop_reason(config: TrainConfig, run: _Progress, seconds_before_this_run: float) -> str | None:
+    """Why the run stops before its next epoch (a time budget, early stopping), or None."""
+    if config.max_minutes and run.train_seconds >= 60 * config.max_minutes:
+        return "time budget"
+    if config.run_minutes and run.train_seconds - seconds_before_this_run >= 60 * config.run_minutes:
+        return "time budget of this run"
+    if run.epoch - run.best_epoch > config.patience and run.best_epoch >= 0:
+        return "early stop"
+    return None
+
+
+def _train_epoch(train_forward: Callable, data: TrainingData, pool: torch.Tensor, epoch_samples: int,
+                 steps_per_epoch: int, config: TrainConfig, step_link_weights: torch.Tensor | None,
+                 opt: _Optimisation, epoch: int, progress: bool) -> tuple[float, int]:
+    """One epoch of steps over a fresh draw of the pool; returns (the sum over samples of each
+    step's mean squared error, samples seen)."""
+    from tqdm import tqdm
+
+    order = pool[torch.randperm(len(pool), generator=opt.generator)[:epoch_samples]]
+    sq_sum, n_seen = 0.0, 0
+    bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
+               disable=not progress, leave=False, unit="step")
+    for step in bar:
+        q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
+        weights = loss_weights(d, config.close_weight, step_link_weights)  # (B, L) or None
+        if opt.native_loss is not None:
+            mse = opt.native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
+        else:
+            sq_err = (train_forward(q, p) - d) ** 2
+            mse = torch.mean(sq_err) if weights is None else (weights * sq_err).sum() / weights.sum()
+            loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close/link-weights)
+            opt.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        if config.clip_grad_norm:
+            torch.nn.utils.clip_grad_norm_(opt.parameters, config.clip_grad_norm, foreach=True)
+        opt.optimizer.step()
+        opt.scheduler.step()
+        sq_sum += float(mse.detach()) * len(q)
+        n_seen += len(q)
+        if step % 50 == 0:
+            bar.set_postfix(train_mm=f"{1e3 * math.sqrt(sq_sum / n_seen):.2f}")
+    return sq_sum, n_seen
+
+
+def _epoch_row(epoch: int, opt: _Optimisation, sq_sum: float, n_seen: int, seconds: float,
+               val: dict) -> dict:
+    """The epoch's row of log.csv (and of the history, TensorBoard and on_epoch)."""
+    return {
+        "epoch": epoch,
+        "lr": opt.scheduler.get_last_lr()[0],
+        "train_rmse_mm": 1e3 * math.sqrt(sq_sum / max(n_seen, 1)),
+        "val_rmse_mm": val["rmse_mm"],
+        "val_rmse_close_mm": val["rmse_close_mm"],
+        "val_rmse_far_mm": val["rmse_far_mm"],
+        "val_objective_mm": val["objective_mm"],
+        "seconds": seconds,
+        "samples_per_s": n_seen / seconds,
+    }
+
+
+# ------------------------------------------------------------- logs and checkpoints
+def _open_log(log_path: Path) -> list[str]:
+    """log.csv's columns: a new log gets LOG_FIELDS as its header, a resumed run keeps its
+    log's own (older logs have fewer)."""
+    fields = list(LOG_FIELDS)
+    if log_path.exists():
         with open(log_path, newline="") as f:
             fields = next(csv.reader(f), None) or fields
     else:
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(fields)
+    return fields
 
-    from tqdm import tqdm
 
-    # The compiled module shares parameters with `network`; checkpoints use `network`.
-    train_forward = torch.compile(network) if config.compile else network
-    started = time.perf_counter()
-    seconds_before_this_run = train_seconds
-    stop_reason = "epochs"
-    network.train()
-    while epoch < config.epochs:
-        if config.max_minutes and train_seconds >= 60 * config.max_minutes:
-            stop_reason = "time budget"
-            break
-        if config.run_minutes and train_seconds - seconds_before_this_run >= 60 * config.run_minutes:
-            stop_reason = "time budget of this run"
-            break
-        if epoch - best_epoch > config.patience and best_epoch >= 0:
-            stop_reason = "early stop"
-            break
-        t0 = time.perf_counter()
-        order = pool[torch.randperm(len(pool), generator=generator)[:epoch_samples]]
-        sq_sum, n_seen = 0.0, 0
-        bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
-                   disable=not progress, leave=False, unit="step")
-        for step in bar:
-            q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
-            weights = loss_weights(d, config.close_weight, step_link_weights)  # (B, L) or None
-            if native_loss is not None:
-                mse = native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
-            else:
-                sq_err = (train_forward(q, p) - d) ** 2
-                mse = torch.mean(sq_err) if weights is None else (weights * sq_err).sum() / weights.sum()
-                loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close/link-weights)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-            if config.clip_grad_norm:
-                torch.nn.utils.clip_grad_norm_(parameters, config.clip_grad_norm, foreach=True)
-            optimizer.step()
-            scheduler.step()
-            sq_sum += float(mse.detach()) * len(q)
-            n_seen += len(q)
-            if step % 50 == 0:
-                bar.set_postfix(train_mm=f"{1e3 * math.sqrt(sq_sum / n_seen):.2f}")
-        seconds = time.perf_counter() - t0
-        train_seconds += seconds
-        epoch += 1
-        val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight,
-                            link_weights=link_weights)
-        row = {
-            "epoch": epoch,
-            "lr": scheduler.get_last_lr()[0],
-            "train_rmse_mm": 1e3 * math.sqrt(sq_sum / max(n_seen, 1)),
-            "val_rmse_mm": val["rmse_mm"],
-            "val_rmse_close_mm": val["rmse_close_mm"],
-            "val_rmse_far_mm": val["rmse_far_mm"],
-            "val_objective_mm": val["objective_mm"],
-            "seconds": seconds,
-            "samples_per_s": n_seen / seconds,
-        }
-        history.append({**row, "val_per_link_rmse_mm": val["per_link_rmse_mm"]})
-        with open(log_path, "a", newline="") as f:
-            csv.writer(f).writerow([row[k] for k in fields])
-        if writer is not None:
-            for k, v in row.items():
-                if k != "epoch":
-                    writer.add_scalar(k, v, epoch)
-        if progress:
-            print(f"epoch {epoch}: train {row['train_rmse_mm']:.3f} mm, val {val['rmse_mm']:.3f} mm "
-                  f"(close {val['rmse_close_mm']:.3f}, far {val['rmse_far_mm']:.3f}), "
-                  f"{row['samples_per_s']:,.0f} samples/s", flush=True)
-        improved = val["objective_mm"] < best_rmse
-        if improved:
-            best_rmse, best_epoch = val["objective_mm"], epoch
-        training_record = {
-            "config": config.to_dict(),
-            "epochs_done": epoch,
-            "best_epoch": best_epoch,
-            "best_val_rmse_mm": best_rmse,
-            "train_seconds": train_seconds,
-            "hardware": describe_hardware(device),
-            "gradients": gradients,
-            "device": str(device),
-            "torch": torch.__version__,
-            "parameters": count_parameters(network),
-        }
-        if improved:
-            save_checkpoint(Checkpoint(
-                network=network, model_id=model_id, model_version=config.model_version,
-                robot=RobotInfo.from_description(robot), dataset=dataset_record, domain=domain,
-                training={**training_record, "validation": val},
-            ), out / "best.safetensors")
-        _save_state(state_path, {
-            "config": config.to_dict(),
-            "network": network.state_dict(),
-            "optimizer": (optimizer.state_dict() if native_loss is None
-                          else native_loss.per_parameter_optimizer_state(optimizer.state_dict())),
-            "scheduler": scheduler.state_dict(),
-            "generator": generator.get_state(),
-            "torch_rng": torch.get_rng_state(),
-            "epoch": epoch,
-            "best_rmse": best_rmse,
-            "best_epoch": best_epoch,
-            "history": history,
-            "train_seconds": train_seconds,
-            "dataset_sha256": dataset.manifest_sha256,
-        })
-        if on_epoch is not None:
-            on_epoch(row)
+def _report_epoch(row: dict, val: dict, log_path: Path, fields: list[str], writer: Any,
+                  progress: bool) -> None:
+    """The epoch's row into log.csv and TensorBoard, and its line on stdout with progress."""
+    with open(log_path, "a", newline="") as f:
+        csv.writer(f).writerow([row[k] for k in fields])
     if writer is not None:
-        writer.close()
-    summary = {
-        "out": str(out),
-        "model_id": model_id,
-        "stop_reason": stop_reason,
-        "epochs_done": epoch,
-        "best_epoch": best_epoch,
-        "best_val_rmse_mm": best_rmse,
-        "train_seconds": train_seconds,
-        "wall_seconds_this_run": time.perf_counter() - started,
-        "hardware": describe_hardware(device),
-        "gradients": gradients,
-        "parameters": count_parameters(network),
+        for k, v in row.items():
+            if k != "epoch":
+                writer.add_scalar(k, v, row["epoch"])
+    if progress:
+        print(f"epoch {row['epoch']}: train {row['train_rmse_mm']:.3f} mm, val {val['rmse_mm']:.3f} mm "
+              f"(close {val['rmse_close_mm']:.3f}, far {val['rmse_far_mm']:.3f}), "
+              f"{row['samples_per_s']:,.0f} samples/s", flush=True)
+
+
+def _training_record(config: TrainConfig, run: _Progress, device: torch.device, opt: _Optimisation,
+                     network: DistanceNetwork) -> dict:
+    """The checkpoint's training record (its validation figures are added beside it)."""
+    return {
         "config": config.to_dict(),
-        "dataset": dataset_record,
+        "epochs_done": run.epoch,
+        "best_epoch": run.best_epoch,
+        "best_val_rmse_mm": run.best_rmse,
+        "train_seconds": run.train_seconds,
+        "hardware": describe_hardware(device),
+        "gradients": opt.gradients,
+        "device": str(device),
+        "torch": torch.__version__,
+        "parameters": count_parameters(network),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return summary
+
+
+def _state(config: TrainConfig, network: DistanceNetwork, opt: _Optimisation, run: _Progress,
+           dataset: Dataset) -> dict:
+    """Everything --resume needs, for state.pt."""
+    return {
+        "config": config.to_dict(),
+        "network": network.state_dict(),
+        "optimizer": (opt.optimizer.state_dict() if opt.native_loss is None
+                      else opt.native_loss.per_parameter_optimizer_state(opt.optimizer.state_dict())),
+        "scheduler": opt.scheduler.state_dict(),
+        "generator": opt.generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "epoch": run.epoch,
+        "best_rmse": run.best_rmse,
+        "best_epoch": run.best_epoch,
+        "history": run.history,
+        "train_seconds": run.train_seconds,
+        "dataset_sha256": dataset.manifest_sha256,
+    }
 
 
 def _native_loss(network: DistanceNetwork, device: torch.device, config: TrainConfig):
