@@ -6,92 +6,14 @@
                                                          # (B, L), (B, L, m), (B, L, 3)
 
 ``FastRNDF`` evaluates a snapshot of the network's weights. On the CPU in float32 it calls
-the compiled C kernel of ``rndf.native`` (values and derivatives; blocks of rows through
-every layer in cache, bias, residual, GELU and feature sum on each register tile), where a
-C compiler is found; elsewhere (CUDA, float64, no compiler, ``RNDF_NATIVE=0``) it runs the
-torch path described below. Both give the eager network's answers to float32 rounding.
-``rndf-bench`` measures every path side by side.
-
-The torch path is a hand-written forward pass:
-
-- The L heads' weights are stacked into (L, in, out) tensors, so that each head layer is
-  one batched matrix product over all heads (``torch.baddbmm``, bias included) instead of
-  L small ones.
-- Feature passing (a cumulative sum over the head axis) is done in place, head by head
-  (``torch.cumsum`` over the leading axis is slower than the L - 1 additions).
-- Rows are processed in chunks that keep the stacked activations in the L2 cache, and on
-  CPU the chunks of a batch run side by side on a pool of worker threads (one per torch
-  thread), each with a single intra-op thread: OpenMP inside every small op pays a
-  barrier per op, and stalls on every op when other processes share the cores.
-- The Jacobian comes from a hand-written reverse pass over all links at once: GELU
-  derivatives are computed once per layer in the forward pass (``aten.gelu_backward``);
-  head j takes the cotangents of the L - j outputs its feature feeds (feature passing),
-  the shared backbone takes all L as one batch, and the encoding's derivative
-  [1, cos x, -sin x] gives dd/dq and dd/dp together (dd/dp costs nothing extra).
-  Its arithmetic is 4.9x that of the values (K=64: 93k multiply-adds per sample forward,
-  365k backward: 36 (head, output) pairs of 8.2k, the backbone 8 x 6.1k, the head tails
-  8 x 2.7k); forward mode (m + 3 tangents) needs 10 x 93k. In time, values + Jacobian
-  cannot cost less than about 1 + 3.9 x (the products' share of the values pass, 0.8 in
-  the C kernel) = 4.1x the values alone with exact derivatives: the C kernel takes 4.2x
-  (one thread, K=64: 8.14 against 1.92 us/sample).
-
-Options measured for the torch path (before the C kernel; us per (q, p) sample, all 8
-links, K=64, float32; one torch thread, CPU time (``time.thread_time``), best of
-interleaved rounds over 8,192 samples, while a one-thread training job ran on the other
-core of the 2-core development machine):
-
-    values                                                      K=64    K=128
-    eager network, whole batch                                  3.54    6.48
-    eager network, chunks of 4,096                              3.65    6.74
-    eager network, chunks of 1,024                              4.03    7.48
-    stacked heads, chunks of 256                                3.82    6.83
-    stacked heads, chunks of 512                   (used)       3.40    6.33
-    stacked heads, chunks of 1,024                              3.36    5.96
-    stacked heads with torch.cumsum, chunks of 512              3.72    6.58
-    wide first matmul (B, K) x (K, L K/2) + transposed bmm      3.77    6.61
-    torch.compile (inductor) of the stacked heads, 1,024        ~2x slower (*)
-    torch.compile of the eager network, freezing on             4.48 vs 3.71 eager (*)
-    ONNX Runtime 1.32 (eager graph, 1 thread, 1,024)            3.08 vs 3.71 torch eager (*)
-    bias folded into the weights by a ones column               3.63 vs 3.14 stacked (*)
-    oneDNN linear + GELU fused (mkldnn._linear_pointwise)       6 % off one layer only (*)
-
-    values + dd/dq (+ dd/dp: the same time within noise)
-    eager: 8 one-hot vjps under vmap, chunks of 2,048           56.1    91.1
-    hand-written forward mode (10 tangents), chunks of 256      50.9    89.9
-    hand-written reverse, gelu_backward per cotangent, 256      21.8    43.8
-    hand-written reverse, all 36 head pairs in one bmm, 256     28.1    51.1
-    hand-written reverse, gelu' once per layer, 128             20.7    36.7
-    hand-written reverse, gelu' once per layer, 256             17.1    33.2
-    hand-written reverse, gelu' once per layer, 512 (used K=64) 15.8    32.4
-    torch.compile of that reverse pass                          no gain (*)
-
-    (*) measured in other runs, so compared with the reference of the same run only.
-
-One thread gains little on the values: both paths are bound by the matrix products
-(about 145 GFLOP/s per core at these shapes: 1.3 us of the 3.4) and by the exact GELU
-(about 0.4-1 ns per element, 1,900 elements per sample). The gains come from threading
-and cache, and for the Jacobian from doing 4.9x instead of about 8 passes' work with
-fewer, larger products.
-
-Two threads (``rndf-bench --threads 2``, K=64, wall time, median; measured while two
-one-thread training jobs kept both cores busy, so every figure is inflated and eager's
-OpenMP teams stall on most ops: re-measure on an idle machine):
-
-    batch                           1        256     16,384    100,000
-    eager values (whole batch)      316,593  913     92.0      19.1
-    fast values (2 workers)         353      7.2     4.7       4.8
-    eager values + dd/dq            3,719    76.7    66.4      110
-    fast values + dd/dq             1,412    35.3    29.0      29.2
-
-A pool of one-thread workers (the default) against OpenMP inside each op (``workers=1``)
-could not be told apart under that load, except that OpenMP teams sometimes stall on
-every op (300 us per sample and more) while the workers never did; on an idle machine the
-workers avoid a barrier per op and the ops too small to be split (the backbone's and the
-heads' tails), so they should scale at least as well. The torch path uses no reduced
-precision: on a trained K=64 model bf16 (autocast) differs from float32 by up to 21 mm and
-the tanh GELU approximation (5e-4 off the exact GELU) by up to 1.3 mm, against the 1e-5 m
-asked. (The C kernel's values pass does use bf16 matrix units, with every operand split
-into three parts: as exact as float32, see ``rndf.native``.)
+the compiled C kernel of ``rndf.native`` (values and derivatives), where a C compiler is
+found; elsewhere (CUDA, float64, no compiler, ``RNDF_NATIVE=0``) it runs a hand-written
+torch pass: the L heads' weights stacked into (L, in, out) tensors by the network's layout
+(``rndf.layout``), so that each head layer is one batched product over all heads; feature
+passing summed in place; rows in chunks that stay in the L2 cache, on a pool of one-thread
+workers on CPU; and the Jacobian from a hand-written reverse pass over all links at once.
+Both give the eager network's answers to float32 rounding. What was measured to choose
+this design: docs/bench/fast-path.md; ``rndf-bench`` measures every path side by side.
 
 Pure torch (no CPU-only ops): runs on CUDA as on CPU (one chunk per 2^20 rows, no worker
 pool). The weights are copied at construction: rebuild the evaluator after changing the
@@ -112,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from rndf.layout import KERNEL_TOPOLOGY
 from rndf.native import NativeForward, NativeUnavailable, kernel_rows
 from rndf.networks import RNDF, DistanceJacobian, DistanceNetwork, check_inputs, distance_and_jacobian
 
@@ -322,32 +245,23 @@ class FastRNDF(_Evaluator):
     ) -> None:
         if not isinstance(network, RNDF):
             raise TypeError(f"FastRNDF needs an RNDF network, got {type(network).__name__}")
+        layout = network.layout
+        layout.check_topology("FastRNDF")
         sd = {k: v.detach().clone() for k, v in network.state_dict().items()}
-        weight = sd["backbone.layers.0.weight"]
+        layout.check_parameters(sd)
+        weight = sd[f"{layout.backbone[0].name}.weight"]
         self.n_joints, self.n_links, self.k = network.n_joints, network.n_links, network.k
         self.device, self.dtype = weight.device, weight.dtype
         self._chunks = (chunk_samples, jacobian_chunk_samples)
-        n_links = self.n_links
 
-        def stack(name: str) -> Tensor:  # (L, out, in) -> (L, in, out), contiguous
-            return (
-                torch.stack([sd[f"heads.{i}.{name}.weight"] for i in range(n_links)])
-                .transpose(1, 2)
-                .contiguous()
-            )
-
-        def stack_bias(name: str) -> Tensor:  # (L, 1, out)
-            return torch.stack([sd[f"heads.{i}.{name}.bias"] for i in range(n_links)])[:, None].contiguous()
-
-        n_backbone = len(network.backbone.layers)
         # backbone: W^T (in, out) and bias (out,); the reverse pass uses W (out, in)
-        self._bb = [
-            (sd[f"backbone.layers.{i}.weight"].T.contiguous(), sd[f"backbone.layers.{i}.bias"])
-            for i in range(n_backbone)
-        ]
-        self._bb_t = [sd[f"backbone.layers.{i}.weight"].contiguous() for i in range(n_backbone)]
-        names = ["res.fc_1", "res.fc_2", "fc_in"] + [f"rest.{i}" for i in range(0, 2 * 4, 2)]
-        self._heads = [(stack(n), stack_bias(n)) for n in names]  # (L, in, out), (L, 1, out)
+        backbone = [dense.stacked(sd, self.n_links) for dense in layout.backbone]  # (1, out, in), (1, out)
+        self._bb = [(w[0].T.contiguous(), b[0]) for w, b in backbone]
+        self._bb_t = [w[0].contiguous() for w, _ in backbone]
+        # the heads, one layer of every head per entry, in the layout's order (res1, res2,
+        # fc_in, the tail): W (L, out, in) -> (L, in, out), b (L, out) -> (L, 1, out)
+        self._heads = [(w.transpose(1, 2).contiguous(), b[:, None].contiguous())
+                       for w, b in (dense.stacked(sd, self.n_links) for dense in layout.head_layers)]
         self._heads_t = [w.transpose(1, 2).contiguous() for w, _ in self._heads]  # (L, out, in)
         # the last layer's weight as a cotangent seed: (L, 1, 8)
         self._seed = self._heads_t[-1]
@@ -561,8 +475,9 @@ def fast_evaluator(
     native: bool | None = None,
 ) -> FastRNDF | EagerEvaluator:
     """The fastest evaluator for ``network``: ``FastRNDF`` for RNDF (``workers`` and
-    ``native`` as there), the eager network (``EagerEvaluator``) for the baselines."""
-    if isinstance(network, RNDF):
+    ``native`` as there), the eager network (``EagerEvaluator``) for the baselines and for an
+    RNDF layout of another topology than FastRNDF computes."""
+    if isinstance(network, RNDF) and network.layout.topology() == KERNEL_TOPOLOGY:
         return FastRNDF(
             network,
             chunk_samples=chunk_samples,

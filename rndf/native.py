@@ -6,61 +6,27 @@
     kernel.jacobian(q, p, d, dd_dq, dd_dp)   # fills d (B, L), dd_dq (B, L, m), dd_dp (B, L, 3)
     kernel.refresh(network); kernel.train_gradients(q, p, y, d, grads)  # see rndf_training.native_step
 
-Why C: the RNDF layers are narrow (K/2 .. 8 columns), so eager PyTorch spends most of its
-time outside the matrix products: one pass over memory per bias, GELU, residual add and
-feature sum, and per-op dispatch. The kernel takes blocks of 64 rows (32 with derivatives)
-through every layer while they stay in the L1/L2 caches, with bias, residual, GELU and the
-feature sum done on each register tile (8 rows x 32 columns of accumulators). It gives the
-eager network's values to float32 rounding: GELU and its derivative come from tables of
-degree-4 polynomials picked by AVX-512 permutes (``scripts/gelu_table.py``; no division or
-exp, 2.4e-7 from exact GELU, where torch's own float32 GELU is 1e-6 off), or from erf
-formulas on CPUs without AVX-512. Tests hold the values to 1e-5 m and the Jacobians to
-1e-4 of their norm against autograd. Every product is an explicit FMA (or, without FMA
-units, an unfused multiply and add), so a row's answer does not depend on the other rows of
-its batch.
-
-Vectors are one register of the build's widest unit (``rndf_vector_width``): 16 floats with
-AVX-512 (tiles of 8 rows x 2 vectors), 8 with AVX2 (6 rows), 4 otherwise (SSE, NEON). Widths
-stay padded to 16 whatever the build. On an AVX2 EPYC (one thread) the bundled K=64's
-values take 4.2 us a sample (4,096 rows) and a training step at batch 1,024 12.6 ms
-(autograd: 26.5); with 16-float vectors there, twice the register, they took 99 us (16,384
-rows; eager PyTorch: 8.3) and 406 ms (GCC moves such vectors through the stack).
-
-GELU's cost, K=64, one thread, 16,384 rows (alternating in one process): the values pass
-took 2.13 us/sample with the rational erf, 1.92 with the tables, and 1.55 with GELU left
-out (a wrong answer, to bound what GELU costs). The derivatives' pass went from 13.95 to
-8.14 us/sample (4,096 rows) when its Abramowitz & Stegun erf with a polynomial exp gave
-way to the tables.
-
-Derivatives: one forward pass keeping each GELU's derivative, then one reverse pass for
-all L links (the multiply-adds of exact derivatives are about 4.9x those of the values,
-the time at least about 4.1x, see ``rndf.fast``), with transposed weight copies so that
-every reverse product uses the same kernel.
+The kernel takes blocks of rows through every layer while they stay in cache, with bias,
+residual, GELU and the feature sum on each register tile, and gives the eager network's
+values to float32 rounding (tests hold values to 1e-5 m and Jacobians to 1e-4 of their norm
+against autograd). Its weight buffers are packed here layer by layer from the network's
+layout (``rndf.layout.RNDFLayout``), one entry of ``NativeForward.layers`` per dense layer.
 
 The kernel is compiled on first use with the machine's C compiler (``$CC``, else ``cc``)
 for the machine's own vector units (``-march=native``), into a cache directory keyed by
 the source, the compiler and the CPU (``$RNDF_NATIVE_CACHE``, default
-``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. Without a compiler,
+``~/.cache/rndf/native``); ``RNDF_NATIVE=0`` turns it off. At load the build's own account
+of what it was compiled for (ABI version, padding, maximum layers and width, the sizes and
+field offsets of its structs, its topology) is compared with this module's ctypes mirror
+and with ``rndf.layout``; a build that differs is refused. Without a compiler, or refused,
 ``NativeUnavailable`` says why and callers (``rndf.fast``) fall back to the torch path.
 
-Reduced precision, as exact as float32 (``scripts/reduced_precision.py`` measured the
-candidates): this CPU has AMX bf16 matrix units (about 1,250 GMAC/s per core at peak, 16x
-its float32 FMAs). Products of operands split into bf16 parts reach the 1e-5 m bound on
-values only with three parts each and six products (bf16x3: 3.2e-5 m, bf16x5: 2.3e-5 m,
-bf16x6: 1.9e-6 m on the bundled K=64 model; for derivatives, bound 1e-4 of their norm,
-bf16x4 in the reverse pass gave 5.9e-5 and bf16x3 7e-5 to 1.2e-4). The kernel does bf16x6
-for the products wide enough to gain (see "AMX products" in rndf_forward.c), forward and
-reverse: the input's parts by truncation (exact, one word permute per 32 values), the
-weights' prepared here (``_amx_tiles``), the bias, residual and GELU on the vector units as
-before; values 1.25-1.4x faster, derivatives about 1.1x. Training stays float32. Where the
-CPU, the compiler or Linux does not offer AMX, or with ``RNDF_AMX=0``, every product takes
-the float32 FMA path.
-
-Threads: a call's rows are cut into blocks that the calling thread and up to ``threads - 1``
-of the kernel's own pool threads (started on first use, asleep between calls) take from one
-shared counter; a pool thread that wakes late takes fewer blocks instead of delaying the
-call. One call holds the pool at a time; a call that finds it held runs on its own thread.
-The C call releases the GIL (ctypes).
+Where the CPU, the compiler and Linux offer AMX bf16 matrix units, the values and
+derivatives passes take their wider products there with every operand split into three
+bf16 parts (as exact as float32; ``RNDF_AMX=0`` turns it off); training stays float32.
+A call's rows are shared by the calling thread and up to ``threads - 1`` of the kernel's
+own pool threads; the C call releases the GIL (ctypes). Design and measurements:
+docs/bench/fast-path.md.
 """
 
 from __future__ import annotations
@@ -75,21 +41,26 @@ import subprocess
 import tempfile
 import threading
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
+from rndf.layout import KERNEL_TOPOLOGY, RNDF_PARTS, Dense, LayoutMismatch
 from rndf.networks import RNDF, check_inputs
 
-__all__ = ["NativeForward", "NativeUnavailable", "kernel_rows", "load_library", "native_enabled"]
+__all__ = ["KernelLayer", "NativeForward", "NativeUnavailable", "check_build", "kernel_rows", "load_library",
+           "native_enabled"]
 
 logger = logging.getLogger(__name__)
 
 _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
-_ABI_VERSION = 9
-_MAX_LAYERS = 8
-_MAX_WIDTH = 1024
+# What the kernel is compiled for (rndf_forward.c's RNDF_ABI_VERSION, MAX_LAYERS, MAX_WIDTH, PAD);
+# check_build compares them, and the structs below, with what a build reports
+_ABI_VERSION = 10
+_MAX_LAYERS = 8  # dense layers per repeated part (backbone, tail)
+_MAX_WIDTH = 1024  # widest padded activation
 _PAD = 16  # output widths are padded to a multiple of this (the C kernel's PAD; its vectors divide it)
 _FLAGS = ["-O3", "-march=native", "-fopenmp-simd", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared",
           "-pthread"]
@@ -142,6 +113,20 @@ class _Grads(ctypes.Structure):
         ("fc_in", _Grad),
         ("tail", _Grad * _MAX_LAYERS),
     ]
+
+
+_STRUCTS: dict[str, type[ctypes.Structure]] = {
+    "rndf_dense": _Dense, "rndf_net": _Net, "rndf_grad": _Grad, "rndf_grads": _Grads}
+
+
+class KernelLayer(NamedTuple):
+    """One dense layer as the kernel reads it (the struct points into these tensors)."""
+
+    dense: Dense  # its place in the layout (dense.part: the struct field, dense.index)
+    prefixes: list[str]  # the parameter prefix of each copy (head)
+    w: Tensor  # W^T (copies, in, n_pad), for the forward pass
+    wt: Tensor  # W (copies, out, n_in_pad), for the reverse pass
+    b: Tensor  # (copies, n_pad)
 
 
 def _env_on(name: str) -> bool:
@@ -211,9 +196,7 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
     if not target.exists():
         _build(cc, target, flags)
     lib = ctypes.CDLL(str(target))
-    lib.rndf_abi_version.restype = ctypes.c_int
-    if lib.rndf_abi_version() != _ABI_VERSION:
-        raise NativeUnavailable(f"{target} has ABI {lib.rndf_abi_version()}, expected {_ABI_VERSION}")
+    check_build(lib, str(target))
     lib.rndf_vector_width.restype = ctypes.c_int
     lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                                  ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
@@ -229,6 +212,57 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
     lib.rndf_amx_enable.restype = ctypes.c_int
     lib.rndf_amx_enable.argtypes = []
     return lib
+
+
+def expected_build() -> dict[str, int]:
+    """What a build must report (``rndf_layout_name`` / ``rndf_layout_value``): this module's
+    compiled-in constants, and the size and every field offset of its ctypes structs."""
+    expected = {"abi_version": _ABI_VERSION, "pad": _PAD, "max_layers": _MAX_LAYERS, "max_width": _MAX_WIDTH}
+    for c_name, struct in _STRUCTS.items():
+        expected[f"sizeof {c_name}"] = ctypes.sizeof(struct)
+        for field, *_ in struct._fields_:
+            expected[f"{c_name}.{field}"] = getattr(struct, field).offset
+    return expected
+
+
+def reported_build(lib: ctypes.CDLL) -> tuple[dict[str, int], str]:
+    """What a build says it was compiled for: (name -> value, its topology string)."""
+    lib.rndf_layout_count.restype = ctypes.c_int
+    lib.rndf_layout_name.restype = ctypes.c_char_p
+    lib.rndf_layout_name.argtypes = [ctypes.c_int]
+    lib.rndf_layout_value.restype = ctypes.c_long
+    lib.rndf_layout_value.argtypes = [ctypes.c_int]
+    lib.rndf_topology.restype = ctypes.c_char_p
+    values = {}
+    for i in range(lib.rndf_layout_count()):
+        name = lib.rndf_layout_name(i)
+        values[(name or b"").decode()] = int(lib.rndf_layout_value(i))
+    return values, (lib.rndf_topology() or b"").decode()
+
+
+def check_build(lib: ctypes.CDLL, where: str = "the native RNDF kernel") -> None:
+    """Raise NativeUnavailable, naming every difference, unless ``lib`` was compiled for this
+    module's ABI and structs (``expected_build``) and for rndf.layout's KERNEL_TOPOLOGY, and
+    the structs hold a field for each of the layout's parts (RNDF_PARTS)."""
+    try:
+        reported, topology = reported_build(lib)
+    except AttributeError as e:
+        raise NativeUnavailable(f"{where} does not report what it was compiled for ({e}): rebuild it from "
+                                "rndf/csrc") from e
+    expected = expected_build()
+    differences = [f"{name}: {reported.get(name, 'absent')} in the kernel, {value} in rndf.native"
+                   for name, value in expected.items() if reported.get(name) != value]
+    differences += [f"{name}: {value} in the kernel, absent in rndf.native"
+                    for name, value in reported.items() if name not in expected]
+    if topology != KERNEL_TOPOLOGY:
+        differences.append(f"topology {topology!r} in the kernel, {KERNEL_TOPOLOGY!r} in rndf.layout")
+    for c_name in ("rndf_net", "rndf_grads"):
+        fields = [field for field, *_ in _STRUCTS[c_name]._fields_]
+        if [field for field in fields if field in RNDF_PARTS] != list(RNDF_PARTS):
+            differences.append(f"struct {c_name} holds the parts {fields}, rndf.layout lays out {RNDF_PARTS}")
+    if differences:
+        raise NativeUnavailable(f"{where} was compiled for another layout than rndf.native and rndf.layout "
+                                f"describe: {'; '.join(differences)}")
 
 
 _amx_granted: dict[int, bool] = {}
@@ -276,7 +310,9 @@ class NativeForward:
     """The C kernel bound to a snapshot of one RNDF network's weights (float32, CPU).
 
     Raises NativeUnavailable if the kernel cannot be built here or does not take this
-    network (more than 8 backbone or tail layers, or wider than 1,024). ``amx``: let the
+    network (another topology than the kernel's, more than 8 backbone or tail layers, or
+    wider than 1,024), LayoutMismatch if the network's parameters do not follow its layout.
+    The buffers are packed by the network's layout (``rndf.layout``). ``amx``: let the
     values and derivatives passes use the AMX tile unit where the CPU and the build have it
     (None: unless ``RNDF_AMX=0``; training passes False, since it refreshes the weights every
     step and its own pass is float32 throughout).
@@ -285,43 +321,40 @@ class NativeForward:
     def __init__(self, network: RNDF, library: ctypes.CDLL | None = None, *, amx: bool | None = None) -> None:
         if not isinstance(network, RNDF):
             raise NativeUnavailable(f"the native kernel takes RNDF networks, not {type(network).__name__}")
+        layout = network.layout
+        try:
+            layout.check_topology("the native kernel")
+        except LayoutMismatch as e:
+            raise NativeUnavailable(str(e)) from e
         sd = {k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()}
-        n_links, k = network.n_links, network.k
-        n_backbone = len(network.backbone.layers)
-        n_tail = sum(1 for name in sd if name.startswith("heads.0.rest.") and name.endswith(".weight"))
-        widest = max(w.shape[0] for w in sd.values() if w.ndim == 2)
-        if n_backbone > _MAX_LAYERS or n_tail > _MAX_LAYERS or max(k, widest) > _MAX_WIDTH:
+        layout.check_parameters(sd)
+        n_backbone, n_tail = len(layout.backbone), len(layout.tail)
+        widest = max(dense.n_out for dense in layout.layers)
+        if n_backbone > _MAX_LAYERS or n_tail > _MAX_LAYERS or max(layout.k, widest) > _MAX_WIDTH:
             raise NativeUnavailable(f"the native kernel takes at most {_MAX_LAYERS} layers per part and "
                                     f"widths up to {_MAX_WIDTH}")
         self._lib = library or load_library()  # library: one from build_library (tests)
-        self.n_joints, self.n_links, self.k = network.n_joints, n_links, k
-        # per dense layer, in the C struct's order: (field, index or None, the parameter name
-        # prefix of each copy (head), W^T (heads, in, n_pad) for the forward, W (heads, out,
-        # n_in_pad) for the reverse pass, b (heads, n_pad)); the struct points into them
-        self.layers: list[tuple[str, int | None, list[str], Tensor, Tensor, Tensor]] = []
-
-        def dense(field: str, index: int | None, prefixes: list[str]) -> _Dense:
-            n_out, n_in = sd[f"{prefixes[0]}.weight"].shape
-            n_pad, n_in_pad = _pad(n_out), _pad(n_in)
-            w = torch.zeros((len(prefixes), n_in, n_pad))
-            wt = torch.zeros((len(prefixes), n_out, n_in_pad))
-            b = torch.zeros((len(prefixes), n_pad))
-            self.layers.append((field, index, prefixes, w, wt, b))
-            return _Dense(n_in, n_out, n_pad, n_in_pad, w.data_ptr(), b.data_ptr(), wt.data_ptr())
-
-        def head(field: str, name: str, index: int | None = None) -> _Dense:
-            return dense(field, index, [f"heads.{i}.{name}" for i in range(n_links)])
-
+        self.layout = layout
+        self.n_joints, self.n_links, self.k = network.n_joints, network.n_links, layout.k
+        # per dense layer, in the layout's order (the C struct's): its buffers, which the
+        # struct points into
+        self.layers: list[KernelLayer] = []
         net = _Net()
-        net.n_joints, net.k, net.n_links = self.n_joints, k, n_links
-        net.n_backbone = n_backbone
-        for i in range(n_backbone):
-            net.backbone[i] = dense("backbone", i, [f"backbone.layers.{i}"])
-        net.res1, net.res2 = head("res1", "res.fc_1"), head("res2", "res.fc_2")
-        net.fc_in = head("fc_in", "fc_in")
-        net.n_tail = n_tail
-        for i in range(n_tail):
-            net.tail[i] = head("tail", f"rest.{2 * i}", i)
+        net.n_joints, net.k, net.n_links = self.n_joints, self.k, self.n_links
+        net.n_backbone, net.n_tail = n_backbone, n_tail
+        for dense in layout.layers:
+            prefixes = dense.prefixes(self.n_links)
+            n_pad, n_in_pad = _pad(dense.n_out), _pad(dense.n_in)
+            w = torch.zeros((len(prefixes), dense.n_in, n_pad))
+            wt = torch.zeros((len(prefixes), dense.n_out, n_in_pad))
+            b = torch.zeros((len(prefixes), n_pad))
+            self.layers.append(KernelLayer(dense, prefixes, w, wt, b))
+            entry = _Dense(dense.n_in, dense.n_out, n_pad, n_in_pad,
+                           w.data_ptr(), b.data_ptr(), wt.data_ptr())
+            if dense.index is None:
+                setattr(net, dense.part, entry)
+            else:
+                getattr(net, dense.part)[dense.index] = entry
         self._net = net
         # AMX (see rndf_forward.c, "AMX products"): the products wide enough to gain, at
         # least 30 inputs and 32 outputs (a narrower one spends more on splitting its input
@@ -339,28 +372,28 @@ class NativeForward:
             self._load({k: v.detach().to("cpu", torch.float32) for k, v in network.state_dict().items()})
 
     def _load(self, sd: dict[str, Tensor]) -> None:
-        self.load_stacks([(torch.stack([sd[f"{prefix}.weight"] for prefix in prefixes]),
-                           torch.stack([sd[f"{prefix}.bias"] for prefix in prefixes]))
-                          for _, _, prefixes, *_ in self.layers])
+        self.layout.check_parameters(sd)
+        self.load_stacks([layer.dense.stacked(sd, self.n_links) for layer in self.layers])
 
     def load_stacks(self, stacks: list[tuple[Tensor, Tensor]]) -> None:
         """Copy weights in from one (W (heads, out, in), b (heads, out)) pair per entry of
         ``layers`` (float32 CPU): what ``refresh`` does from a network, without gathering
         its parameters (rndf_training.native_step keeps them in such stacks)."""
-        for (_, _, _, w, wt, b), (weight, bias) in zip(self.layers, stacks, strict=True):
+        for layer, (weight, bias) in zip(self.layers, stacks, strict=True):
             n_out, n_in = weight.shape[1:]
-            w[:, :, :n_out] = weight.transpose(1, 2)
-            wt[:, :, :n_in] = weight
-            b[:, :n_out] = bias
+            layer.w[:, :, :n_out] = weight.transpose(1, 2)
+            layer.wt[:, :, :n_in] = weight
+            layer.b[:, :n_out] = bias
         if not self.amx:
             return
-        for field, index, _, w, wt, _ in self.layers:  # the bf16 parts of the products wide enough
-            for name, matrix in (("wb", w), ("wtb", wt)):
+        for layer in self.layers:  # the bf16 parts of the products wide enough
+            part, index = layer.dense.part, layer.dense.index
+            for name, matrix in (("wb", layer.w), ("wtb", layer.wt)):
                 if matrix.shape[1] >= _AMX_MIN_IN and matrix.shape[2] >= _AMX_MIN_OUT:
                     parts = _amx_tiles(matrix)
-                    self._amx_parts[(field, index, name)] = parts  # keeps the memory the struct points into
-                    dense = getattr(self._net, field)
-                    setattr(dense if index is None else dense[index], name, parts.data_ptr())
+                    self._amx_parts[(part, index, name)] = parts  # keeps the memory the struct points into
+                    entry = getattr(self._net, part)
+                    setattr(entry if index is None else entry[index], name, parts.data_ptr())
 
     def __call__(self, q: Tensor, p: Tensor, out: Tensor | None = None, threads: int = 1) -> Tensor:
         """q (B, m), p (B, 3) float32 CPU -> d (B, L); ``out``, if given, is a contiguous
@@ -418,14 +451,14 @@ class NativeForward:
         if weights is not None:
             _check_output("weights", weights, (q.shape[0], self.n_links))
         g = _Grads()
-        for (field, index, _, w, _, b), (dw, db) in zip(self.layers, grads, strict=True):
-            _check_output("dW", dw, tuple(w.shape))
-            _check_output("db", db, tuple(b.shape))
+        for layer, (dw, db) in zip(self.layers, grads, strict=True):
+            _check_output("dW", dw, tuple(layer.w.shape))
+            _check_output("db", db, tuple(layer.b.shape))
             entry = _Grad(dw.data_ptr(), db.data_ptr())
-            if index is None:
-                setattr(g, field, entry)
+            if layer.dense.index is None:
+                setattr(g, layer.dense.part, entry)
             else:
-                getattr(g, field)[index] = entry
+                getattr(g, layer.dense.part)[layer.dense.index] = entry
         sse = ctypes.c_double(0.0)
         _raise_for(self._lib.rndf_train_gradients(
             ctypes.byref(self._net), q.data_ptr(), p.data_ptr(), y.data_ptr(),

@@ -11,8 +11,11 @@ in the robot base frame, to one signed distance per link ``d`` (B, L) in metres
 - ``NeuralJSDF``    baseline: one MLP with a skip connection and L outputs.
 
 ``build_network(NetworkConfig(...))`` builds any of them; ``distance_and_jacobian`` gives
-d together with dd/dq and/or dd/dp for any of them.  Layer sizes and the iiwa parameter
-counts (m=7, L=8) are in /work/shared/FACTS.md section 2.
+d together with dd/dq and/or dd/dp for any of them.  Their layers (widths, order,
+activations, parameter names) are described once, in ``rndf.layout``: the modules here are
+built from those layouts and checked against them when built.  Parameter counts for the
+iiwa (m=7, L=8): RNDF 95,098 at K=64 and 243,466 at K=128, MultiHeadMLP 166,122,
+NeuralJSDF 199,658 (tests/unit/test_networks.py).
 
 This module knows nothing of gRPC, files or robots: it is pure torch.
 """
@@ -20,9 +23,8 @@ This module knows nothing of gRPC, files or robots: it is pure torch.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import logging
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -30,21 +32,37 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from rndf.layout import (
+    MULTIHEAD_WIDTH,
+    NJSDF_WIDTH,
+    Dense,
+    MultiHeadLayout,
+    NetworkLayout,
+    NeuralJSDFLayout,
+    RNDFLayout,
+    check_rndf_sizes,
+    encoding_size,
+)
+
+__all__ = [
+    "ARCHS",
+    "RNDF",
+    "DistanceJacobian",
+    "DistanceNetwork",
+    "MultiHeadMLP",
+    "NetworkConfig",
+    "NeuralJSDF",
+    "build_network",
+    "check_inputs",
+    "count_parameters",
+    "distance_and_jacobian",
+    "encoding_size",
+    "position_encoding",
+]
+
 logger = logging.getLogger(__name__)
 
 ARCHS = ("rndf", "multihead", "njsdf")
-
-# Fixed layer widths.  The RNDF head MLP and the baselines' widths do not depend on K, m
-# or L; only their input and output layers do.
-RNDF_HEAD_WIDTHS = (64, 32, 16, 8)  # head MLP after the residual block: K->64->32->16->8->1
-MULTIHEAD_WIDTH = 64  # MultiHeadMLP trunk width (the global feature size)
-MULTIHEAD_HEAD_WIDTHS = (128, 64, 32, 16)  # MultiHeadMLP head: 64->128->64->32->16->1
-NJSDF_WIDTH = 256  # NeuralJSDF hidden width
-
-
-def encoding_size(n_joints: int) -> int:
-    """Number of values the position encoding gives for m = ``n_joints``: 3 * (m + 3)."""
-    return 3 * (n_joints + 3)
 
 
 def position_encoding(q: Tensor, p: Tensor) -> Tensor:
@@ -114,13 +132,7 @@ class NetworkConfig:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout!r}")
         n_enc = encoding_size(self.n_joints)
         if self.arch == "rndf":
-            if self.k % 4 != 0:
-                raise ValueError(f"k must be a multiple of 4 for arch 'rndf', got {self.k}")
-            if self.k <= n_enc:
-                raise ValueError(
-                    f"k must exceed the position encoding size 3 * (n_joints + 3) = {n_enc} "
-                    f"for arch 'rndf' (the backbone outputs k - {n_enc} features), got {self.k}"
-                )
+            check_rndf_sizes(self.n_joints, self.k)
         width = {"multihead": MULTIHEAD_WIDTH, "njsdf": NJSDF_WIDTH}.get(self.arch)
         if width is not None and width <= n_enc:
             raise ValueError(
@@ -151,19 +163,41 @@ class NetworkConfig:
 # Building blocks
 
 
-def mlp(widths: tuple[int, ...] | list[int], act: type[nn.Module] = nn.GELU) -> nn.Sequential:
-    """Linear layers widths[0] -> widths[1] -> ... -> widths[-1], ``act`` between them
-    (not after the last)."""
-    layers: list[nn.Module] = []
-    for i, (n_in, n_out) in enumerate(itertools.pairwise(widths)):
-        if i > 0:
-            layers.append(act())
-        layers.append(nn.Linear(n_in, n_out))
-    return nn.Sequential(*layers)
+ACTIVATIONS: dict[str, Callable[[Tensor], Tensor]] = {"gelu": F.gelu, "relu": F.relu}
+ACTIVATION_MODULES: dict[str, type[nn.Module]] = {"gelu": nn.GELU, "relu": nn.ReLU}
+
+
+def linear(layer: Dense) -> nn.Linear:
+    """The torch layer of one laid-out dense layer (without its activation)."""
+    return nn.Linear(layer.n_in, layer.n_out)
+
+
+def activation(layer: Dense) -> Callable[[Tensor], Tensor]:
+    """The function applied after ``layer``: its activation, or the identity."""
+    if layer.activation is None:
+        return _identity
+    return ACTIVATIONS[layer.activation]
+
+
+def _identity(x: Tensor) -> Tensor:
+    return x
+
+
+def sequential(layers: Sequence[Dense]) -> nn.Sequential:
+    """Linear layers in order, each followed by its activation module where it has one
+    (Linear layers at even indices while every layer but the last has one)."""
+    modules: list[nn.Module] = []
+    for layer in layers:
+        modules.append(linear(layer))
+        if layer.activation is not None:
+            modules.append(ACTIVATION_MODULES[layer.activation]())
+    return nn.Sequential(*modules)
 
 
 class DistanceNetwork(nn.Module):
     """Base class: checks q and p, encodes them, and leaves the rest to ``encoded_forward``."""
+
+    layout: NetworkLayout
 
     def __init__(self, n_joints: int, n_links: int) -> None:
         super().__init__()
@@ -173,6 +207,10 @@ class DistanceNetwork(nn.Module):
     @property
     def config(self) -> NetworkConfig:
         raise NotImplementedError
+
+    def _check_layout(self) -> None:
+        """Raise LayoutMismatch unless the modules built hold exactly the layout's parameters."""
+        self.layout.check_parameters(dict(self.named_parameters()), f"the {type(self).__name__} modules")
 
     def forward(self, q: Tensor, p: Tensor) -> Tensor:
         """q: (B, m) joint angles in rad, p: (B, 3) points in m -> d: (B, L) in m.
@@ -204,37 +242,41 @@ class DistanceNetwork(nn.Module):
 class HourglassBackbone(nn.Module):
     """Encoding (B, E) -> global feature (B, K).
 
-    Linear E->K, K->K/2, K/2->K/4, K/4->K/2, K/2->(K-E), GELU after each, then the
-    encoding is concatenated back on (skip connection).
+    The layout's backbone (Linear E->K, K->K/2, K/2->K/4, K/4->K/2, K/2->(K-E), GELU after
+    each), then the encoding is concatenated back on (skip connection).
     """
 
-    def __init__(self, n_enc: int, k: int, dropout: float = 0.0) -> None:
+    def __init__(self, layers: Sequence[Dense], dropout: float = 0.0) -> None:
         super().__init__()
-        widths = (n_enc, k, k // 2, k // 4, k // 2, k - n_enc)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
+        self.layers = nn.ModuleList(linear(layer) for layer in layers)
+        self._activations = [activation(layer) for layer in layers]
         # Dropout before every layer but the first, as in the reference release.  An
         # Identity when off, so that vmap-based Jacobians never meet a random op.
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
 
     def forward(self, enc: Tensor) -> Tensor:
         x = enc
-        for i, layer in enumerate(self.layers):
+        for i, (layer, act) in enumerate(zip(self.layers, self._activations, strict=True)):
             if i > 0:
                 x = self.dropout(x)
-            x = F.gelu(layer(x))
+            x = act(layer(x))
         return torch.cat([x, enc], dim=-1)  # (B, K - E) + (B, E) -> (B, K)
 
 
 class ResidualBlock(nn.Module):
-    """(B, K) -> (B, K): GELU(x + fc_2(GELU(fc_1(x)))), with fc_1: K->K/2, fc_2: K/2->K."""
+    """(B, K) -> (B, K): GELU(x + fc_2(GELU(fc_1(x)))), with fc_1: K->K/2, fc_2: K/2->K
+    (the layout's residual layers; fc_2 adds the block's input before its activation)."""
 
-    def __init__(self, dim: int) -> None:
+    def __init__(self, fc_1: Dense, fc_2: Dense) -> None:
         super().__init__()
-        self.fc_1 = nn.Linear(dim, dim // 2)
-        self.fc_2 = nn.Linear(dim // 2, dim)
+        if fc_1.adds_input or not fc_2.adds_input:
+            raise ValueError("a residual block adds its input before its second layer's activation only")
+        self.fc_1 = linear(fc_1)
+        self.fc_2 = linear(fc_2)
+        self._act_1, self._act_2 = activation(fc_1), activation(fc_2)
 
     def forward(self, x: Tensor) -> Tensor:
-        return F.gelu(x + self.fc_2(F.gelu(self.fc_1(x))))
+        return self._act_2(x + self.fc_2(self._act_1(self.fc_1(x))))
 
 
 class LinkHead(nn.Module):
@@ -252,22 +294,23 @@ class LinkHead(nn.Module):
     the sum: the next layer is linear.
     """
 
-    def __init__(self, k: int) -> None:
+    def __init__(self, layout: RNDFLayout) -> None:
         super().__init__()
-        self.res = ResidualBlock(k)
-        self.fc_in = nn.Linear(k, RNDF_HEAD_WIDTHS[0])
-        self.rest = mlp(RNDF_HEAD_WIDTHS + (1,))  # 64 -> 32 -> 16 -> 8 -> 1
+        self.res = ResidualBlock(*layout.residual)
+        self.fc_in = linear(layout.fc_in)
+        self._act_in = activation(layout.fc_in)
+        self.rest = sequential(layout.tail)  # 64 -> 32 -> 16 -> 8 -> 1
 
     def forward(self, f: Tensor, passed: Tensor | None) -> tuple[Tensor, Tensor]:
         """f: (B, K) global feature, passed: (B, 64) or None -> (d (B, 1), h (B, 64))."""
-        h = F.gelu(self.fc_in(self.res(f)))  # (B, 64)
+        h = self._act_in(self.fc_in(self.res(f)))  # (B, 64)
         if passed is not None:
             h = h + passed
         return self.rest(h), h
 
 
 class RNDF(DistanceNetwork):
-    """Robot Neural Distance Function (FACTS.md section 2).
+    """Robot Neural Distance Function: the layout ``rndf.layout.RNDFLayout``.
 
     (q, p) -> encoding (B, E) -> hourglass backbone -> global feature (B, K) -> one
     ``LinkHead`` per link, links in kinematic-chain order (base first), each head passing
@@ -275,13 +318,17 @@ class RNDF(DistanceNetwork):
     Parameters for m=7, L=8: 95,098 at K=64, 243,466 at K=128.
     """
 
+    layout: RNDFLayout
+
     def __init__(self, n_joints: int = 7, n_links: int = 8, k: int = 64, dropout: float = 0.0):
         NetworkConfig("rndf", n_joints, n_links, k, dropout)  # validates the sizes
         super().__init__(n_joints, n_links)
         self.k = k
         self.dropout = dropout
-        self.backbone = HourglassBackbone(encoding_size(n_joints), k, dropout)
-        self.heads = nn.ModuleList(LinkHead(k) for _ in range(n_links))
+        self.layout = RNDFLayout(n_joints, n_links, k)
+        self.backbone = HourglassBackbone(self.layout.backbone, dropout)
+        self.heads = nn.ModuleList(LinkHead(self.layout) for _ in range(n_links))
+        self._check_layout()
 
     @property
     def config(self) -> NetworkConfig:
@@ -289,7 +336,9 @@ class RNDF(DistanceNetwork):
 
     @property
     def first_layer(self) -> nn.Linear:
-        return self.backbone.layers[0]
+        layer = self.backbone.layers[0]
+        assert isinstance(layer, nn.Linear)
+        return layer
 
     def encoded_forward(self, x: Tensor) -> Tensor:
         f = self.backbone(x)  # (B, K)
@@ -308,7 +357,8 @@ class MultiHeadMLP(DistanceNetwork):
     """Multi-head baseline: RNDF's layout with plain layers and no feature passing.
 
     Trunk E->64->64->64->(64-E), GELU after each, concatenated with the encoding (-> 64),
-    then per link a head 64->128->64->32->16->1 with GELU between layers.
+    then per link a head 64->128->64->32->16->1 with GELU between layers
+    (``rndf.layout.MultiHeadLayout``).
     166,122 parameters for m=7, L=8.  The paper gives no code; this layout reproduces its
     count, and GELU matches RNDF so that the comparison isolates the architecture.
     """
@@ -316,9 +366,10 @@ class MultiHeadMLP(DistanceNetwork):
     def __init__(self, n_joints: int = 7, n_links: int = 8) -> None:
         NetworkConfig("multihead", n_joints, n_links)  # validates the sizes
         super().__init__(n_joints, n_links)
-        n_enc, w = encoding_size(n_joints), MULTIHEAD_WIDTH
-        self.trunk = mlp((n_enc, w, w, w, w - n_enc))
-        self.heads = nn.ModuleList(mlp((w, *MULTIHEAD_HEAD_WIDTHS, 1)) for _ in range(n_links))
+        self.layout = MultiHeadLayout(n_joints, n_links)
+        self.trunk = sequential(self.layout.part("trunk"))  # GELU after its last layer too
+        self.heads = nn.ModuleList(sequential(self.layout.part("heads")) for _ in range(n_links))
+        self._check_layout()
 
     @property
     def config(self) -> NetworkConfig:
@@ -326,10 +377,12 @@ class MultiHeadMLP(DistanceNetwork):
 
     @property
     def first_layer(self) -> nn.Linear:
-        return self.trunk[0]
+        layer = self.trunk[0]
+        assert isinstance(layer, nn.Linear)
+        return layer
 
     def encoded_forward(self, x: Tensor) -> Tensor:
-        f = torch.cat([F.gelu(self.trunk(x)), x], dim=-1)  # (B, 64 - E) + (B, E) -> (B, 64)
+        f = torch.cat([self.trunk(x), x], dim=-1)  # (B, 64 - E) + (B, E) -> (B, 64)
         return torch.cat([head(f) for head in self.heads], dim=-1)  # L x (B, 1) -> (B, L)
 
 
@@ -337,15 +390,17 @@ class NeuralJSDF(DistanceNetwork):
     """Neural-JSDF baseline: one ReLU MLP with a skip connection of the encoding.
 
     E->256->(256-E), ReLU after each, concatenated with the encoding (-> 256), then
-    256->256->256->L with ReLU between layers.  199,658 parameters for m=7, L=8.
+    256->256->256->L with ReLU between layers (``rndf.layout.NeuralJSDFLayout``).
+    199,658 parameters for m=7, L=8.
     """
 
     def __init__(self, n_joints: int = 7, n_links: int = 8) -> None:
         NetworkConfig("njsdf", n_joints, n_links)  # validates the sizes
         super().__init__(n_joints, n_links)
-        n_enc, w = encoding_size(n_joints), NJSDF_WIDTH
-        self.inner = mlp((n_enc, w, w - n_enc), act=nn.ReLU)
-        self.outer = mlp((w, w, w, n_links), act=nn.ReLU)
+        self.layout = NeuralJSDFLayout(n_joints, n_links)
+        self.inner = sequential(self.layout.part("inner"))  # ReLU after its last layer too
+        self.outer = sequential(self.layout.part("outer"))
+        self._check_layout()
 
     @property
     def config(self) -> NetworkConfig:
@@ -353,11 +408,14 @@ class NeuralJSDF(DistanceNetwork):
 
     @property
     def first_layer(self) -> nn.Linear:
-        return self.inner[0]
+        layer = self.inner[0]
+        assert isinstance(layer, nn.Linear)
+        return layer
 
     def encoded_forward(self, x: Tensor) -> Tensor:
-        f = torch.cat([F.relu(self.inner(x)), x], dim=-1)  # (B, 256 - E) + (B, E) -> (B, 256)
-        return self.outer(f)  # (B, L)
+        f = torch.cat([self.inner(x), x], dim=-1)  # (B, 256 - E) + (B, E) -> (B, 256)
+        out: Tensor = self.outer(f)  # (B, L)
+        return out
 
 
 def build_network(config: NetworkConfig) -> DistanceNetwork:

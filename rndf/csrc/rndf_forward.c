@@ -3,9 +3,12 @@
  *
  * Built and loaded by rndf/native.py (C11 with GCC/Clang vector extensions, no Python or torch headers; compiled
  * with the machine's C compiler for the machine's own vector units). The Python side
- * lays the weights out as described at struct rndf_net and checks every shape.
+ * lays the weights out as described at struct rndf_net, packed layer by layer from the
+ * network's layout (rndf/layout.py), and checks every shape; at load it compares what this
+ * build reports (rndf_layout_name / rndf_layout_value, rndf_topology) with its own mirror.
+ * Every width comes from the struct: a change of widths in rndf/layout.py needs no change here.
  *
- * Network (rndf/networks.py, RNDF): x = [q, p] (n = m + 3 values), enc = [x, sin x, cos x];
+ * Network (rndf/layout.py, RNDFLayout): x = [q, p] (n = m + 3 values), enc = [x, sin x, cos x];
  * backbone: dense + GELU layers, its output concatenated with enc gives the feature f (K);
  * head l: a = gelu(f W1 + b1); r = gelu(a W2 + b2 + f); h_l = gelu(r Win + bin);
  * H_l = h_0 + ... + h_l (feature passing); then dense + GELU layers to one output, the
@@ -73,10 +76,18 @@
 #ifndef JAC_BLOCK_ROWS
 #define JAC_BLOCK_ROWS (BLOCK_ROWS / 2)
 #endif
-#define MAX_LAYERS 8
-#define MAX_WIDTH 1024 /* widest activation */
+#define MAX_LAYERS 8    /* dense layers per repeated part (backbone, tail); native.py's _MAX_LAYERS */
+#define MAX_WIDTH 1024  /* widest padded activation; native.py's _MAX_WIDTH */
 
-#define RNDF_ABI_VERSION 9
+#define RNDF_ABI_VERSION 10 /* native.py's _ABI_VERSION: change both with the structs below */
+/* What this file computes, as rndf/layout.py's RNDFLayout.topology() writes it (its
+   KERNEL_TOPOLOGY): the encoding; each part's activations and additions ("gelu*": any number
+   of GELU layers); the head's feature, tapped after fc_in's GELU and summed over the heads so
+   far ("+passed"); one output per head. */
+#define RNDF_TOPOLOGY                                                                             \
+    "encoding=x|sin x|cos x; backbone=gelu*,gelu; feature=backbone|encoding; res1=gelu; "         \
+    "res2=+input,gelu; fc_in=gelu,+passed; tail=gelu*,linear; outputs=1"
+#define ENCODING_TERMS 3 /* [x, sin x, cos x] */
 
 struct rndf_dense {
     int n_in;           /* true input width */
@@ -103,7 +114,6 @@ struct rndf_net {
     int amx;            /* values through AMX for the layers with wb (rndf_amx_enable said yes) */
 };
 
-int rndf_abi_version(void) { return RNDF_ABI_VERSION; }
 int rndf_vector_width(void) { return VW; } /* floats per vector in this build */
 
 /* One vector of VW floats (GCC and Clang vector extensions: AVX-512 registers where the
@@ -730,7 +740,7 @@ static void forward_block(const struct rndf_net *net, const float *q, long q_str
                           float *d_out, float *work, int ld, const struct layout *lay, int save,
                           const struct amx_scratch *amx) {
     const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
-    const int n_enc = 3 * n, k_bb = k - n_enc;
+    const int n_enc = ENCODING_TERMS * n, k_bb = k - n_enc;
     float *feat = BUF(B_FEAT);
 
     /* f = [backbone(enc), enc]; the encoding goes in at column k_bb and is read there */
@@ -808,7 +818,7 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
     (void)amx;
 #endif
     const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
-    const int n_enc = 3 * n, k_bb = k - n_enc, nt = net->n_tail, nb = net->n_backbone;
+    const int n_enc = ENCODING_TERMS * n, k_bb = k - n_enc, nt = net->n_tail, nb = net->n_backbone;
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
 
     /* each head's tail: dd_l / dH_l (H_l the summed feature) */
@@ -956,7 +966,7 @@ static double train_reverse_block(const struct rndf_net *net, int rows, const fl
                                   const float *w, const struct rndf_grads *gr, float *work, int ld,
                                   const struct layout *lay) {
     const int m = net->n_joints, k = net->k, n_links = net->n_links;
-    const int k_bb = k - 3 * (m + 3), nt = net->n_tail, nb = net->n_backbone, kp = pad(k);
+    const int k_bb = k - ENCODING_TERMS * (m + 3), nt = net->n_tail, nb = net->n_backbone, kp = pad(k);
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
     double sse = 0.0;
 
@@ -1013,12 +1023,63 @@ static double train_reverse_block(const struct rndf_net *net, int rows, const fl
     return sse;
 }
 
+/* 0 if d takes n_in inputs, with its padded widths as this file reads them, else -1 */
+static int check_dense(const struct rndf_dense *d, int n_in) {
+    return d->n_in == n_in && d->n_out >= 1 && d->n_pad == pad(d->n_out) && d->n_in_pad == pad(d->n_in) ? 0 : -1;
+}
+
+/* 0 if the layers chain as RNDF_TOPOLOGY has them, within the fixed limits; else -1 */
 static int check(const struct rndf_net *net) {
     if (net->n_backbone < 1 || net->n_backbone > MAX_LAYERS || net->n_tail < 1 || net->n_tail > MAX_LAYERS)
         return -1;
+    const int k = net->k, n_enc = ENCODING_TERMS * (net->n_joints + 3);
+    if (net->n_joints < 1 || net->n_links < 1 || k <= n_enc) return -1;
+    int width = n_enc;
+    for (int i = 0; i < net->n_backbone; i++) {
+        if (check_dense(&net->backbone[i], width)) return -1;
+        width = net->backbone[i].n_out;
+    }
+    if (width != k - n_enc) return -1; /* f = [backbone output, enc]: K values */
+    if (check_dense(&net->res1, k) || check_dense(&net->res2, net->res1.n_out) || net->res2.n_out != k ||
+        check_dense(&net->fc_in, k))
+        return -1;
+    width = net->fc_in.n_out;
+    for (int t = 0; t < net->n_tail; t++) {
+        if (check_dense(&net->tail[t], width)) return -1;
+        width = net->tail[t].n_out;
+    }
+    if (width != 1) return -1; /* one output per head */
     if (row_stride(net) > MAX_WIDTH + VW) return -1;
     return 0;
 }
+
+/* ---------------------------------------------------------------- what this build was compiled for
+ * Read by rndf/native.py at load (check_build): the constants above and the size and every
+ * field offset of the structs it mirrors in ctypes, by name; and RNDF_TOPOLOGY. A build
+ * whose account differs from the Python side's is refused there. */
+struct layout_entry { const char *name; long value; };
+#define SIZE_OF(s) {"sizeof " #s, (long)sizeof(struct s)}
+#define OFFSET_OF(s, f) {#s "." #f, (long)offsetof(struct s, f)}
+static const struct layout_entry layout_entries[] = {
+    {"abi_version", RNDF_ABI_VERSION}, {"pad", PAD}, {"max_layers", MAX_LAYERS}, {"max_width", MAX_WIDTH},
+    SIZE_OF(rndf_dense), OFFSET_OF(rndf_dense, n_in), OFFSET_OF(rndf_dense, n_out), OFFSET_OF(rndf_dense, n_pad),
+    OFFSET_OF(rndf_dense, n_in_pad), OFFSET_OF(rndf_dense, w), OFFSET_OF(rndf_dense, b), OFFSET_OF(rndf_dense, wt),
+    OFFSET_OF(rndf_dense, wb), OFFSET_OF(rndf_dense, wtb),
+    SIZE_OF(rndf_net), OFFSET_OF(rndf_net, n_joints), OFFSET_OF(rndf_net, k), OFFSET_OF(rndf_net, n_links),
+    OFFSET_OF(rndf_net, n_backbone), OFFSET_OF(rndf_net, backbone), OFFSET_OF(rndf_net, res1),
+    OFFSET_OF(rndf_net, res2), OFFSET_OF(rndf_net, fc_in), OFFSET_OF(rndf_net, n_tail), OFFSET_OF(rndf_net, tail),
+    OFFSET_OF(rndf_net, amx),
+    SIZE_OF(rndf_grad), OFFSET_OF(rndf_grad, w), OFFSET_OF(rndf_grad, b),
+    SIZE_OF(rndf_grads), OFFSET_OF(rndf_grads, backbone), OFFSET_OF(rndf_grads, res1), OFFSET_OF(rndf_grads, res2),
+    OFFSET_OF(rndf_grads, fc_in), OFFSET_OF(rndf_grads, tail),
+};
+#undef SIZE_OF
+#undef OFFSET_OF
+
+int rndf_layout_count(void) { return (int)(sizeof layout_entries / sizeof layout_entries[0]); }
+const char *rndf_layout_name(int i) { return i >= 0 && i < rndf_layout_count() ? layout_entries[i].name : NULL; }
+long rndf_layout_value(int i) { return i >= 0 && i < rndf_layout_count() ? layout_entries[i].value : -1; }
+const char *rndf_topology(void) { return RNDF_TOPOLOGY; }
 
 /* over n floats (n a multiple of VW), for the tests: y = gelu(x) as the values path computes
    it; y_d and dy: gelu(x) and gelu'(x) as the derivatives' path does */
@@ -1034,7 +1095,7 @@ void rndf_gelu(const float *x, float *y, float *y_d, float *dy, long n) {
 /* for the tests: enc (rows, 3 (m + 3)) = [x, sin x, cos x] for x = [q, p], q (rows, m),
    p (rows, 3), as the forward pass encodes a block's rows */
 void rndf_encode(const float *q, const float *p, int m, int rows, float *enc) {
-    encode(q, m, p, m, rows, enc, 3 * (m + 3));
+    encode(q, m, p, m, rows, enc, ENCODING_TERMS * (m + 3));
 }
 
 /* The calling thread's work area, kept between calls (an allocation this size would be a

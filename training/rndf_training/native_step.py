@@ -53,8 +53,8 @@ class NativeLoss:
         self.kernel = NativeForward(network, amx=False, library=library)
         named = dict(network.named_parameters())
         # per kernel layer: the parameter names of each copy (head), and W's (heads, out, in) shape
-        layer_names = [[(f"{prefix}.weight", f"{prefix}.bias") for prefix in prefixes]
-                       for _, _, prefixes, *_ in self.kernel.layers]
+        layer_names = [[(f"{prefix}.weight", f"{prefix}.bias") for prefix in layer.prefixes]
+                       for layer in self.kernel.layers]
         covered = [name for names in layer_names for pair in names for name in pair]
         if sorted(covered) != sorted(named):
             raise NativeUnavailable("the kernel's layers do not hold exactly the network's parameters")
@@ -87,13 +87,14 @@ class NativeLoss:
                 self._params.append((param, grad))
         self._order = [name for name, _ in network.named_parameters()]  # network.parameters()' order
         # the kernel's padded gradient buffers (per layer, like its W^T and b), in one tensor to zero at once
-        sizes = [(w.numel(), b.numel()) for *_, w, _, b in self.kernel.layers]
+        sizes = [(layer.w.numel(), layer.b.numel()) for layer in self.kernel.layers]
         self._grad_buffer = torch.zeros(sum(a + b for a, b in sizes))
         self._buffers: list[tuple[Tensor, Tensor]] = []
         offset = 0
-        for (*_, w, _, b), (w_size, b_size) in zip(self.kernel.layers, sizes, strict=True):
-            self._buffers.append((self._grad_buffer[offset:offset + w_size].view(w.shape),
-                                  self._grad_buffer[offset + w_size:offset + w_size + b_size].view(b.shape)))
+        for layer, (w_size, b_size) in zip(self.kernel.layers, sizes, strict=True):
+            w_end = offset + w_size
+            self._buffers.append((self._grad_buffer[offset:w_end].view(layer.w.shape),
+                                  self._grad_buffer[w_end:w_end + b_size].view(layer.b.shape)))
             offset += w_size + b_size
 
     def parameters(self) -> list[torch.nn.Parameter]:
