@@ -111,3 +111,13 @@ def test_a_missing_run_exits_2_and_copies_nothing(ship, tmp_path, capsys):
     assert ship.main(_ship_args(tmp_path, tmp_path / "none", folders)) == 2
     assert "no best checkpoint" in capsys.readouterr().err
     assert not any(folder.exists() for folder in folders.values())
+
+
+def test_the_run_defaults_to_rndf_runs(ship, tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("RNDF_RUNS", str(tmp_path / "elsewhere"))
+    folders = _folders(tmp_path)
+    args = _ship_args(tmp_path, tmp_path / "unused", folders)
+    del args[1:3]  # no --run
+    assert ship.main(args) == 2
+    assert f"{tmp_path / 'elsewhere' / 'iiwa-rndf-k64' / 'best.safetensors'}: no best checkpoint" in (
+        capsys.readouterr().err)
