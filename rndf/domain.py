@@ -59,7 +59,8 @@ class Domain:
             raise ValueError(f"points must be (N, 3) with N > 0, got {tuple(points.shape)}")
         lower = points.min(dim=0).values.tolist()
         upper = points.max(dim=0).values.tolist()
-        return cls(tuple(float(x) for x in lower), tuple(float(x) for x in upper))
+        return cls((float(lower[0]), float(lower[1]), float(lower[2])),
+                   (float(upper[0]), float(upper[1]), float(upper[2])))
 
     def to_dict(self) -> dict[str, Any]:
         return {"frame": "base", "lower": list(self.lower), "upper": list(self.upper)}
@@ -95,7 +96,9 @@ class Domain:
         rows = outside.nonzero().squeeze(1)
         if rows.numel() == 0:
             return d, dd_dq, dd_dp
-        d, dd_dq, dd_dp = (None if t is None else t.clone() for t in (d, dd_dq, dd_dp))
+        d = d.clone()
+        dd_dq = None if dd_dq is None else dd_dq.clone()
+        dd_dp = None if dd_dp is None else dd_dp.clone()
         delta = (p[rows] - c[rows])[:, None, :]             # (R, 1, 3), zero on the unclamped axes
         a = delta.norm(dim=2)                              # (R, 1)
         b = d[rows]                                        # (R, L)

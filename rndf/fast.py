@@ -130,8 +130,8 @@ class EagerEvaluator(_Evaluator):
         m, n_links = self.n_joints, self.n_links
         return DistanceJacobian(
             _cat([r.d for r in parts], q, (n_links,)),
-            _cat([r.dd_dq for r in parts], q, (n_links, m)) if wrt_q else None,
-            _cat([r.dd_dp for r in parts], q, (n_links, 3)) if wrt_p else None,
+            _cat([r.dd_dq for r in parts if r.dd_dq is not None], q, (n_links, m)) if wrt_q else None,
+            _cat([r.dd_dp for r in parts if r.dd_dp is not None], q, (n_links, 3)) if wrt_p else None,
         )
 
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import trimesh
@@ -56,14 +57,17 @@ def origin_matrix(xyz: Sequence[float] | None, rpy: Sequence[float] | None) -> n
     """(4, 4) homogeneous transform of a URDF ``<origin xyz rpy>`` (fixed-axis roll-pitch-yaw)."""
     T = np.eye(4)
     if rpy is not None:
-        T[:3, :3] = trimesh.transformations.euler_matrix(*rpy, axes="sxyz")[:3, :3]
+        roll, pitch, yaw = rpy
+        T[:3, :3] = trimesh.transformations.euler_matrix(  # type: ignore[no-untyped-call]
+            roll, pitch, yaw, axes="sxyz"
+        )[:3, :3]
     if xyz is not None:
         T[:3, 3] = xyz
     return T
 
 
 def _element_mesh(
-    element, urdf_dir: Path, package_map: Mapping[str, Path]
+    element: Any, urdf_dir: Path, package_map: Mapping[str, Path]
 ) -> tuple[trimesh.Trimesh, str]:
     """One URDF visual/collision element as a mesh in the link frame, and its source."""
     geometry = element.geometry
@@ -78,7 +82,7 @@ def _element_mesh(
             raise RobotAssetError(f"mesh file {path} holds no triangles")
         mesh = mesh.copy()
         if geometry.scale is not None:
-            mesh.apply_scale(np.asarray(geometry.scale, dtype=np.float64))
+            mesh.apply_scale(np.asarray(geometry.scale, dtype=np.float64))  # type: ignore[no-untyped-call]
         source = str(path)
     elif kind == "Box":
         mesh, source = trimesh.creation.box(extents=geometry.size), f"box{list(geometry.size)}"
@@ -99,7 +103,7 @@ def _element_mesh(
 
 
 def load_link_mesh(
-    link, geometry: str, urdf_dir: Path, package_map: Mapping[str, Path]
+    link: Any, geometry: str, urdf_dir: Path, package_map: Mapping[str, Path]
 ) -> LinkMesh | None:
     """The mesh of a ``urdf_parser_py`` link from its ``geometry`` ("collision" or "visual").
 
@@ -112,7 +116,10 @@ def load_link_mesh(
     if not elements:
         return None
     parts = [_element_mesh(e, urdf_dir, package_map) for e in elements]
-    mesh = trimesh.util.concatenate([m for m, _ in parts]) if len(parts) > 1 else parts[0][0]
+    # several triangle meshes concatenate into one (trimesh types the result as any Geometry)
+    mesh = parts[0][0]
+    if len(parts) > 1:
+        mesh = cast(trimesh.Trimesh, trimesh.util.concatenate([m for m, _ in parts]))
     bodies = len(mesh.split(only_watertight=False))
     result = LinkMesh(
         link=link.name,

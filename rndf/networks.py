@@ -493,17 +493,23 @@ def distance_and_jacobian(
         if p.is_inference():
             p = p.clone()
         if wrt_q and wrt_p:
-            d, vjp_fn = torch.func.vjp(model, q, p)
+            d, vjp_fn = _vjp(model, q, p)
         elif wrt_q:
-            d, vjp_fn = torch.func.vjp(lambda q_: model(q_, p), q)
+            d, vjp_fn = _vjp(lambda q_: model(q_, p), q)
         else:
-            d, vjp_fn = torch.func.vjp(lambda p_: model(q, p_), p)
+            d, vjp_fn = _vjp(lambda p_: model(q, p_), p)
         n_batch, n_links = d.shape
         # one one-hot cotangent per link: (L, B, L), row l selects output l
         eye = torch.eye(n_links, dtype=d.dtype, device=d.device)
         cotangents = eye.unsqueeze(1).expand(n_links, n_batch, n_links)
-        grads = torch.func.vmap(vjp_fn)(cotangents)  # tuple of (L, B, m) and/or (L, B, 3)
-        grads = [g.transpose(0, 1).contiguous() for g in grads]  # (L, B, .) -> (B, L, .)
+        per_cotangent = torch.func.vmap(vjp_fn)(cotangents)  # tuple of (L, B, m) and/or (L, B, 3)
+        grads = [g.transpose(0, 1).contiguous() for g in per_cotangent]  # (L, B, .) -> (B, L, .)
     dd_dq = grads[0] if wrt_q else None
     dd_dp = grads[-1] if wrt_p else None
     return DistanceJacobian(d, dd_dq, dd_dp)
+
+
+def _vjp(fn: Callable[..., Tensor], *primals: Tensor) -> tuple[Tensor, Callable[..., tuple[Tensor, ...]]]:
+    """torch.func.vjp without auxiliary outputs: (fn(*primals), its vjp function)."""
+    result = torch.func.vjp(fn, *primals)
+    return result[0], result[1]

@@ -17,6 +17,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,7 +37,7 @@ def check_finite(name: str, x: torch.Tensor | np.ndarray) -> None:
         raise ValueError(f"{name} contains NaN or infinite values")
 
 
-def _parse_urdf(urdf_text: str):
+def _parse_urdf(urdf_text: str) -> Any:
     # pytorch-kinematics bundles a copy of urdf_parser_py; it is the parser its chains use.
     from pytorch_kinematics.urdf_parser_py.urdf import URDF
 
@@ -70,9 +71,9 @@ class RobotDescription:
     @classmethod
     def load(
         cls,
-        robot: str | os.PathLike,
+        robot: str | os.PathLike[str],
         *,
-        package_map: Mapping[str, str | os.PathLike] | None = None,
+        package_map: Mapping[str, str | os.PathLike[str]] | None = None,
         geometry: str | None = None,
         links: tuple[str, ...] | None = None,
     ) -> RobotDescription:
@@ -183,7 +184,7 @@ class RobotDescription:
     def urdf_sha256(self) -> str:
         return hashlib.sha256(self.urdf_text.encode()).hexdigest()
 
-    def mesh_report(self) -> list[dict]:
+    def mesh_report(self) -> list[dict[str, Any]]:
         """One row per link: faces, vertices, watertight, bodies, sources."""
         return [
             {
@@ -198,7 +199,7 @@ class RobotDescription:
         ]
 
     # --------------------------------------------------------------- kinematics
-    def chain(self, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"):
+    def chain(self, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> Any:
         """The pytorch-kinematics chain on ``device`` in ``dtype`` (cached per pair)."""
         key = (dtype, str(torch.device(device)))
         cache = self.__dict__.setdefault("_chains", {})
@@ -240,7 +241,7 @@ class RobotDescription:
         return rng.uniform(lower - pad, upper + pad, size=(n, self.n_joints))
 
 
-def _build_chain(urdf_text: str):
+def _build_chain(urdf_text: str) -> Any:
     import pytorch_kinematics as pk
 
     try:
