@@ -1,0 +1,249 @@
+"""The training loop: set up (or resume) a run, then epoch after epoch train, validate, log,
+keep the best checkpoint and save the state, until the epochs, a time budget or early
+stopping end it."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
+from rndf.domain import Domain
+from rndf.networks import DistanceNetwork, build_network, count_parameters
+from rndf.robot import RobotDescription
+from rndf_training.dataset import Dataset
+from rndf_training.train.config import TrainConfig
+from rndf_training.train.data import TrainingData
+from rndf_training.train.device import describe_hardware, select_device
+from rndf_training.train.log import log_epoch, open_log, tensorboard_writer
+from rndf_training.train.loss import evaluate_rmse, link_weight_tensor, loss_weights
+from rndf_training.train.optimisation import Optimisation, build_optimisation
+from rndf_training.train.state import Progress, restore_state, save_state, training_state
+
+__all__ = ["fit"]
+
+
+def fit(
+    data_dir: str | os.PathLike,
+    out: str | os.PathLike,
+    config: TrainConfig,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> dict:
+    """Train; returns the summary written to ``OUT/summary.json``."""
+    out = Path(out)
+    state_path = out / "state.pt"
+    _check_settings(out, state_path, config, resume)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    device = select_device(config.device)
+    dataset = Dataset(data_dir)
+    robot = _dataset_robot(dataset)
+    torch.manual_seed(config.seed)
+    data = TrainingData(dataset, config.val_fraction, config.seed, device)
+    domain = Domain.from_points(data.points)  # the box the model is trained in (rndf.domain)
+    train_index = data.sample_indices(data.train_configs)
+    val_index = _validation_index(data, config)
+
+    link_weights = link_weight_tensor(config.link_weights, robot.n_links)  # (L,) float64 or None
+    # the training steps' copy, on the labels' device and dtype (so loss_weights copies nothing)
+    step_link_weights = None if link_weights is None else link_weights.to(data.sdf.device, data.sdf.dtype)
+    network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
+    pool, epoch_samples, steps_per_epoch, opt = build_optimisation(network, device, config, data, train_index)
+
+    run = restore_state(state_path, device, config, dataset, data_dir, network, opt) if resume else Progress()
+    out.mkdir(parents=True, exist_ok=True)
+
+    model_id = config.model_id or (f"{robot.name}-{config.arch}"
+                                   + (f"-k{config.k}" if config.arch == "rndf" else ""))
+    dataset_record = _dataset_record(dataset, data_dir)
+    writer = tensorboard_writer(out / "tb")
+    log_path = out / "log.csv"
+    fields = open_log(log_path)
+
+    # The compiled module shares parameters with `network`; checkpoints use `network`.
+    train_forward = torch.compile(network) if config.compile else network
+    started = time.perf_counter()
+    seconds_before_this_run = run.train_seconds
+    stop_reason = "epochs"
+    network.train()
+    while run.epoch < config.epochs:
+        reason = _stop_reason(config, run, seconds_before_this_run)
+        if reason is not None:
+            stop_reason = reason
+            break
+        t0 = time.perf_counter()
+        sq_sum, n_seen = _train_epoch(train_forward, data, pool, epoch_samples, steps_per_epoch, config,
+                                      step_link_weights, opt, run.epoch, progress)
+        seconds = time.perf_counter() - t0
+        run.train_seconds += seconds
+        run.epoch += 1
+        val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight,
+                            link_weights=link_weights)
+        row = _epoch_row(run.epoch, opt, sq_sum, n_seen, seconds, val)
+        run.history.append({**row, "val_per_link_rmse_mm": val["per_link_rmse_mm"]})
+        log_epoch(row, val, log_path, fields, writer, progress)
+        improved = val["objective_mm"] < run.best_rmse
+        if improved:
+            run.best_rmse, run.best_epoch = val["objective_mm"], run.epoch
+            training_record = _training_record(config, run, device, opt, network)
+            save_checkpoint(Checkpoint(
+                network=network, model_id=model_id, model_version=config.model_version,
+                robot=RobotInfo.from_description(robot), dataset=dataset_record, domain=domain,
+                training={**training_record, "validation": val},
+            ), out / "best.safetensors")
+        save_state(state_path, training_state(config, network, opt, run, dataset))
+        if on_epoch is not None:
+            on_epoch(row)
+    if writer is not None:
+        writer.close()
+    summary = {
+        "out": str(out),
+        "model_id": model_id,
+        "stop_reason": stop_reason,
+        "epochs_done": run.epoch,
+        "best_epoch": run.best_epoch,
+        "best_val_rmse_mm": run.best_rmse,
+        "train_seconds": run.train_seconds,
+        "wall_seconds_this_run": time.perf_counter() - started,
+        "hardware": describe_hardware(device),
+        "gradients": opt.gradients,
+        "parameters": count_parameters(network),
+        "config": config.to_dict(),
+        "dataset": dataset_record,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return summary
+
+
+def _check_settings(out: Path, state_path: Path, config: TrainConfig, resume: bool) -> None:
+    """Refuse a run that would overwrite another, a --resume of nothing and bad loss settings."""
+    if state_path.exists() and not resume:
+        raise ValueError(f"{out} already holds a training run; pass --resume to continue it "
+                         "or choose another --out")
+    if resume and not state_path.exists():
+        raise ValueError(f"--resume: {state_path} does not exist")
+    if not (config.close_weight > 0 and math.isfinite(config.close_weight)):
+        raise ValueError(f"close_weight must be a positive number, got {config.close_weight}")
+    if not (config.clip_grad_norm >= 0 and math.isfinite(config.clip_grad_norm)):
+        raise ValueError(f"clip_grad_norm must be 0 (off) or a positive number, got {config.clip_grad_norm}")
+
+
+def _dataset_robot(dataset: Dataset) -> RobotDescription:
+    """The robot of the dataset's URDF (its metadata goes into the checkpoint), checked to be the
+    URDF the dataset was made from."""
+    robot_spec = dataset.manifest["robot"]["spec"]
+    robot = RobotDescription.load(robot_spec, geometry=dataset.manifest["robot"].get("geometry"))
+    if robot.urdf_sha256 != dataset.manifest["robot"]["urdf_sha256"]:
+        raise ValueError(f"the dataset was made from another URDF of {robot_spec!r} than the one "
+                         "installed here")
+    return robot
+
+
+def _validation_index(data: TrainingData, config: TrainConfig) -> torch.Tensor:
+    """The validation configurations' sample indices, a seeded subset of at most
+    config.val_max_samples of them (in order)."""
+    val_index = data.sample_indices(data.val_configs)
+    if len(val_index) > config.val_max_samples:
+        keep = torch.from_numpy(np.random.default_rng(config.seed + 1).choice(
+            len(val_index), config.val_max_samples, replace=False))
+        val_index = val_index[keep.sort().values]
+    return val_index
+
+
+def _dataset_record(dataset: Dataset, data_dir: str | os.PathLike) -> dict:
+    """What the checkpoint and the summary say about the training data."""
+    return {
+        "manifest_sha256": dataset.manifest_sha256,
+        "path": str(data_dir),
+        "seed": dataset.manifest["seed"],
+        "n_configs": dataset.manifest["n_configs"],
+        "n_samples": dataset.n_samples,
+        "sampler": dataset.manifest["sampler"],
+    }
+
+
+def _stop_reason(config: TrainConfig, run: Progress, seconds_before_this_run: float) -> str | None:
+    """Why the run stops before its next epoch (a time budget, early stopping), or None."""
+    if config.max_minutes and run.train_seconds >= 60 * config.max_minutes:
+        return "time budget"
+    if config.run_minutes and run.train_seconds - seconds_before_this_run >= 60 * config.run_minutes:
+        return "time budget of this run"
+    if run.epoch - run.best_epoch > config.patience and run.best_epoch >= 0:
+        return "early stop"
+    return None
+
+
+def _train_epoch(train_forward: Callable, data: TrainingData, pool: torch.Tensor, epoch_samples: int,
+                 steps_per_epoch: int, config: TrainConfig, step_link_weights: torch.Tensor | None,
+                 opt: Optimisation, epoch: int, progress: bool) -> tuple[float, int]:
+    """One epoch of steps over a fresh draw of the pool; returns (the sum over samples of each
+    step's mean squared error, samples seen)."""
+    from tqdm import tqdm
+
+    order = pool[torch.randperm(len(pool), generator=opt.generator)[:epoch_samples]]
+    sq_sum, n_seen = 0.0, 0
+    bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
+               disable=not progress, leave=False, unit="step")
+    for step in bar:
+        q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
+        weights = loss_weights(d, config.close_weight, step_link_weights)  # (B, L) or None
+        if opt.native_loss is not None:
+            mse = opt.native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
+        else:
+            sq_err = (train_forward(q, p) - d) ** 2
+            mse = torch.mean(sq_err) if weights is None else (weights * sq_err).sum() / weights.sum()
+            loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close/link-weights)
+            opt.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+        if config.clip_grad_norm:
+            torch.nn.utils.clip_grad_norm_(opt.parameters, config.clip_grad_norm, foreach=True)
+        opt.optimizer.step()
+        opt.scheduler.step()
+        sq_sum += float(mse.detach()) * len(q)
+        n_seen += len(q)
+        if step % 50 == 0:
+            bar.set_postfix(train_mm=f"{1e3 * math.sqrt(sq_sum / n_seen):.2f}")
+    return sq_sum, n_seen
+
+
+def _epoch_row(epoch: int, opt: Optimisation, sq_sum: float, n_seen: int, seconds: float,
+               val: dict) -> dict:
+    """The epoch's row of log.csv (and of the history, TensorBoard and on_epoch)."""
+    return {
+        "epoch": epoch,
+        "lr": opt.scheduler.get_last_lr()[0],
+        "train_rmse_mm": 1e3 * math.sqrt(sq_sum / max(n_seen, 1)),
+        "val_rmse_mm": val["rmse_mm"],
+        "val_rmse_close_mm": val["rmse_close_mm"],
+        "val_rmse_far_mm": val["rmse_far_mm"],
+        "val_objective_mm": val["objective_mm"],
+        "seconds": seconds,
+        "samples_per_s": n_seen / seconds,
+    }
+
+
+def _training_record(config: TrainConfig, run: Progress, device: torch.device, opt: Optimisation,
+                     network: DistanceNetwork) -> dict:
+    """The checkpoint's training record (its validation figures are added beside it)."""
+    return {
+        "config": config.to_dict(),
+        "epochs_done": run.epoch,
+        "best_epoch": run.best_epoch,
+        "best_val_rmse_mm": run.best_rmse,
+        "train_seconds": run.train_seconds,
+        "hardware": describe_hardware(device),
+        "gradients": opt.gradients,
+        "device": str(device),
+        "torch": torch.__version__,
+        "parameters": count_parameters(network),
+    }
