@@ -263,7 +263,7 @@ class FastRNDF(_Evaluator):
         self._heads = [(w.transpose(1, 2).contiguous(), b[:, None].contiguous())
                        for w, b in (dense.stacked(sd, self.n_links) for dense in layout.head_layers)]
         self._heads_t = [w.transpose(1, 2).contiguous() for w, _ in self._heads]  # (L, out, in)
-        # the last layer's weight as a cotangent seed: (L, 1, 8)
+        # the last layer's weight as a cotangent seed: (L, 1, the tail's last hidden width)
         self._seed = self._heads_t[-1]
         self._one = torch.ones((), dtype=self.dtype, device=self.device)
         if workers < 0:

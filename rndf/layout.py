@@ -223,8 +223,9 @@ class RNDFLayout(NetworkLayout):
         check_rndf_sizes(self.n_joints, self.k)
         if self.n_links < 1:
             raise ValueError(f"n_links must be positive, got {self.n_links}")
-        if not self.head_widths or any(w < 1 for w in self.head_widths):
-            raise ValueError(f"head_widths must be positive widths, got {self.head_widths}")
+        if len(self.head_widths) < 2 or any(w < 1 for w in self.head_widths):
+            raise ValueError(f"head_widths must be positive widths, the passed feature's and at least one "
+                             f"hidden width of the tail, got {self.head_widths}")
 
     @cached_property
     def backbone(self) -> tuple[Dense, ...]:
@@ -304,8 +305,8 @@ def _single(d: Dense) -> str:
 
 
 def _repeated(layers: tuple[Dense, ...]) -> str:
-    """A part of any number of layers: "<the hidden layers' activation>*,<the last's>"."""
-    hidden = {_single(d) for d in layers[:-1]} or {RNDF_ACTIVATION}
+    """A part of two or more layers: "<the hidden layers' activation>*,<the last's>"."""
+    hidden = {_single(d) for d in layers[:-1]}
     if len(hidden) != 1:
         return ",".join(_single(d) for d in layers)
     return f"{hidden.pop()}*,{_single(layers[-1])}"

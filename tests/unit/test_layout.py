@@ -68,8 +68,9 @@ def test_sizes_the_layout_cannot_take():
         RNDFLayout(M, L, 62)
     with pytest.raises(ValueError, match="must exceed the position encoding size"):
         RNDFLayout(M, L, 28)
-    with pytest.raises(ValueError, match="head_widths"):
-        RNDFLayout(M, L, 64, head_widths=())
+    for head_widths in ((), (64,), (64, 0)):
+        with pytest.raises(ValueError, match="head_widths must be positive widths"):
+            RNDFLayout(M, L, 64, head_widths=head_widths)
 
 
 # --------------------------------------------------------------------------- the modules
