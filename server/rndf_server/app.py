@@ -28,7 +28,7 @@ import torch
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._gen.rndf.v1 import rndf_service_pb2
 from rndf_server.auth import BearerTokenInterceptor
 from rndf_server.codec import Limits
 from rndf_server.config import ServerConfig
@@ -36,7 +36,7 @@ from rndf_server.errors import StartupError
 from rndf_server.hosting import ModelHost
 from rndf_server.metrics import Metrics
 from rndf_server.registry import ModelRegistry, resolve_device
-from rndf_server.service import RndfServicer, ServingSet
+from rndf_server.service import RndfServicer, ServingSet, add_to_server
 
 __all__ = ["SERVICE_NAME", "DrainingHealthServicer", "RunningServer", "run_server"]
 
@@ -182,7 +182,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
         interceptors=interceptors,
         options=_grpc_options(config),
     )
-    rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(servicer, server)
+    add_to_server(servicer, server)
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     if config.reflection:
         services = (SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME)

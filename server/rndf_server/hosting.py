@@ -61,11 +61,16 @@ class _Hosted:
     batcher: Batcher
 
 
+_UNBOXED_BOUND_M = 100.0  # |d| bound at the probe points of a model without a trained box
+
+
 def probe(model: ServedModel, evaluator: compute.Evaluator, n_configs: int = 6) -> None:
     """Evaluate ``model`` at a few configurations across its trained joint domain (its
     corners, zero, seeded random ones) and points across its trained box (or the unit cube
     around the base), values and every derivative; raise ServiceError if any output is not
-    finite. It also warms the model up, so that the first request pays no lazy setup."""
+    finite, or if a distance is impossible: every link lies inside the trained box, so no
+    point of the box is farther than the box's diagonal from a link (or deeper inside one).
+    It also warms the model up, so that the first request pays no lazy setup."""
     rng = np.random.default_rng(0)
     lower = np.where(np.isfinite(model.trained_lower), model.trained_lower, -np.pi)
     upper = np.where(np.isfinite(model.trained_upper), model.trained_upper, np.pi)
@@ -80,8 +85,16 @@ def probe(model: ServedModel, evaluator: compute.Evaluator, n_configs: int = 6) 
     p_rows = np.tile(points, (len(q), 1))  # (C * P, 3)
     qt = torch.as_tensor(q_rows, dtype=torch.float32, device=model.device)
     pt = torch.as_tensor(p_rows, dtype=torch.float32, device=model.device)
+    diagonal = float(np.linalg.norm(np.subtract(box.upper, box.lower)))
+    bound = diagonal if model.checkpoint.domain is not None else _UNBOXED_BOUND_M
     for kind in (compute.Kind(False, False), compute.Kind(True, True)):
-        evaluator(kind, qt, pt)  # raises NonFiniteOutput on any NaN or inf
+        outputs = evaluator(kind, qt, pt)  # raises NonFiniteOutput on any NaN or inf
+        worst = float(outputs.d.abs().max())
+        if worst > bound:
+            raise ServiceError(
+                f"the model gives |d| = {worst:.3g} m at a probe point of its trained box, more than "
+                f"the box's diagonal ({bound:.3g} m): its weights are implausible (diverged or altered)"
+            )
 
 
 class ModelHost:

@@ -19,7 +19,7 @@ from rndf_server.config import config_from_args
 from rndf_server.errors import StartupError
 from rndf_server.logs import setup_logging
 
-__all__ = ["main"]
+__all__ = ["main", "run"]
 
 logger = logging.getLogger(__name__)
 
@@ -53,9 +53,18 @@ def _install_signal_handlers(received: list[int]) -> Callable[[], None]:
     return restore
 
 
-def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = None) -> int:
+def main(
+    argv: Sequence[str] | None = None,
+    *,
+    stop: threading.Event | None = None,
+    restore_signal_handlers: bool = True,
+) -> int:
     """Run the server until SIGTERM, SIGINT or SIGHUP (or ``stop``, for tests and
-    embedding) arrives, then drain and return 0."""
+    embedding) arrives, then drain and return 0.
+
+    ``restore_signal_handlers``: put the previous handlers back on return (for callers
+    that go on running); the ``rndf-server`` command keeps ours to the end, so that a
+    second signal during the last steps of a stop cannot kill the process (exit -1)."""
     try:
         config = config_from_args(argv)
     except StartupError as exc:
@@ -75,10 +84,22 @@ def main(argv: Sequence[str] | None = None, *, stop: threading.Event | None = No
         logger.error("cannot start: %s", exc)
         return 1
     finally:
-        restore_signals()
+        if restore_signal_handlers:
+            restore_signals()
         undo_logging()
     return 0
 
 
+def run() -> None:
+    """The ``rndf-server`` command. Once the server has stopped, further stop signals are
+    ignored: Python's finalisation resets handlers it installed to the default (which
+    would let a second SIGTERM or SIGHUP kill the exiting process), but not ignored ones."""
+    code = main(restore_signal_handlers=False)
+    if threading.current_thread() is threading.main_thread():
+        for sig in _STOP_SIGNALS:
+            signal.signal(sig, signal.SIG_IGN)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

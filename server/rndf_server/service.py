@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import grpc
+from google.protobuf.message import DecodeError
 
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc
@@ -34,7 +35,7 @@ from rndf_server.errors import (
 from rndf_server.metrics import Metrics
 from rndf_server.registry import ModelRegistry
 
-__all__ = ["RndfServicer", "ServingSet"]
+__all__ = ["MalformedMessage", "RndfServicer", "ServingSet", "add_to_server"]
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +51,57 @@ def _truncated(message: str) -> str:
     if len(message) <= _MAX_MESSAGE_CHARS:
         return message
     return message[: _MAX_MESSAGE_CHARS - 40] + f"... ({len(message)} characters in all)"
+
+
+class MalformedMessage:
+    """What the lenient deserializers give for bytes that do not parse as the method's
+    request type: the handler answers INVALID_ARGUMENT (gRPC's own deserializer would log a
+    traceback for each and answer INTERNAL)."""
+
+    __slots__ = ("error", "type_name")
+
+    def __init__(self, type_name: str, error: str) -> None:
+        self.type_name, self.error = type_name, error
+
+    def describe(self, field: str) -> str:
+        return f"{field}: the message is not a valid {self.type_name} ({self.error})"
+
+
+def _lenient(message_type: Any) -> Callable[[bytes], Any]:
+    def parse(data: bytes) -> Any:
+        try:
+            return message_type.FromString(data)
+        except DecodeError as exc:
+            return MalformedMessage(message_type.DESCRIPTOR.full_name, str(exc))
+
+    return parse
+
+
+def add_to_server(servicer: RndfServicer, server: grpc.Server) -> None:
+    """Register ``servicer`` as rndf.v1.RndfService on ``server``: the generated
+    registration, but with request parsing that turns corrupt bytes into INVALID_ARGUMENT."""
+    def unary(behaviour: Any, request_type: Any, response_type: Any) -> grpc.RpcMethodHandler:
+        return grpc.unary_unary_rpc_method_handler(
+            behaviour, _lenient(request_type), response_type.SerializeToString
+        )
+
+    handlers = {
+        "ListModels": unary(servicer.ListModels, pb.ListModelsRequest, pb.ListModelsResponse),
+        "GetModel": unary(servicer.GetModel, pb.GetModelRequest, pb.GetModelResponse),
+        "Distance": unary(servicer.Distance, pb.DistanceRequest, pb.DistanceResponse),
+        "CheckCollision": unary(servicer.CheckCollision, pb.CheckCollisionRequest, pb.CheckCollisionResponse),
+        "StreamDistance": grpc.stream_stream_rpc_method_handler(
+            servicer.StreamDistance,
+            _lenient(pb.StreamDistanceRequest),
+            pb.StreamDistanceResponse.SerializeToString,
+        ),
+    }
+    service = pb.DESCRIPTOR.services_by_name["RndfService"]
+    missing = {m.name for m in service.methods} - set(handlers)
+    if missing:  # a method added to the contract must be registered here too
+        raise AssertionError(f"rndf.v1.RndfService methods not registered: {sorted(missing)}")
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service.full_name, handlers),))
+    server.add_registered_method_handlers(service.full_name, handlers)
 
 
 @dataclass(frozen=True)
@@ -124,10 +176,13 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
             raise Unavailable("the server is starting (warming up its models); retry shortly")
 
     # ------------------------------------------------------------------ plumbing
-    def _handle(self, method: str, context: grpc.ServicerContext, fn: Callable[[], T]) -> T:
-        """Run ``fn``, translating its errors into the call's status, and count it."""
+    def _handle(self, method: str, context: grpc.ServicerContext, request: Any, fn: Callable[[], T]) -> T:
+        """Run ``fn`` (which answers ``request``), translating its errors into the call's
+        status, and count it."""
         start, code = time.perf_counter(), "OK"
         try:
+            if isinstance(request, MalformedMessage):
+                raise InvalidArgument(request.describe("request"))
             return fn()
         except ServiceError as exc:
             code = exc.code
@@ -183,12 +238,13 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
                 default_model_id=registry.default_id,
             )
 
-        return self._handle("ListModels", context, handle)
+        return self._handle("ListModels", context, request, handle)
 
     def GetModel(self, request: pb.GetModelRequest, context: grpc.ServicerContext) -> pb.GetModelResponse:
         return self._handle(
             "GetModel",
             context,
+            request,
             lambda: pb.GetModelResponse(model=codec.model_message(self._registry.resolve(request.model_id))),
         )
 
@@ -199,7 +255,7 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
             query = codec.decode_distance(request, models.registry, self._limits)
             return codec.encode_distance(query, self._compute(models, query.model.id, query.work, context))
 
-        return self._handle("Distance", context, handle)
+        return self._handle("Distance", context, request, handle)
 
     def CheckCollision(
         self, request: pb.CheckCollisionRequest, context: grpc.ServicerContext
@@ -210,7 +266,7 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
             query = codec.decode_collision(request, models.registry, self._limits)
             return codec.encode_collision(query, self._compute(models, query.model.id, query.work, context))
 
-        return self._handle("CheckCollision", context, handle)
+        return self._handle("CheckCollision", context, request, handle)
 
     # ------------------------------------------------------------------ streaming
     def StreamDistance(
@@ -280,8 +336,11 @@ class _Stream:
             self._answers.put(_READER_DONE)
 
     def _start(self, request: pb.StreamDistanceRequest) -> None:
-        t0, kind, servicer = time.perf_counter(), request.WhichOneof("query"), self._servicer
-        models = servicer.models
+        t0, servicer = time.perf_counter(), self._servicer
+        if isinstance(request, MalformedMessage):  # answered, with no request_id to echo
+            self._answers.put(("", None, None, InvalidArgument(request.describe("query")), t0))
+            return
+        kind, models = request.WhichOneof("query"), servicer.models
         try:
             if kind == "distance":
                 query: Any = codec.decode_distance(
