@@ -16,6 +16,8 @@ from rndf_training.cli import main as train_main
 
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
+    # q within the joint limits: the random checkpoints record no widened range, and the server
+    # refuses a q beyond the range a model was trained on
     out = tmp_path_factory.mktemp("bench") / "data"
     assert (
         train_main(
@@ -29,6 +31,8 @@ def tiny_data(tmp_path_factory):
                 "4",
                 "--seed",
                 "3",
+                "--limit-expansion",
+                "0",
                 "--out",
                 str(out),
                 "--workers",

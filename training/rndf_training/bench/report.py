@@ -39,8 +39,19 @@ def fmt(x: float | None, digits: int = 3) -> str:
 
 
 def write_markdown(results: dict, path: Path) -> None:
-    meta = results["meta"]
-    lines = [
+    """results.md: the run's header line, then a section for each measurement the results hold."""
+    lines = _header(results["meta"])
+    for section in (_timing_section, _agreement_section, _accuracy_section, _grpc_section,
+                    _targets_section):
+        lines += section(results)
+    for note in results.get("notes", []):
+        lines.append(f"- {note}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _header(meta: dict) -> list[str]:
+    """The title and the line saying when, where and on what the run was made."""
+    return [
         "# rndf-bench results",
         "",
         f"{meta['started']} on {meta['cpu']} ({meta['cpu_count']} CPUs, torch {meta['torch']}, "
@@ -50,6 +61,11 @@ def write_markdown(results: dict, path: Path) -> None:
         f"{' (quick mode)' if meta['quick'] else ''}; times are medians.",
         "",
     ]
+
+
+def _timing_section(results: dict) -> list[str]:
+    """In process: microseconds per sample, a column per batch size."""
+    lines: list[str] = []
     timing = results.get("models", {}).get("timing", [])
     if timing:
         batches = sorted({r["batch"] for r in timing})
@@ -83,6 +99,12 @@ def write_markdown(results: dict, path: Path) -> None:
                 cells.append(fmt(row["us_per_sample"]) if row else "-")
             lines.append("| " + " | ".join(key) + " | " + " | ".join(cells) + " |")
         lines.append("")
+    return lines
+
+
+def _agreement_section(results: dict) -> list[str]:
+    """The fast path against the eager model and autograd."""
+    lines: list[str] = []
     agreement = results.get("models", {}).get("agreement", [])
     if agreement:
         lines += [
@@ -106,6 +128,13 @@ def write_markdown(results: dict, path: Path) -> None:
                 f"{a['autograd_fp32_vs_fp64_dd_dq_max_rel_diff_per_link']:.2e} |"
             )
         lines.append("")
+    return lines
+
+
+def _accuracy_section(results: dict) -> list[str]:
+    """Every method's errors against the exact labels, beside its time per sample."""
+    lines: list[str] = []
+    timing = results.get("models", {}).get("timing", [])
     acc = list(results.get("models", {}).get("accuracy", []))
     exact = results.get("exact", {}).get("methods", [])
     if acc or exact:
@@ -147,6 +176,12 @@ def write_markdown(results: dict, path: Path) -> None:
                 "(its sign errors are the inside points), the convex hull overstates the link.",
                 "",
             ]
+    return lines
+
+
+def _grpc_section(results: dict) -> list[str]:
+    """Through gRPC on loopback: latency, throughput, share of in-process speed, RSS."""
+    lines: list[str] = []
     grpc = results.get("grpc", {})
     if grpc.get("requests"):
         lines += [
@@ -190,6 +225,12 @@ def write_markdown(results: dict, path: Path) -> None:
         ]
     elif grpc.get("skipped"):
         lines += [f"gRPC: skipped ({grpc['skipped']}).", ""]
+    return lines
+
+
+def _targets_section(results: dict) -> list[str]:
+    """The targets with their measured values."""
+    lines: list[str] = []
     if results.get("targets"):
         lines += ["## Targets", "", "| target | measured | goal | met |", "|---|---|---|---|"]
         for t in results["targets"]:
@@ -198,9 +239,8 @@ def write_markdown(results: dict, path: Path) -> None:
                 f"{'-' if t['passed'] is None else ('yes' if t['passed'] else 'no')} |"
             )
         lines.append("")
-    for note in results.get("notes", []):
-        lines.append(f"- {note}")
-    path.write_text("\n".join(lines) + "\n")
+    return lines
+
 
 
 def _acc_row(method: str, model: str, a: dict, us: float | None) -> str:

@@ -27,6 +27,13 @@ def _fmt(x: Any, digits: int = 2) -> str:
 def report_markdown(results: dict[str, Any]) -> str:
     """The report as markdown: header lines, the Table I style distance table, the
     min-over-links line, the Jacobian table and the isosurface table."""
+    lines = (_header_lines(results) + _distance_lines(results) + _jacobian_lines(results)
+             + _isosurface_lines(results))
+    return "\n".join(lines) + "\n"
+
+
+def _header_lines(results: dict[str, Any]) -> list[str]:
+    """The title and what was evaluated on what, where, and how fast."""
     m, ds, dist, t = results["model"], results["dataset"], results["distance"], results["timing"]
     net = m["network"]
     arch = net["arch"] + (f" K={net['k']}" if net["arch"] == "rndf" else "")
@@ -35,7 +42,7 @@ def report_markdown(results: dict[str, Any]) -> str:
     if ds.get("same_seed_as_training"):
         held = "SAME SEED AS THE TRAINING SET (its shards may repeat training samples)"
     sps = t.get("samples_per_s")
-    lines = [
+    return [
         f"# Evaluation of {m['model_id']} {m['model_version']}",
         "",
         f"- model: `{m['path']}`, {arch}, {m['parameters']:,} parameters, robot {m['robot']} "
@@ -53,6 +60,14 @@ def report_markdown(results: dict[str, Any]) -> str:
         f"- close: |d_true| <= {dist['close_threshold_mm']:g} mm, far: > {dist['close_threshold_mm']:g} mm; "
         f"accuracy: collided = d < {dist['collision_threshold_mm']:g} mm, predicted vs true",
         "",
+    ]
+
+
+def _distance_lines(results: dict[str, Any]) -> list[str]:
+    """The Table I style distance table, the worst / first link ratio, the bands of true
+    distance and the paper's figures."""
+    dist = results["distance"]
+    lines = [
         "## Distance error (mm)",
         "",
         "| link | close n | RMSE close | RMSE far | bias | max abs err | max abs err close "
@@ -99,6 +114,12 @@ def report_markdown(results: dict[str, Any]) -> str:
                      f"{paper['rmse_close_mm']} / {paper['rmse_far_mm']} mm, link 1 close "
                      f"{paper['link_1_close_mm']}, link 8 close {paper['link_8_close_mm']}, accuracy "
                      f"{paper['accuracy']}, {paper['parameters']:,} parameters.")
+    return lines
+
+
+def _jacobian_lines(results: dict[str, Any]) -> list[str]:
+    """The Jacobian table, where the evaluation checked the Jacobians."""
+    lines: list[str] = []
     jac = results.get("jacobian")
     if jac:
         lines += [
@@ -123,6 +144,12 @@ def report_markdown(results: dict[str, Any]) -> str:
                          f"| {_fmt(r['fd_norm_mm_per_rad']['median'], 1)} |")
         lines.append("\nRelative errors are large where ‖J_fd‖ is small (points near the joint axis of "
                      "a nearly symmetric link): read their median and the absolute error.")
+    return lines
+
+
+def _isosurface_lines(results: dict[str, Any]) -> list[str]:
+    """The isosurface table, where the evaluation drew isosurfaces."""
+    lines: list[str] = []
     if results.get("isosurface"):
         lines += ["", "## Isosurfaces (isosurface.png)", "",
                   "Zero level of the model's min-over-links distance by marching cubes; voxel IoU of "
@@ -134,7 +161,7 @@ def report_markdown(results: dict[str, Any]) -> str:
             lines.append(f"| {r['config_index']} | {r['resolution']}^3 | {r['model_triangles']} | "
                          f"{_fmt(r['inside_fraction_model'], 4)} / {_fmt(r['inside_fraction_exact'], 4)} "
                          f"| {_fmt(r['voxel_iou'], 3)} |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def _json_safe(obj: Any) -> Any:
