@@ -7,7 +7,6 @@ only the waiting differs. Create and use it inside one running event loop.
 from __future__ import annotations
 
 import asyncio
-import itertools
 import logging
 from collections.abc import AsyncIterator, Callable
 from types import TracebackType
@@ -46,9 +45,8 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
         return grpc.aio.secure_channel(target, credentials, options=options)
 
     async def close(self) -> None:
-        """Close every channel; calls in flight are cancelled."""
-        for channel in self._channels:
-            await channel.close()
+        """Close the channel; calls in flight are cancelled."""
+        await self._channel.close()
 
     async def __aenter__(self) -> AsyncDistanceClient:
         return self
@@ -59,19 +57,12 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
         await self.close()
 
     async def _call(self, method: str, request: Any, timeout: float | None) -> Any:
-        """One unary call, retried on UNAVAILABLE within the deadline, errors translated."""
-        deadline = self._deadline(timeout)
-        for attempt in itertools.count(1):
-            stub_method = getattr(self._next_stub(), method)
-            try:
-                return await stub_method(request, timeout=self._remaining(deadline), metadata=self._metadata)
-            except grpc.RpcError as exc:
-                wait = self._retry_wait(exc, attempt, deadline)
-                if wait is None:
-                    raise error_from_rpc(exc) from exc
-            logger.debug("%s: UNAVAILABLE on attempt %d, retrying in %.3f s", method, attempt, wait)
-            await asyncio.sleep(wait)
-        raise AssertionError("unreachable")
+        """One unary call (gRPC retries UNAVAILABLE within its deadline), errors translated."""
+        stub_method = getattr(self._stub, method)
+        try:
+            return await stub_method(request, timeout=self._call_timeout(timeout), metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise error_from_rpc(exc) from exc
 
     async def list_models(self, *, timeout: float | None = None) -> ModelList:
         """As `DistanceClient.list_models`."""
@@ -133,7 +124,7 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
 
     def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> AsyncDistanceStream:
         """Open an `AsyncDistanceStream` (call from a coroutine); arguments as `DistanceClient.stream`."""
-        return AsyncDistanceStream(self, self._next_stub(), model_id=model_id, timeout=timeout)
+        return AsyncDistanceStream(self, self._stub, model_id=model_id, timeout=timeout)
 
 
 class AsyncDistanceStream:
@@ -146,7 +137,8 @@ class AsyncDistanceStream:
             futures = [stream.distance(q, points) for q in batch]
             results = await asyncio.gather(*futures)
 
-    Matching, reopening after UNAVAILABLE, failures and closing as `DistanceStream`.
+    Matching, reopening (after UNAVAILABLE, or OK before the stream was done),
+    failures and closing as `DistanceStream`.
     """
 
     def __init__(
@@ -185,9 +177,11 @@ class AsyncDistanceStream:
 
     async def _read(self) -> None:
         """Reader task: resolve futures as answers arrive; reopen the call after an
-        UNAVAILABLE while retries allow, else fail what is pending when the call ends."""
+        UNAVAILABLE, or an OK before the stream was done, while retries allow, else fail
+        what is pending when the call ends."""
         while True:
             call, requests = self._call, self._requests
+            error: grpc.RpcError | None = None
             try:
                 async for response in call:
                     if not self._dispatcher.resolve(response):
@@ -195,34 +189,31 @@ class AsyncDistanceStream:
                             "ignored a stream answer for unknown request_id %r", response.request_id
                         )
             except grpc.RpcError as exc:
-                requests.put_nowait(None)  # lets gRPC's request-sending task of that call finish
-                # a status grpc.aio lost (see _stream_error) may well have been UNAVAILABLE
-                lost = _lost_status(exc)
-                wait = None if self._cancelled.is_set() else self._reopening.wait(exc, retryable=lost)
-                if wait is None:
-                    # bind: `exc` is unset after the block
-                    self._dispatcher.fail_all(lambda e=exc: _stream_error(e))
-                    return
-                try:
-                    await asyncio.wait_for(self._cancelled.wait(), wait)
-                    self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
-                    return
-                except asyncio.TimeoutError:  # waited the backoff out: reopen
-                    pass
-                resend = self._dispatcher.unanswered()
-                if self._closed and not resend:  # nothing left to ask
-                    self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
-                    return
-                self._call, self._requests = self._open(self._client._next_stub(), resend)
+                error = exc
             except asyncio.CancelledError:  # the call (or this task) was cancelled
                 self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
                 raise
-            else:
-                requests.put_nowait(None)
-                self._dispatcher.fail_all(
-                    lambda: ProtocolError("the stream ended before answering this query")
-                )
+            requests.put_nowait(None)  # lets gRPC's request-sending task of that call finish
+            if error is None and self._closed and not self._dispatcher.pending:  # done
+                self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
                 return
+            # a status grpc.aio lost (see _stream_error) may well have been UNAVAILABLE
+            lost = error is not None and _lost_status(error)
+            wait = None if self._cancelled.is_set() else self._reopening.wait(error, retryable=lost)
+            if wait is None:
+                self._dispatcher.fail_all(_failure(error))
+                return
+            try:
+                await asyncio.wait_for(self._cancelled.wait(), wait)
+                self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
+                return
+            except asyncio.TimeoutError:  # waited the backoff out: reopen
+                pass
+            resend = self._dispatcher.unanswered()
+            if self._closed and not resend:  # nothing left to ask
+                self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
+                return
+            self._call, self._requests = self._open(self._client._stub, resend)
 
     def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> asyncio.Future[Any]:
         if self._closed:
@@ -310,6 +301,14 @@ class AsyncDistanceStream:
             await self.close()
         else:
             await self.cancel()
+
+
+def _failure(error: grpc.RpcError | None) -> Callable[[], RndfError]:
+    """What the queries of a stream that gave up fail with: the call's error, or for a
+    call that ended with OK, that it ended before answering them."""
+    if error is None:
+        return lambda: ProtocolError("the stream ended before answering this query")
+    return lambda: _stream_error(error)
 
 
 def _stream_error(exc: grpc.RpcError) -> RndfError:

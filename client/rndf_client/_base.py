@@ -1,7 +1,8 @@
-"""What the sync and async clients share: settings, channels, round-robin, retries, streams.
+"""What the sync and async clients share: settings, the channel, requests, streams.
 
 The subclasses add only the I/O: how a channel is opened, how a call is awaited,
-how a retry waits.
+how a stream's reopening waits. Balancing and the retries of unary calls are gRPC's
+own (round_robin and a retryPolicy in the channel's service config, `_options`).
 """
 
 from __future__ import annotations
@@ -17,8 +18,8 @@ from typing import Any, Generic, Protocol, TypeVar
 import grpc
 import numpy.typing as npt
 
-from rndf_client import _messages, _options
-from rndf_client._errors import DeadlineExceeded, ProtocolError, RndfError, error_from_code
+from rndf_client import _messages, _options, _targets
+from rndf_client._errors import ProtocolError, RndfError, error_from_code
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._options import DEFAULT_MAX_MESSAGE_BYTES, Keepalive, RetryPolicy, TlsConfig
 from rndf_client._results import PointMode
@@ -35,16 +36,25 @@ class BaseClient(Generic[ChannelT]):
     """Settings, channels and request building shared by the sync and async clients.
 
     Args:
-        address: ``"host:port"``, a comma-separated list of them, or a list of
-            any gRPC targets (``dns:///rndf:50051``, ``unix:/run/rndf.sock``).
-            Several addresses get one channel each and calls rotate over them
-            round-robin (a retry moves to the next one); each channel also
-            balances round-robin over every address its target resolves to.
+        address: one gRPC target, passed on as it is (``"host:port"``,
+            ``dns:///rndf:50051``, ``unix:/run/rndf.sock``,
+            ``ipv4:10.0.0.1:50051,10.0.0.2:50051``), or several ``host:port``
+            (a comma-separated string or a list). The client opens ONE channel,
+            whose round_robin balancer spreads calls over every address of its
+            target and leaves out those that are down. Several addresses are
+            resolved to IP literals once, here, into one ``ipv4:`` (or ``ipv6:``)
+            target list, which is never resolved again: use one
+            ``dns:///name:port`` target to follow a name whose addresses change.
         timeout: default deadline of each call in seconds, retries included;
             None for none. Every method takes ``timeout=`` to override it.
-        retry: retries on UNAVAILABLE; ``RetryPolicy(max_attempts=1)`` turns them off.
+        retry: retries on UNAVAILABLE, by gRPC itself for unary calls (at most 5
+            attempts, gRPC's cap), by the stream for its reopening;
+            ``RetryPolicy(max_attempts=1)`` turns them off.
         tls: None for plaintext, True for TLS with gRPC's bundled public roots,
             or a `TlsConfig` (own CA, mTLS client certificate, name override).
+            Several addresses of one host name (``localhost:1,localhost:2``) are
+            checked against that name; several different hosts need
+            ``TlsConfig.server_name``, the one name every certificate carries.
         token: bearer token sent as ``authorization: Bearer <token>`` metadata
             on every call. Use TLS with it outside a trusted network.
         model_id: default model of every query; None means the server's default.
@@ -70,6 +80,7 @@ class BaseClient(Generic[ChannelT]):
         if timeout is not None and not timeout > 0:
             raise ValueError(f"timeout: expected seconds > 0 or None, got {timeout}")
         self.addresses: tuple[str, ...] = tuple(_options.parse_addresses(address))
+        self.target = _targets.channel_target(self.addresses)
         self.timeout = timeout
         self.retry = RetryPolicy() if retry is None else retry
         self.tls: TlsConfig | None = TlsConfig() if tls is True else (tls or None)
@@ -77,17 +88,24 @@ class BaseClient(Generic[ChannelT]):
         self.max_message_bytes = max_message_bytes
         self.keepalive = keepalive
         self._metadata: tuple[tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
-        self._rng = random.Random()  # jitter of retry waits; per client, no global state
-        self._turn = itertools.count()  # round-robin position; next() is atomic under the GIL
+        several_hosts = len(self.addresses) > 1 and self.target.host_name is None
+        if self.tls is not None and not self.tls.server_name and several_hosts:
+            raise ValueError(
+                f"tls: addresses {list(self.addresses)} name different hosts; one channel checks "
+                "one name: set TlsConfig(server_name=...) to the name their certificates carry"
+            )
         options = _options.channel_options(
             max_message_bytes=max_message_bytes,
             keepalive=keepalive,
             tls=self.tls,
             extra=channel_options,
+            retry=self.retry,
+            authority=self.target.authority,
+            host_name=self.target.host_name,
         )
         credentials = None if self.tls is None else self.tls.credentials()
-        self._channels: list[ChannelT] = [self._open_channel(a, credentials, options) for a in self.addresses]
-        self._stubs = [rndf_service_pb2_grpc.RndfServiceStub(c) for c in self._channels]
+        self._channel: ChannelT = self._open_channel(self.target.target, credentials, options)
+        self._stub = rndf_service_pb2_grpc.RndfServiceStub(self._channel)
 
     def _open_channel(
         self, target: str, credentials: grpc.ChannelCredentials | None, options: list[tuple[str, Any]]
@@ -99,36 +117,9 @@ class BaseClient(Generic[ChannelT]):
 
     # --- calls --------------------------------------------------------------------------------
 
-    def _next_stub(self) -> rndf_service_pb2_grpc.RndfServiceStub:
-        return self._stubs[next(self._turn) % len(self._stubs)]
-
-    def _deadline(self, timeout: float | None) -> float | None:
-        """Absolute monotonic deadline of a call with ``timeout`` (None: the client's default)."""
-        seconds = self.timeout if timeout is None else timeout
-        return None if seconds is None else time.monotonic() + seconds
-
-    @staticmethod
-    def _remaining(deadline: float | None) -> float | None:
-        """Seconds left until ``deadline``, for the next attempt's timeout."""
-        if deadline is None:
-            return None
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise DeadlineExceeded("deadline passed between retries")
-        return left
-
-    def _retry_wait(
-        self, exc: grpc.RpcError, attempt: int, deadline: float | None, *, retryable: bool = False
-    ) -> float | None:
-        """Seconds to wait before retrying after ``attempt`` failed with ``exc``; None: give up.
-        Only UNAVAILABLE is retried, or any code where the caller knows better (``retryable``)."""
-        code = exc.code() if callable(getattr(exc, "code", None)) else None
-        if not (retryable or code == grpc.StatusCode.UNAVAILABLE) or attempt >= self.retry.max_attempts:
-            return None
-        wait = self.retry.backoff(attempt, self._rng)
-        if deadline is not None and time.monotonic() + wait >= deadline:
-            return None  # no time left for another try: report the UNAVAILABLE itself
-        return wait
+    def _call_timeout(self, timeout: float | None) -> float | None:
+        """The deadline of one call, gRPC's retries included: ``timeout``, else the client's."""
+        return self.timeout if timeout is None else timeout
 
     # --- requests -----------------------------------------------------------------------------
 
@@ -278,28 +269,48 @@ class StreamDispatcher:
 
 
 class StreamReopening:
-    """Whether a stream whose call failed opens a new one, and when: the client's retry
+    """Whether a stream whose call ended opens a new one, and when: the client's retry
     policy with its attempts counted since the stream's last answer (a call that worked a
-    while and then aged out starts afresh), within the stream's deadline. Shared by the
-    sync and async streams; they do the waiting and the reopening."""
+    while and then aged out starts afresh), within the stream's deadline. A call reopens
+    after UNAVAILABLE, or after OK while the stream is not done (the server ended it with
+    queries unanswered, or before the client half-closed). Shared by the sync and async
+    streams; they do the waiting and the reopening."""
 
-    def __init__(self, client: BaseClient, dispatcher: StreamDispatcher, timeout: float | None) -> None:
-        self._client, self._dispatcher = client, dispatcher
+    def __init__(self, client: BaseClient[Any], dispatcher: StreamDispatcher, timeout: float | None) -> None:
+        self._policy, self._dispatcher = client.retry, dispatcher
         self.deadline = None if timeout is None else time.monotonic() + timeout
         self._attempt, self._answered = 1, 0
+        self._rng = random.Random()  # jitter of the waits; per stream, no global state
 
     def call_timeout(self) -> float | None:
         """The timeout of a new call: what is left of the stream's deadline."""
         return None if self.deadline is None else max(0.0, self.deadline - time.monotonic())
 
-    def wait(self, exc: grpc.RpcError, *, retryable: bool = False) -> float | None:
+    def wait(self, exc: grpc.RpcError | None, *, retryable: bool = False) -> float | None:
         """Seconds to wait before reopening after the call failed with ``exc``; None: give
-        up. ``retryable`` as for ``BaseClient._retry_wait``."""
+        up. Only UNAVAILABLE reopens, or any code where the caller knows better (``retryable``).
+        ``exc`` None: the call ended with OK before the stream was done (queries unanswered,
+        or not half-closed), which reopens as UNAVAILABLE does."""
         if self._dispatcher.answered > self._answered:  # the call worked: a fresh count of tries
             self._attempt, self._answered = 1, self._dispatcher.answered
-        wait = self._client._retry_wait(exc, self._attempt, self.deadline, retryable=retryable)
-        if wait is not None:
-            self._attempt += 1
-            logger.info("stream: %s; reopening in %.3f s, %d queries to send again",
-                        exc.code().name, wait, self._dispatcher.pending)
+        code = grpc.StatusCode.OK if exc is None else _code(exc)
+        if not (retryable or code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.OK)):
+            return None
+        if self._attempt >= self._policy.max_attempts:
+            return None
+        wait = self._policy.backoff(self._attempt, self._rng)
+        if self.deadline is not None and time.monotonic() + wait >= self.deadline:
+            return None  # no time left for another try: report the failure itself
+        self._attempt += 1
+        logger.info(
+            "stream: call ended with %s; reopening in %.3f s, %d queries to send again",
+            "no status" if code is None else code.name,
+            wait,
+            self._dispatcher.pending,
+        )
         return wait
+
+
+def _code(exc: grpc.RpcError) -> grpc.StatusCode | None:
+    """The status code of ``exc``; None for an RpcError that has none."""
+    return exc.code() if callable(getattr(exc, "code", None)) else None

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import itertools
 import logging
 import queue
 import threading
-import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from types import TracebackType
@@ -17,7 +15,7 @@ import numpy.typing as npt
 
 from rndf_client import _messages
 from rndf_client._base import BaseClient, StreamDispatcher, StreamReopening
-from rndf_client._errors import Cancelled, ProtocolError, error_from_rpc
+from rndf_client._errors import Cancelled, ProtocolError, RndfError, error_from_rpc
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
 
@@ -49,9 +47,8 @@ class DistanceClient(BaseClient[grpc.Channel]):
         return grpc.secure_channel(target, credentials, options=options)
 
     def close(self) -> None:
-        """Close every channel; calls in flight are cancelled."""
-        for channel in self._channels:
-            channel.close()
+        """Close the channel; calls in flight are cancelled."""
+        self._channel.close()
 
     def __enter__(self) -> DistanceClient:
         return self
@@ -62,19 +59,12 @@ class DistanceClient(BaseClient[grpc.Channel]):
         self.close()
 
     def _call(self, method: str, request: Any, timeout: float | None) -> Any:
-        """One unary call, retried on UNAVAILABLE within the deadline, errors translated."""
-        deadline = self._deadline(timeout)
-        for attempt in itertools.count(1):
-            stub_method = getattr(self._next_stub(), method)
-            try:
-                return stub_method(request, timeout=self._remaining(deadline), metadata=self._metadata)
-            except grpc.RpcError as exc:
-                wait = self._retry_wait(exc, attempt, deadline)
-                if wait is None:
-                    raise error_from_rpc(exc) from exc
-            logger.debug("%s: UNAVAILABLE on attempt %d, retrying in %.3f s", method, attempt, wait)
-            time.sleep(wait)
-        raise AssertionError("unreachable")
+        """One unary call (gRPC retries UNAVAILABLE within its deadline), errors translated."""
+        stub_method = getattr(self._stub, method)
+        try:
+            return stub_method(request, timeout=self._call_timeout(timeout), metadata=self._metadata)
+        except grpc.RpcError as exc:
+            raise error_from_rpc(exc) from exc
 
     # --- methods ------------------------------------------------------------------------------
 
@@ -194,7 +184,7 @@ class DistanceClient(BaseClient[grpc.Channel]):
                 for none, since a planner may keep a stream open for long.
                 Bound single queries with ``future.result(timeout=...)``.
         """
-        return DistanceStream(self, self._next_stub(), model_id=model_id, timeout=timeout)
+        return DistanceStream(self, self._stub, model_id=model_id, timeout=timeout)
 
 
 class DistanceStream:
@@ -211,7 +201,8 @@ class DistanceStream:
 
     When the call ends with UNAVAILABLE (the server closing a connection at its
     ``max_connection_age``, a server draining for a restart, a lost connection),
-    the stream opens a new call (on the client's next address) and sends the
+    or with OK while queries are unanswered or before the stream was closed,
+    the stream opens a new call (which round_robin puts on a server that is up) and sends the
     unanswered queries again: the client's retry policy, its attempts counted
     since the last answer, and the stream's deadline bound this. Any other
     failure of the whole call (UNAUTHENTICATED, the stream's deadline) fails
@@ -258,9 +249,11 @@ class DistanceStream:
 
     def _read(self) -> None:
         """Reader thread: resolve futures as answers arrive; reopen the call after an
-        UNAVAILABLE while retries allow, else fail what is pending when the call ends."""
+        UNAVAILABLE, or an OK before the stream was done, while retries allow, else fail
+        what is pending when the call ends."""
         while True:
             call, requests = self._call, self._requests
+            error: grpc.RpcError | None = None
             try:
                 for response in call:
                     if not self._dispatcher.resolve(response):
@@ -268,27 +261,25 @@ class DistanceStream:
                             "ignored a stream answer for unknown request_id %r", response.request_id
                         )
             except grpc.RpcError as exc:
-                requests.put(None)  # lets gRPC's request-sending thread of that call finish
-                wait = None if self._cancelled.is_set() else self._reopening.wait(exc)
-                if wait is None:
-                    # bind: `exc` is unset after the block
-                    self._dispatcher.fail_all(lambda e=exc: error_from_rpc(e))
+                error = exc
+            requests.put(None)  # lets gRPC's request-sending thread of that call finish
+            with self._lock:
+                if error is None and self._closed and not self._dispatcher.pending:  # done
+                    self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
                     return
-                if self._cancelled.wait(wait):
-                    self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
-                    return
-                with self._lock:
-                    resend = self._dispatcher.unanswered()
-                    if self._closed and not resend:  # nothing left to ask
-                        self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
-                        return
-                    self._call, self._requests = self._open(self._client._next_stub(), resend)
-            else:
-                requests.put(None)
-                self._dispatcher.fail_all(
-                    lambda: ProtocolError("the stream ended before answering this query")
-                )
+            wait = None if self._cancelled.is_set() else self._reopening.wait(error)
+            if wait is None:
+                self._dispatcher.fail_all(_failure(error))
                 return
+            if self._cancelled.wait(wait):
+                self._dispatcher.fail_all(lambda: Cancelled("the stream was cancelled"))
+                return
+            with self._lock:
+                resend = self._dispatcher.unanswered()
+                if self._closed and not resend:  # nothing left to ask
+                    self._dispatcher.fail_all(lambda: ProtocolError("the stream is closed"))
+                    return
+                self._call, self._requests = self._open(self._client._stub, resend)
 
     def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> Future[Any]:
         future: Future[Any] = Future()
@@ -388,6 +379,14 @@ class DistanceStream:
             self.close()
         else:
             self.cancel()
+
+
+def _failure(error: grpc.RpcError | None) -> Callable[[], RndfError]:
+    """What the queries of a stream that gave up fail with: the call's error, or for a
+    call that ended with OK, that it ended before answering them."""
+    if error is None:
+        return lambda: ProtocolError("the stream ended before answering this query")
+    return lambda: error_from_rpc(error)
 
 
 def _drain(requests: queue.SimpleQueue) -> Iterator[Any]:

@@ -11,25 +11,56 @@ from typing import Any
 
 import grpc
 
-__all__ = ["DEFAULT_MAX_MESSAGE_BYTES", "Keepalive", "RetryPolicy", "TlsConfig", "parse_addresses"]
+from rndf_client._gen.rndf.v1 import rndf_service_pb2
+
+__all__ = [
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "GRPC_MAX_ATTEMPTS",
+    "GRPC_MIN_BACKOFF_S",
+    "Keepalive",
+    "RetryPolicy",
+    "TlsConfig",
+    "channel_options",
+    "parse_addresses",
+    "service_config",
+]
 
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024  # matches the server's limit; gRPC's own default is 4 MiB
+GRPC_MAX_ATTEMPTS = 5  # gRPC caps a retryPolicy's maxAttempts at this (gRFC A6)
+# The shortest backoff handed to gRPC: with 1 ms backoffs a retried call can hang until its
+# deadline, or for ever without one (grpc/grpc#41036, open in grpcio 1.86; 2 ms and up were fine
+# in tests/unit/test_client.py's retry loop). Shorter waits of a RetryPolicy become this.
+GRPC_MIN_BACKOFF_S = 0.01
 
-# Round-robin over every address a target resolves to (e.g. a Kubernetes headless
-# Service behind `dns:///rndf:50051`) instead of gRPC's default pick_first.
-_SERVICE_CONFIG = json.dumps({"loadBalancingConfig": [{"round_robin": {}}]})
+# UNAVAILABLE, and CANCELLED from the server: a server that stops cancels the calls that
+# reached it while it shut its listener (grpc core's queue of calls not yet handed to a
+# handler; 1 in ~4000 in tests/integration/test_failover.py). gRPC never retries a call the
+# client cancelled itself, and every unary method is a pure read: a second try is harmless.
+_RETRYABLE = ("UNAVAILABLE", "CANCELLED")
+_SERVICE = rndf_service_pb2.DESCRIPTOR.services_by_name["RndfService"]
+# gRPC retries these; StreamDistance reopens itself (a stream that has answered cannot be retried)
+_UNARY_METHODS = tuple(m.name for m in _SERVICE.methods if not (m.client_streaming or m.server_streaming))
 
 
 @dataclass(frozen=True)
 class RetryPolicy:
-    """Retries of a unary call that failed with UNAVAILABLE (and only that code).
+    """Retries of a call that failed with UNAVAILABLE (and, for unary calls, with
+    CANCELLED from a server that is stopping).
 
-    The wait before retry n (n = 1, 2, ...) is drawn uniformly from
-    ``[0, min(initial_backoff_s * backoff_multiplier**(n-1), max_backoff_s)]``
-    ("full jitter", as in gRPC's own retry design, gRFC A6), so that many
-    clients that lost the same server do not come back in lock step. Retries
-    never outlive the call's deadline, and with several addresses each retry
-    goes to the next one. Streams are not retried.
+    The wait before retry n (n = 1, 2, ...) is capped at
+    ``min(initial_backoff_s * backoff_multiplier**(n-1), max_backoff_s)``.
+    Retries never outlive the call's deadline: ``timeout`` bounds the call, its
+    retries included.
+
+    Unary calls are retried by gRPC itself, from this policy as the channel's
+    ``retryPolicy`` (`service_config`): its round_robin balancer sends a retry
+    to a server that is up; gRPC caps ``max_attempts`` at 5 (`GRPC_MAX_ATTEMPTS`),
+    waits the cap with +-20 % jitter (grpcio 1.86's core, not gRFC A6's full
+    jitter), and gets backoffs of at least `GRPC_MIN_BACKOFF_S`. A stream that
+    ends with UNAVAILABLE is reopened by the client under the same policy,
+    ``max_attempts`` as given, counted since the stream's last answer, each wait
+    drawn uniformly from ``[0, cap]`` (`backoff`: "full jitter", so that many
+    clients that lost the same server do not come back in lock step).
     """
 
     max_attempts: int = 3  # tries in all, the first included; 1 turns retries off
@@ -49,6 +80,36 @@ class RetryPolicy:
         """Seconds to wait before retry number ``retry`` (1 for the first retry)."""
         cap = min(self.initial_backoff_s * self.backoff_multiplier ** (retry - 1), self.max_backoff_s)
         return rng.uniform(0.0, cap)
+
+    def grpc_retry_policy(self) -> dict[str, Any] | None:
+        """This policy as a service config's ``retryPolicy``; None when it retries nothing
+        (gRPC needs maxAttempts >= 2). maxAttempts is capped at 5 (gRPC would cap it
+        itself), backoffs are at least `GRPC_MIN_BACKOFF_S`."""
+        if self.max_attempts < 2:
+            return None
+        return {
+            "maxAttempts": min(self.max_attempts, GRPC_MAX_ATTEMPTS),
+            "initialBackoff": _duration(max(self.initial_backoff_s, GRPC_MIN_BACKOFF_S)),
+            "maxBackoff": _duration(max(self.max_backoff_s, GRPC_MIN_BACKOFF_S)),
+            "backoffMultiplier": self.backoff_multiplier,
+            "retryableStatusCodes": list(_RETRYABLE),
+        }
+
+
+def _duration(seconds: float) -> str:
+    """Seconds as a protobuf JSON Duration: ``"0.100000000s"``."""
+    return f"{seconds:.9f}s"
+
+
+def service_config(retry: RetryPolicy) -> str:
+    """The channel's service config, JSON: round_robin over every address of its target
+    (instead of gRPC's default pick_first), and ``retry`` for the unary methods."""
+    config: dict[str, Any] = {"loadBalancingConfig": [{"round_robin": {}}]}
+    policy = retry.grpc_retry_policy()
+    if policy is not None:
+        names = [{"service": _SERVICE.full_name, "method": method} for method in _UNARY_METHODS]
+        config["methodConfig"] = [{"name": names, "retryPolicy": policy}]
+    return json.dumps(config)
 
 
 @dataclass(frozen=True)
@@ -121,17 +182,32 @@ def channel_options(
     keepalive: Keepalive | None,
     tls: TlsConfig | None,
     extra: Sequence[tuple[str, Any]],
+    retry: RetryPolicy | None = None,
+    authority: str | None = None,
+    host_name: str | None = None,
 ) -> list[tuple[str, Any]]:
-    """The gRPC channel arguments for these settings; ``extra`` comes last and wins."""
+    """The gRPC channel arguments for these settings; ``extra`` comes last and wins.
+
+    ``retry`` (default `RetryPolicy()`) goes into the service config; ``authority``
+    and ``host_name`` are a `ChannelTarget`'s: with TLS, the servers' certificates
+    are checked against ``tls.server_name``, else ``host_name`` (the name an IP-literal
+    target list was resolved from), else the target's own host.
+    """
     options: list[tuple[str, Any]] = [
         ("grpc.max_send_message_length", max_message_bytes),
         ("grpc.max_receive_message_length", max_message_bytes),
-        ("grpc.service_config", _SERVICE_CONFIG),
+        ("grpc.service_config", service_config(RetryPolicy() if retry is None else retry)),
+        ("grpc.enable_retries", 1),
+        # a call is retried only while its request fits this buffer (gRPC's default: 256 KiB)
+        ("grpc.per_rpc_retry_buffer_size", max_message_bytes),
     ]
+    if authority is not None:
+        options.append(("grpc.default_authority", authority))
     if keepalive is not None:
         options += keepalive.channel_options()
-    if tls is not None and tls.server_name:
-        options.append(("grpc.ssl_target_name_override", tls.server_name))
+    name = None if tls is None else (tls.server_name or host_name)
+    if name:
+        options.append(("grpc.ssl_target_name_override", name))
     options += list(extra)
     return options
 
@@ -139,10 +215,8 @@ def channel_options(
 def parse_addresses(address: str | Sequence[str]) -> list[str]:
     """``"a:1,b:2"`` or ``["a:1", "b:2"]`` -> ``["a:1", "b:2"]``; at least one, no blanks.
 
-    Each entry is any gRPC target: ``host:port``, ``dns:///host:port``,
-    ``unix:/path``, or ``ipv4:10.0.0.1:50051,10.0.0.2:50051`` (a string that
-    starts with ``ipv4:`` or ``ipv6:`` is one target, commas and all: one
-    channel that gRPC itself balances round-robin).
+    A string that starts with ``ipv4:`` or ``ipv6:`` is one target, commas and
+    all. `rndf_client._targets.channel_target` makes the channel's target of them.
     """
     if isinstance(address, str):
         parts = [address] if address.startswith(("ipv4:", "ipv6:")) else address.split(",")

@@ -195,7 +195,8 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
     ) -> None:
         """End the next StreamDistance call with ``code`` when its query number
         ``after_queries + 1`` arrives, as a server closing an old connection does:
-        that query, and any the answer window still holds, stay unanswered."""
+        that query, and any the answer window still holds, stay unanswered.
+        ``grpc.StatusCode.OK`` ends the call with OK (``details`` unused)."""
         with self._lock:
             self._stream_cuts.append((after_queries, code, details))
 
@@ -355,6 +356,8 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         window: list[rndf_service_pb2.StreamDistanceRequest] = []
         for received, request in enumerate(request_iterator):
             if cut is not None and received >= cut[0]:
+                if cut[1] == grpc.StatusCode.OK:
+                    return
                 context.abort(cut[1], cut[2])
             window.append(request)
             if len(window) >= self.stream_window:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import pickle
 import random
 import shutil
@@ -33,7 +34,8 @@ from rndf_client._arrays import encode
 from rndf_client._errors import error_from_code
 from rndf_client._gen.rndf.v1 import rndf_service_pb2
 from rndf_client._messages import build_distance, parse_distance
-from rndf_client._options import channel_options, parse_addresses
+from rndf_client._options import channel_options, parse_addresses, service_config
+from rndf_client._targets import ChannelTarget, channel_target, split_host_port
 from rndf_client.testing import FakeRndfServer, FakeRndfService
 
 FAST_RETRY = RetryPolicy(max_attempts=3, initial_backoff_s=0.001, max_backoff_s=0.005)
@@ -369,6 +371,22 @@ def test_retries_give_up_after_max_attempts(client, service):
     assert service.count("ListModels") == 3
 
 
+def test_cancelled_by_the_server_is_retried_but_not_when_the_client_cancels(client, service):
+    service.fail(grpc.StatusCode.CANCELLED, "server stopping", times=1)
+    assert client.distance(np.zeros(3), np.zeros(3)).d.shape == (4,)
+    assert service.count("Distance") == 2
+    service.reset()
+    service.delay_s = 0.3
+    request = rndf_service_pb2.ListModelsRequest()
+    future = client._stub.ListModels.future(request, timeout=5)
+    time.sleep(0.1)  # the call reached the server
+    future.cancel()
+    with pytest.raises(grpc.FutureCancelledError):
+        future.result()
+    time.sleep(0.5)  # a retry would have arrived by now
+    assert service.count("ListModels") == 1
+
+
 def test_other_codes_are_not_retried(client, service):
     service.fail(grpc.StatusCode.INVALID_ARGUMENT, "q: bad")
     with pytest.raises(InvalidArgument):
@@ -386,6 +404,44 @@ def test_retries_never_outlive_the_deadline(server, service):
             c.distance(np.zeros(3), np.zeros(3))
         assert time.monotonic() - start < 1.0
     assert 1 < service.count("Distance") < 50
+
+
+def test_retries_with_millisecond_backoffs_never_hang(client, service):
+    """FAST_RETRY asks for 1 ms backoffs, which can hang a retried call in grpcio 1.86
+    (grpc/grpc#41036): about half of these calls did until GRPC_MIN_BACKOFF_S."""
+    for _ in range(100):
+        service.fail(grpc.StatusCode.UNAVAILABLE, "draining", times=1)
+        client.distance(np.zeros(3), np.zeros(3), timeout=2)
+    assert service.count("Distance") == 200
+
+
+def test_a_request_larger_than_grpcs_retry_buffer_is_retried(client, service):
+    """gRPC retries a call only while its request fits the per-call retry buffer
+    (256 KiB by default); the client sets it to the largest message."""
+    q, points = np.zeros((1, 3)), np.zeros((30_000, 3))  # 360 kB of points
+    service.fail(grpc.StatusCode.UNAVAILABLE, "draining", times=1)
+    assert client.distance(q, points).d.shape == (1, 30_000, 4)
+    assert service.count("Distance") == 2
+
+
+def test_retry_policy_becomes_grpcs_service_config():
+    config = json.loads(service_config(RetryPolicy(max_attempts=9, initial_backoff_s=0.2, max_backoff_s=3)))
+    assert config["loadBalancingConfig"] == [{"round_robin": {}}]
+    (method_config,) = config["methodConfig"]
+    assert method_config["retryPolicy"] == {
+        "maxAttempts": 5,  # gRPC's cap
+        "initialBackoff": "0.200000000s",
+        "maxBackoff": "3.000000000s",
+        "backoffMultiplier": 2.0,
+        "retryableStatusCodes": ["UNAVAILABLE", "CANCELLED"],
+    }
+    methods = {(n["service"], n["method"]) for n in method_config["name"]}
+    assert methods == {
+        ("rndf.v1.RndfService", m) for m in ("ListModels", "GetModel", "Distance", "CheckCollision")
+    }
+    tiny = RetryPolicy(initial_backoff_s=0, max_backoff_s=0.001).grpc_retry_policy()
+    assert tiny["initialBackoff"] == tiny["maxBackoff"] == "0.010000000s"  # GRPC_MIN_BACKOFF_S
+    assert "methodConfig" not in json.loads(service_config(NO_RETRY))  # gRPC needs maxAttempts >= 2
 
 
 def test_backoff_is_capped_exponential_with_full_jitter():
@@ -410,13 +466,25 @@ def test_deadline_exceeded(server, service):
 # --- channels ---------------------------------------------------------------------------------
 
 
+def served_by_both(client, first, second, timeout_s: float = 5.0) -> None:
+    """Call until both servers have answered once: round_robin adds a server to its
+    rotation when its connection is up, which the first calls may beat."""
+    end = time.monotonic() + timeout_s
+    while not (first.service.count("Distance") and second.service.count("Distance")):
+        assert time.monotonic() < end, "round_robin never used both servers"
+        client.distance(np.zeros(3), np.zeros(3))
+
+
 def test_round_robin_across_two_servers():
     with FakeRndfServer() as first, FakeRndfServer() as second:
         with DistanceClient([first.address, second.address]) as c:
+            assert c.target.target == f"ipv4:{first.address},{second.address}"  # one channel
+            served_by_both(c, first, second)
+            before = first.service.count("Distance"), second.service.count("Distance")
             for _ in range(6):
                 c.distance(np.zeros(3), np.zeros(3))
-        assert first.service.count("Distance") == 3
-        assert second.service.count("Distance") == 3
+        assert first.service.count("Distance") - before[0] == 3  # strict alternation
+        assert second.service.count("Distance") - before[1] == 3
 
 
 def test_a_dead_address_is_skipped_by_the_retry(server, service):
@@ -425,6 +493,24 @@ def test_a_dead_address_is_skipped_by_the_retry(server, service):
         for _ in range(4):
             c.distance(np.zeros(3), np.zeros(3))
     assert service.count("Distance") == 4
+
+
+def test_several_addresses_become_one_target_list():
+    target = channel_target(["localhost:1", "localhost:2"])
+    assert target.target == "ipv4:127.0.0.1:1,127.0.0.1:2"  # resolved once
+    assert target.authority == "localhost:1" and target.host_name == "localhost"
+    mixed = channel_target(["127.0.0.1:1", "[::1]:2", "10.0.0.1:3"][::2])
+    assert mixed == ChannelTarget("ipv4:127.0.0.1:1,10.0.0.1:3", "127.0.0.1:1", None)
+    assert channel_target(["[::1]:1", "[::1]:2"]).target == "ipv6:[::1]:1,[::1]:2"
+    for one in ("dns:///rndf:50051", "unix:/run/rndf.sock", "localhost:50051", "ipv4:1.2.3.4:1,1.2.3.5:1"):
+        assert channel_target([one]) == ChannelTarget(one)  # passed on as it is
+    with pytest.raises(ValueError, match="must each be 'host:port'"):
+        channel_target(["dns:///a:1", "b:2"])
+    with pytest.raises(ValueError, match="no address family"):
+        channel_target(["[::1]:1", "127.0.0.1:2"])
+    with pytest.raises(ValueError, match="cannot resolve"):
+        channel_target(["no-such-host.invalid:1", "127.0.0.1:2"])
+    assert split_host_port("h:70000") is None and split_host_port("[::1]:5") == ("::1", 5)
 
 
 def test_bearer_token_is_sent():
@@ -472,6 +558,23 @@ def test_tls_and_mutual_tls(tmp_path):
         no_client_cert = TlsConfig.from_files(ca=cert)
         with (
             DistanceClient(secured.address, tls=no_client_cert, retry=NO_RETRY) as c,
+            pytest.raises(Unavailable),
+        ):
+            c.list_models()
+    with FakeRndfServer(credentials=mutual) as first, FakeRndfServer(credentials=mutual) as second:
+        # an IP-literal target list: the certificates are still checked against "localhost"
+        addresses = [
+            first.address.replace("127.0.0.1", "localhost"),
+            second.address.replace("127.0.0.1", "localhost"),
+        ]
+        with DistanceClient(addresses, tls=tls) as c:
+            assert c.target.target.startswith("ipv4:127.0.0.1:")
+            served_by_both(c, first, second)
+        with pytest.raises(ValueError, match="different hosts"):
+            DistanceClient([first.address, addresses[1]], tls=tls)
+        wrong_name = TlsConfig.from_files(ca=cert, cert=cert, key=key, server_name="elsewhere")
+        with (
+            DistanceClient(addresses, tls=wrong_name, retry=NO_RETRY, timeout=5) as c,
             pytest.raises(Unavailable),
         ):
             c.list_models()
@@ -537,6 +640,30 @@ def test_a_stream_cut_by_the_server_reopens_and_sends_the_unanswered_queries_aga
     for (q, p), result in zip(inputs, results, strict=True):
         np.testing.assert_allclose(result.d, reference(service, q, p, "cloud")[0], rtol=1e-5, atol=1e-6)
     assert service.count("StreamDistance") == 3
+
+
+def test_a_stream_ended_with_ok_before_answering_reopens_and_sends_them_again(client, service):
+    """A server that ends the call with OK while queries are unanswered (a draining server
+    that closes its streams): the stream reopens as after UNAVAILABLE, nothing is lost."""
+    service.stream_window = 2  # answers in pairs: the end drops one still held
+    service.cut_stream(3, grpc.StatusCode.OK)
+    inputs = [random_inputs(1, 2, seed=s) for s in range(7)]
+    with client.stream() as stream:
+        futures = [stream.distance(q, p) for q, p in inputs]
+    for (q, p), future in zip(inputs, futures, strict=True):
+        result = future.result(timeout=10)
+        np.testing.assert_allclose(result.d, reference(service, q, p, "cloud")[0], rtol=1e-5, atol=1e-6)
+    assert service.count("StreamDistance") == 2
+
+
+def test_a_stream_the_server_keeps_ending_with_ok_fails_after_the_retry_policy(client, service):
+    for _ in range(FAST_RETRY.max_attempts):
+        service.cut_stream(0, grpc.StatusCode.OK)  # every call ends at its first query, never answering
+    with client.stream() as stream:
+        future = stream.distance(np.zeros(3), np.zeros(3))
+        with pytest.raises(ProtocolError, match="the stream ended before answering this query"):
+            future.result(timeout=10)
+    assert service.count("StreamDistance") == FAST_RETRY.max_attempts
 
 
 def test_a_stream_that_cannot_reopen_fails_after_the_retry_policy(client, service):

@@ -14,6 +14,7 @@ from rndf_client import (
     Internal,
     InvalidArgument,
     NotFound,
+    ProtocolError,
     RetryPolicy,
     Unauthenticated,
     Unavailable,
@@ -103,17 +104,24 @@ def test_errors_retries_and_deadlines(server, service):
 def test_round_robin_and_token():
     async def main(first, second):
         async with AsyncDistanceClient([first.address, second.address], token="t") as client:
+            end = asyncio.get_running_loop().time() + 5
+            while not (first.service.count("Distance") and second.service.count("Distance")):
+                assert asyncio.get_running_loop().time() < end, "round_robin never used both servers"
+                await client.distance(np.zeros(3), np.zeros(3))  # until both connections are up
+            before = first.service.count("Distance"), second.service.count("Distance")
             await asyncio.gather(*(client.distance(np.zeros(3), np.zeros(3)) for _ in range(4)))
         async with AsyncDistanceClient(first.address) as client:
             with pytest.raises(Unauthenticated):
                 await client.list_models()
+        return before
 
     with (
         FakeRndfServer(FakeRndfService(token="t")) as first,
         FakeRndfServer(FakeRndfService(token="t")) as second,
     ):
-        run(main(first, second))
-        assert first.service.count("Distance") == second.service.count("Distance") == 2
+        before = run(main(first, second))
+        assert first.service.count("Distance") - before[0] == 2
+        assert second.service.count("Distance") - before[1] == 2
         assert first.service.calls[0].metadata["authorization"] == "Bearer t"
 
 
@@ -157,6 +165,37 @@ def test_a_stream_cut_by_the_server_reopens_and_sends_the_unanswered_queries_aga
         d = service.robot.evaluate(np.float32(q), np.float32(p), "cloud")[0]
         np.testing.assert_allclose(result.d, d, rtol=1e-5, atol=1e-6)
     assert service.count("StreamDistance") == 3
+
+
+def test_a_stream_ended_with_ok_before_answering_reopens(server, service):
+    service.stream_window = 2
+    service.cut_stream(3, grpc.StatusCode.OK)  # ends with OK, one answer held and more unsent
+    batches = [inputs(1, 2, seed=s) for s in range(7)]
+
+    async def main():
+        async with AsyncDistanceClient(server.address, retry=FAST_RETRY) as client:
+            async with client.stream() as stream:
+                futures = [stream.distance(q, p) for q, p in batches]
+            return await asyncio.gather(*futures)
+
+    for (q, p), result in zip(batches, run(main()), strict=True):
+        d = service.robot.evaluate(np.float32(q), np.float32(p), "cloud")[0]
+        np.testing.assert_allclose(result.d, d, rtol=1e-5, atol=1e-6)
+    assert service.count("StreamDistance") == 2
+
+
+def test_a_stream_the_server_keeps_ending_with_ok_gives_up(server, service):
+    for _ in range(FAST_RETRY.max_attempts):
+        service.cut_stream(0, grpc.StatusCode.OK)
+
+    async def main():
+        async with AsyncDistanceClient(server.address, retry=FAST_RETRY) as client:
+            async with client.stream() as stream:
+                with pytest.raises(ProtocolError, match="the stream ended before answering this query"):
+                    await stream.distance(np.zeros(3), np.zeros(3))
+
+    run(main())
+    assert service.count("StreamDistance") == FAST_RETRY.max_attempts
 
 
 def test_failed_and_cancelled_streams_fail_their_queries(server, service):
