@@ -60,8 +60,10 @@ def _load(address: str, stop: threading.Event, counter: list[int]) -> None:
         while not stop.is_set():
             q = rng.uniform(-2, 2, (int(rng.integers(1, 64)), 7)).astype(np.float32)
             request = pb.DistanceRequest(
-                q=encode(q), points=encode(rng.uniform(-1, 1, (q.shape[0], 3)).astype(np.float32)),
-                point_mode=pb.POINT_MODE_PAIRED, return_jacobian=bool(rng.integers(2)),
+                q=encode(q),
+                points=encode(rng.uniform(-1, 1, (q.shape[0], 3)).astype(np.float32)),
+                point_mode=pb.POINT_MODE_PAIRED,
+                return_jacobian=bool(rng.integers(2)),
             )
             try:
                 if rng.random() < 0.2:
@@ -77,14 +79,30 @@ def _load(address: str, stop: threading.Event, counter: list[int]) -> None:
                 time.sleep(0.01)
 
 
-def one_run(run: int, model_dir: Path, *, loaded: bool, sig: signal.Signals, grace: float,
-            rng: random.Random) -> Outcome:
+def one_run(
+    run: int, model_dir: Path, *, loaded: bool, sig: signal.Signals, grace: float, rng: random.Random
+) -> Outcome:
     port = free_port()
     address = f"127.0.0.1:{port}"
     process = subprocess.Popen(
-        [*server_command(), "--model-dir", str(model_dir), "--address", address, "--grace-s", str(grace),
-         "--torch-threads", "1", "--drain-notice-s", str(rng.choice([0.0, 0.2])), "--model-poll-s", "0.2"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+        [
+            *server_command(),
+            "--model-dir",
+            str(model_dir),
+            "--address",
+            address,
+            "--grace-s",
+            str(grace),
+            "--torch-threads",
+            "1",
+            "--drain-notice-s",
+            str(rng.choice([0.0, 0.2])),
+            "--model-poll-s",
+            "0.2",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
     )
     log: list[str] = []
     listening = threading.Event()
@@ -104,8 +122,10 @@ def one_run(run: int, model_dir: Path, *, loaded: bool, sig: signal.Signals, gra
         if not listening.wait(60):
             return Outcome(run, loaded, process.poll(), 0.0, 0, "did not start: " + "".join(log[-5:]))
         if loaded:
-            loaders = [threading.Thread(target=_load, args=(address, stop_load, counter), daemon=True)
-                       for _ in range(3)]
+            loaders = [
+                threading.Thread(target=_load, args=(address, stop_load, counter), daemon=True)
+                for _ in range(3)
+            ]
             for thread in loaders:
                 thread.start()
         time.sleep(rng.uniform(0.0, 1.5))
@@ -118,8 +138,14 @@ def one_run(run: int, model_dir: Path, *, loaded: bool, sig: signal.Signals, gra
         try:
             code = process.wait(timeout=grace + 5)
         except subprocess.TimeoutExpired:
-            return Outcome(run, loaded, None, time.monotonic() - signalled, counter[0],
-                           "still running after the grace period: " + "".join(log[-3:]))
+            return Outcome(
+                run,
+                loaded,
+                None,
+                time.monotonic() - signalled,
+                counter[0],
+                "still running after the grace period: " + "".join(log[-3:]),
+            )
         seconds = time.monotonic() - signalled
         note = "" if seconds <= grace else f"took {seconds:.2f} s, over the grace period"
         if code != 0:
@@ -137,8 +163,15 @@ def one_run(run: int, model_dir: Path, *, loaded: bool, sig: signal.Signals, gra
             process.stderr.close()
 
 
-def stress(runs: int, *, sig: signal.Signals = signal.SIGTERM, grace: float = 5.0, seed: int = 0,
-           model_dir: Path | None = None, out=sys.stdout) -> list[Outcome]:
+def stress(
+    runs: int,
+    *,
+    sig: signal.Signals = signal.SIGTERM,
+    grace: float = 5.0,
+    seed: int = 0,
+    model_dir: Path | None = None,
+    out=sys.stdout,
+) -> list[Outcome]:
     """``runs`` runs, alternately idle and loaded; returns every outcome."""
     from rndf_server.testing import make_checkpoint
 
