@@ -16,7 +16,6 @@ that length and size: read it beside rndf-bench's latencies (and the server's ow
 from __future__ import annotations
 
 import argparse
-import socket
 import statistics
 import subprocess
 import sys
@@ -25,6 +24,7 @@ import time
 import grpc
 import numpy as np
 
+from rndf.ports import free_port
 from rndf_client._arrays import encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 
@@ -67,12 +67,6 @@ def serve(port: int, work_s: float, points: int) -> None:
     server.add_insecure_port(f"127.0.0.1:{port}")
     server.start()
     server.wait_for_termination()
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def measure(work_us: float, points: int, calls: int) -> float:

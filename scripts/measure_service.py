@@ -20,20 +20,15 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from rndf.ports import free_port
+
 BIN = Path(sys.executable).parent
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_serving(address: str, timeout: float = 60.0) -> None:
@@ -112,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # In-process first, while nothing else runs in this process or beside it.
     local = in_process(args.model_dir, args.model, args.threads, repeats=50)
-    address = f"127.0.0.1:{_free_port()}"
+    address = f"127.0.0.1:{free_port()}"
     server = subprocess.Popen([str(BIN / "rndf-server"), "--address", address, "--model-dir",
                                args.model_dir, "--torch-threads", str(args.threads)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
