@@ -38,12 +38,15 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
+
+if TYPE_CHECKING:
+    from rndf.robot import RobotDescription
 
 __all__ = [
     "CHECKPOINT_FORMAT_VERSION",
@@ -81,7 +84,7 @@ class RobotInfo:
     geometry: str = "collision"
 
     @classmethod
-    def from_description(cls, robot) -> RobotInfo:
+    def from_description(cls, robot: RobotDescription) -> RobotInfo:
         """From an :class:`rndf.robot.RobotDescription`."""
         return cls(
             name=robot.name,
@@ -227,14 +230,14 @@ def _write(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, Any
     return path
 
 
-def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike) -> Path:
+def save_checkpoint(checkpoint: Checkpoint, path: str | os.PathLike[str]) -> Path:
     """Write ``checkpoint`` atomically to ``path`` (a ``.safetensors`` file)."""
     tensors = {k: v.detach().to("cpu", torch.float32).contiguous()
                for k, v in checkpoint.network.state_dict().items()}
     return _write(Path(path), tensors, checkpoint.metadata())
 
 
-def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The JSON metadata of a checkpoint, without loading its weights."""
     from safetensors import safe_open
 
@@ -253,11 +256,13 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
         metadata = json.loads(raw)
     except ValueError as exc:
         raise CheckpointError(f"{path}: rndf metadata is not valid JSON: {exc}") from exc
+    if not isinstance(metadata, dict):
+        raise CheckpointError(f"{path}: rndf metadata is not a JSON object")
     return metadata
 
 
 def load_checkpoint(
-    path: str | os.PathLike,
+    path: str | os.PathLike[str],
     *,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
@@ -351,7 +356,7 @@ def load_checkpoint(
     )
 
 
-def record_evaluation(path: str | os.PathLike, evaluation: dict[str, Any]) -> None:
+def record_evaluation(path: str | os.PathLike[str], evaluation: dict[str, Any]) -> None:
     """Replace the ``evaluation`` record in a checkpoint's metadata (atomically).
 
     The record is what the server reports as the model's accuracy; by convention its
@@ -361,13 +366,13 @@ def record_evaluation(path: str | os.PathLike, evaluation: dict[str, Any]) -> No
     _replace_metadata(path, "evaluation", evaluation)
 
 
-def record_domain(path: str | os.PathLike, domain: Domain) -> None:
+def record_domain(path: str | os.PathLike[str], domain: Domain) -> None:
     """Set a checkpoint's ``domain`` (the box of its training points; see rndf.domain),
     atomically, for checkpoints trained before the trainer recorded it."""
     _replace_metadata(path, "domain", domain.to_dict())
 
 
-def seal_checkpoint(path: str | os.PathLike) -> None:
+def seal_checkpoint(path: str | os.PathLike[str]) -> None:
     """Add integrity digests to a checkpoint of format version 1 (or renew them), in place,
     after validating everything else. Only for files whose origin you trust: the digests
     vouch for the file as it is now."""
@@ -378,7 +383,7 @@ def seal_checkpoint(path: str | os.PathLike) -> None:
     _write(path, load_file(str(path)), read_metadata(path))
 
 
-def _replace_metadata(path: str | os.PathLike, key: str, value: Any) -> None:
+def _replace_metadata(path: str | os.PathLike[str], key: str, value: Any) -> None:
     from safetensors.torch import load_file
 
     path = Path(path)
