@@ -10,7 +10,7 @@ import asyncio
 import logging
 from collections.abc import AsyncIterator, Callable
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 import grpc.aio
@@ -20,11 +20,15 @@ from rndf_client import _messages
 from rndf_client._base import BaseClient, StreamDispatcher, StreamReopening
 from rndf_client._errors import Cancelled, Internal, ProtocolError, RndfError, error_from_rpc
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._messages import StreamQuery
+from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
 
 __all__ = ["AsyncDistanceClient", "AsyncDistanceStream"]
 
 logger = logging.getLogger(__name__)
+
+ResultT = TypeVar("ResultT")
 
 
 class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
@@ -88,9 +92,7 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
         timeout: float | None = None,
     ) -> DistanceResult:
         """As `DistanceClient.distance`: q ``(B, m)`` or ``(m,)``, points ``(B, 3)``/``(N, 3)``/``(3,)``."""
-        request, plan = self._distance_request(
-            q,
-            points,
+        options = DistanceOptions(
             mode=mode,
             jacobian=jacobian,
             point_gradient=point_gradient,
@@ -98,7 +100,8 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )
-        return _messages.parse_distance(await self._call("Distance", request, timeout), plan)
+        query = self._distance_query(q, points, options)
+        return query.parse(await self._call("Distance", query.request, timeout))
 
     async def check_collision(
         self,
@@ -112,15 +115,14 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
         timeout: float | None = None,
     ) -> CollisionResult:
         """As `DistanceClient.check_collision`: q ``(B, m)`` or ``(m,)``, obstacles ``(N, 3)``."""
-        request, plan = self._collision_request(
-            q,
-            obstacle_points,
+        options = CollisionOptions(
             safety_margin=safety_margin,
             link_collided=link_collided,
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )
-        return _messages.parse_collision(await self._call("CheckCollision", request, timeout), plan)
+        query = self._collision_query(q, obstacle_points, options)
+        return query.parse(await self._call("CheckCollision", query.request, timeout))
 
     def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> AsyncDistanceStream:
         """Open an `AsyncDistanceStream` (call from a coroutine); arguments as `DistanceClient.stream`."""
@@ -215,11 +217,11 @@ class AsyncDistanceStream:
                 return
             self._call, self._requests = self._open(self._client._stub, resend)
 
-    def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> asyncio.Future[Any]:
+    def _submit(self, query: StreamQuery[ResultT]) -> asyncio.Future[ResultT]:
         if self._closed:
             raise RuntimeError("the stream is closed")
-        future: asyncio.Future[Any] = self._loop.create_future()
-        request = self._dispatcher.add(future, kind, query, parse)
+        future: asyncio.Future[ResultT] = self._loop.create_future()
+        request = self._dispatcher.add(future, query)
         if request is not None:  # else the stream is over and the future failed already
             self._requests.put_nowait(request)
         return future
@@ -237,17 +239,16 @@ class AsyncDistanceStream:
         model_id: str | None = None,
     ) -> asyncio.Future[DistanceResult]:
         """Send a distance query now; await the returned future for its `DistanceResult`."""
-        request, plan = self._client._distance_request(
-            q,
-            points,
+        options = DistanceOptions(
             mode=mode,
             jacobian=jacobian,
             point_gradient=point_gradient,
             min_over_links=min_over_links,
             strict_joint_limits=strict_joint_limits,
-            model_id=model_id or self._model_id,
+            model_id=model_id,
         )
-        return self._submit("distance", request, lambda r: _messages.parse_distance(r, plan))
+        query = self._client._distance_query(q, points, options.with_default_model(self._model_id))
+        return self._submit(query)
 
     def check_collision(
         self,
@@ -260,15 +261,14 @@ class AsyncDistanceStream:
         model_id: str | None = None,
     ) -> asyncio.Future[CollisionResult]:
         """Send a collision query now; await the returned future for its `CollisionResult`."""
-        request, plan = self._client._collision_request(
-            q,
-            obstacle_points,
+        options = CollisionOptions(
             safety_margin=safety_margin,
             link_collided=link_collided,
             strict_joint_limits=strict_joint_limits,
-            model_id=model_id or self._model_id,
+            model_id=model_id,
         )
-        return self._submit("check_collision", request, lambda r: _messages.parse_collision(r, plan))
+        query = self._client._collision_query(q, obstacle_points, options.with_default_model(self._model_id))
+        return self._submit(query)
 
     @property
     def pending(self) -> int:

@@ -19,10 +19,10 @@ import grpc
 import numpy.typing as npt
 
 from rndf_client import _messages, _options, _targets
-from rndf_client._errors import ProtocolError, RndfError, error_from_code
+from rndf_client._errors import RndfError, error_from_code
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._options import DEFAULT_MAX_MESSAGE_BYTES, Keepalive, RetryPolicy, TlsConfig
-from rndf_client._results import PointMode
+from rndf_client._requests import CollisionOptions, DistanceOptions
 
 logger = logging.getLogger("rndf_client")
 
@@ -123,47 +123,15 @@ class BaseClient(Generic[ChannelT]):
 
     # --- requests -----------------------------------------------------------------------------
 
-    def _distance_request(
-        self,
-        q: npt.ArrayLike,
-        points: npt.ArrayLike,
-        *,
-        mode: PointMode | None,
-        jacobian: bool,
-        point_gradient: bool,
-        min_over_links: bool,
-        strict_joint_limits: bool,
-        model_id: str | None,
-    ) -> tuple[rndf_service_pb2.DistanceRequest, _messages.DistancePlan]:
-        return _messages.build_distance(
-            q,
-            points,
-            mode=mode,
-            jacobian=jacobian,
-            point_gradient=point_gradient,
-            min_over_links=min_over_links,
-            strict_joint_limits=strict_joint_limits,
-            model_id=model_id or self.model_id,
-        )
+    def _distance_query(
+        self, q: npt.ArrayLike, points: npt.ArrayLike, options: DistanceOptions
+    ) -> _messages.DistanceQuery:
+        return _messages.build_distance(q, points, options.with_default_model(self.model_id))
 
-    def _collision_request(
-        self,
-        q: npt.ArrayLike,
-        obstacle_points: npt.ArrayLike,
-        *,
-        safety_margin: float,
-        link_collided: bool,
-        strict_joint_limits: bool,
-        model_id: str | None,
-    ) -> tuple[rndf_service_pb2.CheckCollisionRequest, _messages.CollisionPlan]:
-        return _messages.build_collision(
-            q,
-            obstacle_points,
-            safety_margin=safety_margin,
-            link_collided=link_collided,
-            strict_joint_limits=strict_joint_limits,
-            model_id=model_id or self.model_id,
-        )
+    def _collision_query(
+        self, q: npt.ArrayLike, obstacle_points: npt.ArrayLike, options: CollisionOptions
+    ) -> _messages.CollisionQuery:
+        return _messages.build_collision(q, obstacle_points, options.with_default_model(self.model_id))
 
 
 # --- streams ----------------------------------------------------------------------------------
@@ -177,9 +145,6 @@ class FutureLike(Protocol[T]):
     def done(self) -> bool: ...
 
 
-Parser = Callable[[rndf_service_pb2.StreamDistanceResponse], Any]
-
-
 class StreamDispatcher:
     """Matches StreamDistance responses to their queries by request_id, and keeps the
     requests of unanswered queries so that a new call can send them again.
@@ -190,38 +155,27 @@ class StreamDispatcher:
 
     def __init__(self) -> None:
         self._ids = itertools.count(1)
-        # request_id -> (future, parser, the request as sent), in the order sent
-        self._pending: dict[str, tuple[FutureLike[Any], Parser, rndf_service_pb2.StreamDistanceRequest]] = {}
+        # request_id -> (future, query, the request as sent), in the order sent
+        self._pending: dict[
+            str, tuple[FutureLike[Any], _messages.StreamQuery[Any], rndf_service_pb2.StreamDistanceRequest]
+        ] = {}
         self._lock = threading.Lock()
         self._failure: Callable[[], RndfError] | None = None  # set once the stream is over
         self.answered = 0  # answers matched to their queries, in all
 
     def add(
-        self,
-        future: FutureLike[Any],
-        kind: str,
-        query: Any,
-        parse: Callable[[Any], Any],
+        self, future: FutureLike[T], query: _messages.StreamQuery[T]
     ) -> rndf_service_pb2.StreamDistanceRequest | None:
-        """Register ``future`` for ``query``, sent and answered as the ``kind`` field;
-        returns the request to send (its request_id new).
+        """Register ``future`` for ``query``; returns the request to send (its request_id new).
 
         If the stream is already over, fails ``future`` with the stream's failure
         instead and returns None: there is nothing to send.
         """
-
-        def parser(response: rndf_service_pb2.StreamDistanceResponse) -> Any:
-            got = response.WhichOneof("result")
-            if got != kind:
-                raise ProtocolError(f"malformed response: {kind} query answered with {got!r}")
-            return parse(getattr(response, kind))
-
         with self._lock:
             failure = self._failure
             if failure is None:
-                request_id = str(next(self._ids))
-                request = rndf_service_pb2.StreamDistanceRequest(request_id=request_id, **{kind: query})
-                self._pending[request_id] = (future, parser, request)
+                request = query.stream_request(str(next(self._ids)))
+                self._pending[request.request_id] = (future, query, request)
                 return request
         future.set_exception(failure())
         return None
@@ -240,14 +194,14 @@ class StreamDispatcher:
                 self.answered += 1
         if entry is None:
             return False
-        future, parser, _ = entry
+        future, query, _ = entry
         if future.done():  # an asyncio future the caller cancelled
             return True
         if response.WhichOneof("result") == "error":
             future.set_exception(error_from_code(response.error.code, response.error.message))
             return True
         try:
-            future.set_result(parser(response))
+            future.set_result(query.parse_stream(response))
         except RndfError as exc:
             future.set_exception(exc)
         return True

@@ -8,7 +8,7 @@ import threading
 from collections.abc import Callable, Iterator
 from concurrent.futures import Future
 from types import TracebackType
-from typing import Any
+from typing import Any, TypeVar
 
 import grpc
 import numpy.typing as npt
@@ -17,11 +17,15 @@ from rndf_client import _messages
 from rndf_client._base import BaseClient, StreamDispatcher, StreamReopening
 from rndf_client._errors import Cancelled, ProtocolError, RndfError, error_from_rpc
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._messages import StreamQuery
+from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
 
 __all__ = ["DistanceClient", "DistanceStream"]
 
 logger = logging.getLogger(__name__)
+
+ResultT = TypeVar("ResultT")
 
 
 class DistanceClient(BaseClient[grpc.Channel]):
@@ -128,9 +132,7 @@ class DistanceClient(BaseClient[grpc.Channel]):
             InvalidArgument: the server rejected the request (e.g. wrong m).
             NotFound: unknown model. Other `RndfError` subclasses by status.
         """
-        request, plan = self._distance_request(
-            q,
-            points,
+        options = DistanceOptions(
             mode=mode,
             jacobian=jacobian,
             point_gradient=point_gradient,
@@ -138,7 +140,8 @@ class DistanceClient(BaseClient[grpc.Channel]):
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )
-        return _messages.parse_distance(self._call("Distance", request, timeout), plan)
+        query = self._distance_query(q, points, options)
+        return query.parse(self._call("Distance", query.request, timeout))
 
     def check_collision(
         self,
@@ -165,15 +168,14 @@ class DistanceClient(BaseClient[grpc.Channel]):
             A `CollisionResult` with ``collided``, ``min_distance``, ``closest_link``
             and ``closest_point``, each ``(B,)``.
         """
-        request, plan = self._collision_request(
-            q,
-            obstacle_points,
+        options = CollisionOptions(
             safety_margin=safety_margin,
             link_collided=link_collided,
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )
-        return _messages.parse_collision(self._call("CheckCollision", request, timeout), plan)
+        query = self._collision_query(q, obstacle_points, options)
+        return query.parse(self._call("CheckCollision", query.request, timeout))
 
     def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> DistanceStream:
         """Open a `DistanceStream`: many queries over one long-lived call.
@@ -281,13 +283,13 @@ class DistanceStream:
                     return
                 self._call, self._requests = self._open(self._client._stub, resend)
 
-    def _submit(self, kind: str, query: Any, parse: Callable[[Any], Any]) -> Future[Any]:
-        future: Future[Any] = Future()
+    def _submit(self, query: StreamQuery[ResultT]) -> Future[ResultT]:
+        future: Future[ResultT] = Future()
         future.set_running_or_notify_cancel()  # cannot be cancelled once sent
         with self._lock:
             if self._closed:
                 raise RuntimeError("the stream is closed")
-            request = self._dispatcher.add(future, kind, query, parse)
+            request = self._dispatcher.add(future, query)
             if request is not None:  # else the stream is over and the future failed already
                 self._requests.put(request)
         return future
@@ -309,17 +311,16 @@ class DistanceStream:
         Raises ValueError/TypeError at once for bad arguments; the future
         raises an `RndfError` if the query or the stream fails.
         """
-        request, plan = self._client._distance_request(
-            q,
-            points,
+        options = DistanceOptions(
             mode=mode,
             jacobian=jacobian,
             point_gradient=point_gradient,
             min_over_links=min_over_links,
             strict_joint_limits=strict_joint_limits,
-            model_id=model_id or self._model_id,
+            model_id=model_id,
         )
-        return self._submit("distance", request, lambda r: _messages.parse_distance(r, plan))
+        query = self._client._distance_query(q, points, options.with_default_model(self._model_id))
+        return self._submit(query)
 
     def check_collision(
         self,
@@ -332,15 +333,14 @@ class DistanceStream:
         model_id: str | None = None,
     ) -> Future[CollisionResult]:
         """Send a collision query; arguments and result as `DistanceClient.check_collision`."""
-        request, plan = self._client._collision_request(
-            q,
-            obstacle_points,
+        options = CollisionOptions(
             safety_margin=safety_margin,
             link_collided=link_collided,
             strict_joint_limits=strict_joint_limits,
-            model_id=model_id or self._model_id,
+            model_id=model_id,
         )
-        return self._submit("check_collision", request, lambda r: _messages.parse_collision(r, plan))
+        query = self._client._collision_query(q, obstacle_points, options.with_default_model(self._model_id))
+        return self._submit(query)
 
     @property
     def pending(self) -> int:

@@ -6,13 +6,16 @@ Arguments are checked here, before anything is sent, and a bad one raises
 does not match its request raises `ProtocolError`.
 
 Building a request also returns a plan: what the parser must know about the
-request (mode, sizes, which outputs were asked for, which axes to drop).
+request (mode, sizes, which outputs were asked for, which axes to drop). Request
+and plan travel together as a query (`DistanceQuery`, `CollisionQuery`), which also
+knows its place in a StreamDistance message: the stream dispatches on its type.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +23,7 @@ import numpy.typing as npt
 from rndf_client._arrays import ArrayDecodeError, decode, encode
 from rndf_client._errors import ProtocolError
 from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, tensor_pb2
+from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._results import (
     Accuracy,
     CollisionResult,
@@ -112,21 +116,30 @@ class DistancePlan:
     drop_point_axis: bool  # cloud mode and points was (3,)
 
 
-def build_distance(
-    q: npt.ArrayLike,
-    points: npt.ArrayLike,
-    *,
-    mode: PointMode | None,
-    jacobian: bool,
-    point_gradient: bool,
-    min_over_links: bool,
-    strict_joint_limits: bool,
-    model_id: str | None,
-) -> tuple[rndf_service_pb2.DistanceRequest, DistancePlan]:
-    """Check the arguments of ``distance`` and build its request; see `DistanceClient.distance`."""
+@dataclass(frozen=True)
+class DistanceQuery:
+    """A Distance request and the plan that parses its answer."""
+
+    request: rndf_service_pb2.DistanceRequest
+    plan: DistancePlan
+
+    def parse(self, response: rndf_service_pb2.DistanceResponse) -> DistanceResult:
+        return parse_distance(response, self.plan)
+
+    def stream_request(self, request_id: str) -> rndf_service_pb2.StreamDistanceRequest:
+        return rndf_service_pb2.StreamDistanceRequest(request_id=request_id, distance=self.request)
+
+    def parse_stream(self, response: rndf_service_pb2.StreamDistanceResponse) -> DistanceResult:
+        _expect(response, "distance")
+        return self.parse(response.distance)
+
+
+def build_distance(q: npt.ArrayLike, points: npt.ArrayLike, options: DistanceOptions) -> DistanceQuery:
+    """Check the arguments of ``distance`` and build its query; see `DistanceClient.distance`."""
     q32, single_q = _configurations(q)
     p32, single_point = _points("points", points)
     num_configs = q32.shape[0]
+    mode = options.mode
     if mode is None:
         mode = "paired" if p32.shape[0] == num_configs else "cloud"
     elif mode not in _WIRE_MODE:
@@ -138,27 +151,27 @@ def build_distance(
             "every point at every configuration)"
         )
     request = rndf_service_pb2.DistanceRequest(
-        model_id=model_id or "",
+        model_id=options.model_id or "",
         q=encode(q32, dtype=F32),
         points=encode(p32, dtype=F32),
         point_mode=_WIRE_MODE[mode],
-        return_jacobian=jacobian,
-        return_point_gradient=point_gradient,
-        min_over_links=min_over_links,
-        strict_joint_limits=strict_joint_limits,
+        return_jacobian=options.jacobian,
+        return_point_gradient=options.point_gradient,
+        min_over_links=options.min_over_links,
+        strict_joint_limits=options.strict_joint_limits,
     )
     plan = DistancePlan(
         mode=mode,
         num_configs=num_configs,
         num_points=p32.shape[0],
         num_joints=q32.shape[1],
-        min_over_links=min_over_links,
-        jacobian=jacobian,
-        point_gradient=point_gradient,
+        min_over_links=options.min_over_links,
+        jacobian=options.jacobian,
+        point_gradient=options.point_gradient,
         drop_config_axis=single_q,
         drop_point_axis=single_point and mode == "cloud",
     )
-    return request, plan
+    return DistanceQuery(request, plan)
 
 
 def _decode(
@@ -225,30 +238,44 @@ class CollisionPlan:
     drop_config_axis: bool  # q was (m,)
 
 
+@dataclass(frozen=True)
+class CollisionQuery:
+    """A CheckCollision request and the plan that parses its answer."""
+
+    request: rndf_service_pb2.CheckCollisionRequest
+    plan: CollisionPlan
+
+    def parse(self, response: rndf_service_pb2.CheckCollisionResponse) -> CollisionResult:
+        return parse_collision(response, self.plan)
+
+    def stream_request(self, request_id: str) -> rndf_service_pb2.StreamDistanceRequest:
+        return rndf_service_pb2.StreamDistanceRequest(request_id=request_id, check_collision=self.request)
+
+    def parse_stream(self, response: rndf_service_pb2.StreamDistanceResponse) -> CollisionResult:
+        _expect(response, "check_collision")
+        return self.parse(response.check_collision)
+
+
 def build_collision(
-    q: npt.ArrayLike,
-    obstacle_points: npt.ArrayLike,
-    *,
-    safety_margin: float,
-    link_collided: bool,
-    strict_joint_limits: bool,
-    model_id: str | None,
-) -> tuple[rndf_service_pb2.CheckCollisionRequest, CollisionPlan]:
-    """Check the arguments of ``check_collision`` and build its request."""
+    q: npt.ArrayLike, obstacle_points: npt.ArrayLike, options: CollisionOptions
+) -> CollisionQuery:
+    """Check the arguments of ``check_collision`` and build its query."""
     q32, single_q = _configurations(q)
     obstacles, _ = _points("obstacle_points", obstacle_points)
-    margin = float(safety_margin)
+    margin = float(options.safety_margin)
     if not (np.isfinite(margin) and margin >= 0):
-        raise ValueError(f"safety_margin: expected a finite distance >= 0 metres, got {safety_margin}")
+        raise ValueError(
+            f"safety_margin: expected a finite distance >= 0 metres, got {options.safety_margin}"
+        )
     request = rndf_service_pb2.CheckCollisionRequest(
-        model_id=model_id or "",
+        model_id=options.model_id or "",
         q=encode(q32, dtype=F32),
         obstacle_points=encode(obstacles, dtype=F32),
         safety_margin=margin,
-        return_link_collided=link_collided,
-        strict_joint_limits=strict_joint_limits,
+        return_link_collided=options.link_collided,
+        strict_joint_limits=options.strict_joint_limits,
     )
-    return request, CollisionPlan(q32.shape[0], link_collided, single_q)
+    return CollisionQuery(request, CollisionPlan(q32.shape[0], options.link_collided, single_q))
 
 
 def parse_collision(
@@ -274,6 +301,25 @@ def parse_collision(
         model_id=response.model_id,
         model_version=response.model_version,
     )
+
+
+# --- stream queries ---------------------------------------------------------------------------
+
+ResultT = TypeVar("ResultT", covariant=True)
+
+
+class StreamQuery(Protocol[ResultT]):
+    """What a stream needs of a query: its StreamDistance request, and the parser of its answer."""
+
+    def stream_request(self, request_id: str) -> rndf_service_pb2.StreamDistanceRequest: ...
+    def parse_stream(self, response: rndf_service_pb2.StreamDistanceResponse) -> ResultT: ...
+
+
+def _expect(response: rndf_service_pb2.StreamDistanceResponse, field: str) -> None:
+    """A stream answer must carry the result its query asked for (errors are handled before)."""
+    got = response.WhichOneof("result")
+    if got != field:
+        raise ProtocolError(f"malformed response: {field} query answered with {got!r}")
 
 
 # --- models -----------------------------------------------------------------------------------

@@ -33,8 +33,9 @@ from rndf_client import (
 from rndf_client._arrays import encode
 from rndf_client._errors import error_from_code
 from rndf_client._gen.rndf.v1 import rndf_service_pb2
-from rndf_client._messages import build_distance, parse_distance
+from rndf_client._messages import build_collision, build_distance
 from rndf_client._options import channel_options, parse_addresses, service_config
+from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._targets import ChannelTarget, channel_target, split_host_port
 from rndf_client.testing import FakeRndfServer, FakeRndfService
 
@@ -339,20 +340,41 @@ def test_error_from_code_numbers_and_pickling():
 
 
 def test_malformed_response_is_a_protocol_error():
-    request, plan = build_distance(
-        np.zeros((2, 3)),
-        np.zeros((2, 3)),
-        mode=None,
-        jacobian=False,
-        point_gradient=False,
-        min_over_links=False,
-        strict_joint_limits=False,
-        model_id=None,
-    )
+    query = build_distance(np.zeros((2, 3)), np.zeros((2, 3)), DistanceOptions())
     bad = rndf_service_pb2.DistanceResponse(distance=encode(np.zeros((3, 4), np.float32)))
     with pytest.raises(ProtocolError, match=r"distance: expected shape \[2, L\], got \[3, 4\]"):
-        parse_distance(bad, plan)
-    assert request.point_mode == rndf_service_pb2.POINT_MODE_PAIRED
+        query.parse(bad)
+    assert query.request.point_mode == rndf_service_pb2.POINT_MODE_PAIRED
+
+
+def test_a_stream_query_is_sent_and_parsed_as_its_own_type():
+    distance = build_distance(np.zeros(3), np.zeros(3), DistanceOptions(jacobian=True, model_id="m"))
+    collision = build_collision(np.zeros(3), np.zeros((2, 3)), CollisionOptions(safety_margin=0.1))
+    assert distance.stream_request("7").WhichOneof("query") == "distance"
+    assert distance.stream_request("7").distance.return_jacobian and distance.request.model_id == "m"
+    assert collision.stream_request("8").check_collision.safety_margin == pytest.approx(0.1)
+    answer = rndf_service_pb2.StreamDistanceResponse(
+        request_id="7", check_collision=rndf_service_pb2.CheckCollisionResponse()
+    )
+    with pytest.raises(ProtocolError, match="distance query answered with 'check_collision'"):
+        distance.parse_stream(answer)
+    with pytest.raises(ProtocolError, match="check_collision query answered with None"):
+        collision.parse_stream(rndf_service_pb2.StreamDistanceResponse(request_id="8"))
+
+
+def test_options_take_the_stream_then_the_client_default_model():
+    options = DistanceOptions()
+    assert options.with_default_model("stream").model_id == "stream"
+    assert DistanceOptions(model_id="own").with_default_model("stream").model_id == "own"
+    assert options.with_default_model(None) is options
+    assert CollisionOptions().with_default_model("c").model_id == "c"
+
+
+def test_stream_model_id_defaults(server, service):
+    with DistanceClient(server.address, model_id="fake") as c, c.stream(model_id="nope") as stream:
+        with pytest.raises(NotFound, match="nope"):
+            stream.distance(np.zeros(3), np.zeros(3)).result(timeout=5)  # the stream's default wins
+        assert stream.distance(np.zeros(3), np.zeros(3), model_id="fake").result(timeout=5).d.shape == (4,)
 
 
 # --- retries and deadlines --------------------------------------------------------------------
