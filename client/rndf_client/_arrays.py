@@ -52,7 +52,7 @@ class ArrayDecodeError(ValueError):
 
 def _dtype_name(dtype: int) -> str:
     try:
-        return tensor_pb2.DataType.Name(dtype)
+        return str(tensor_pb2.DataType.Name(dtype))  # typed Any by the stubs
     except ValueError:  # a value from a newer version of the contract
         return f"unknown DataType {dtype}"
 
@@ -61,7 +61,7 @@ def _format_shape(shape: Sequence[int | str | None]) -> str:
     return "[" + ", ".join("?" if d is None else str(d) for d in shape) + "]"
 
 
-def _wire_dtype_for(array: np.ndarray) -> int:
+def _wire_dtype_for(array: np.ndarray) -> tensor_pb2.DataType:
     kind = array.dtype.kind
     if kind == "b":
         return tensor_pb2.DATA_TYPE_BOOL
@@ -72,7 +72,7 @@ def _wire_dtype_for(array: np.ndarray) -> int:
     raise TypeError(f"cannot encode a {array.dtype} array: expected bool, integer or float")
 
 
-def encode(array: npt.ArrayLike, *, dtype: int | None = None) -> tensor_pb2.Tensor:
+def encode(array: npt.ArrayLike, *, dtype: tensor_pb2.DataType | None = None) -> tensor_pb2.Tensor:
     """Encode ``array`` (any shape, any byte order, any memory layout) as a Tensor.
 
     ``dtype`` is a ``tensor_pb2.DataType``; by default it follows the array:

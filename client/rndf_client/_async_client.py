@@ -165,7 +165,7 @@ class AsyncDistanceStream:
         self,
         stub: rndf_service_pb2_grpc.RndfServiceStub,
         resend: list[rndf_service_pb2.StreamDistanceRequest],
-    ) -> tuple[Any, asyncio.Queue]:
+    ) -> tuple[Any, asyncio.Queue[rndf_service_pb2.StreamDistanceRequest | None]]:
         """A new call whose request queue starts with ``resend`` (half-closed after them if
         the stream is closed already)."""
         requests: asyncio.Queue[rndf_service_pb2.StreamDistanceRequest | None] = asyncio.Queue()
@@ -337,7 +337,9 @@ def _lost_status(exc: grpc.RpcError) -> bool:
     return code == grpc.StatusCode.INTERNAL and "execute_batch" in debug
 
 
-async def _drain(requests: asyncio.Queue) -> AsyncIterator[Any]:
+async def _drain(
+    requests: asyncio.Queue[rndf_service_pb2.StreamDistanceRequest | None],
+) -> AsyncIterator[rndf_service_pb2.StreamDistanceRequest]:
     """A call's request iterator: the queue's requests until its None."""
     while (request := await requests.get()) is not None:
         yield request

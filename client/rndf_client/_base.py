@@ -28,6 +28,7 @@ logger = logging.getLogger("rndf_client")
 
 ChannelT = TypeVar("ChannelT")
 T = TypeVar("T")
+T_contra = TypeVar("T_contra", contravariant=True)
 
 DEFAULT_TIMEOUT_S = 10.0
 
@@ -105,7 +106,7 @@ class BaseClient(Generic[ChannelT]):
         )
         credentials = None if self.tls is None else self.tls.credentials()
         self._channel: ChannelT = self._open_channel(self.target.target, credentials, options)
-        self._stub = rndf_service_pb2_grpc.RndfServiceStub(self._channel)
+        self._stub = rndf_service_pb2_grpc.RndfServiceStub(self._channel)  # type: ignore[no-untyped-call]
 
     def _open_channel(
         self, target: str, credentials: grpc.ChannelCredentials | None, options: list[tuple[str, Any]]
@@ -137,10 +138,10 @@ class BaseClient(Generic[ChannelT]):
 # --- streams ----------------------------------------------------------------------------------
 
 
-class FutureLike(Protocol[T]):
+class FutureLike(Protocol[T_contra]):
     """What both ``concurrent.futures.Future`` and ``asyncio.Future`` offer."""
 
-    def set_result(self, result: T) -> None: ...
+    def set_result(self, result: T_contra) -> None: ...
     def set_exception(self, exception: BaseException) -> None: ...
     def done(self) -> bool: ...
 

@@ -103,6 +103,12 @@ def jsonable(value: Any) -> Any:
     return value
 
 
+def jsonable_object(value: dict[str, Any]) -> dict[str, Any]:
+    """`jsonable` of a dict, typed as the dict it returns."""
+    converted: dict[str, Any] = jsonable(value)
+    return converted
+
+
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], indent: str = "") -> str:
     """Rows as aligned text columns: text left-aligned, numbers right-aligned."""
     cells = [list(headers)] + [[str(c) for c in row] for row in rows]

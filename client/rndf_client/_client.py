@@ -237,7 +237,7 @@ class DistanceStream:
         self,
         stub: rndf_service_pb2_grpc.RndfServiceStub,
         resend: list[rndf_service_pb2.StreamDistanceRequest],
-    ) -> tuple[Any, queue.SimpleQueue]:
+    ) -> tuple[Any, queue.SimpleQueue[rndf_service_pb2.StreamDistanceRequest | None]]:
         """A new call whose request queue starts with ``resend`` (half-closed after them if
         the stream is closed already)."""
         requests: queue.SimpleQueue[rndf_service_pb2.StreamDistanceRequest | None] = queue.SimpleQueue()
@@ -389,7 +389,9 @@ def _failure(error: grpc.RpcError | None) -> Callable[[], RndfError]:
     return lambda: error_from_rpc(error)
 
 
-def _drain(requests: queue.SimpleQueue) -> Iterator[Any]:
+def _drain(
+    requests: queue.SimpleQueue[rndf_service_pb2.StreamDistanceRequest | None],
+) -> Iterator[rndf_service_pb2.StreamDistanceRequest]:
     """A call's request iterator: the queue's requests until its None."""
     while (request := requests.get()) is not None:
         yield request

@@ -9,6 +9,8 @@ argument checks that fail before anything is sent raise plain ``ValueError`` /
 
 from __future__ import annotations
 
+from typing import Any
+
 import grpc
 
 __all__ = [
@@ -54,7 +56,7 @@ class RndfError(Exception):
     def __str__(self) -> str:
         return f"{self.code.name}: {self.details}" if self.details else self.code.name
 
-    def __reduce__(self):  # keep code across pickling (e.g. to a worker process and back)
+    def __reduce__(self) -> tuple[Any, ...]:  # keep code across pickling (e.g. to a worker process and back)
         return (_rebuild, (type(self), self.details, self.code))
 
 

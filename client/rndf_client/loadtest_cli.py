@@ -264,7 +264,7 @@ def _report(spec: LoadSpec, recorder: _Recorder, elapsed: float) -> dict[str, An
         p50, p90, p99 = np.percentile(ms, [50, 90, 99])
         latency_ms = {"p50": p50, "p90": p90, "p99": p99, "max": ms.max(), "mean": ms.mean()}
     seconds = max(elapsed, 1e-9)
-    return _cli.jsonable(
+    return _cli.jsonable_object(
         {
             "spec": asdict(spec),
             "duration_s": elapsed,

@@ -216,7 +216,7 @@ def _model_json(model: ModelInfo) -> dict[str, Any]:
 
 
 def _models_json(models: ModelList) -> dict[str, Any]:
-    return _cli.jsonable(
+    return _cli.jsonable_object(
         {"default_model_id": models.default_model_id, "models": [_model_json(m) for m in models]}
     )
 
@@ -266,7 +266,7 @@ def _distance_json(result: DistanceResult, links: tuple[str, ...] | None) -> dic
     for name in ("closest_link", "jacobian", "point_gradient"):
         if getattr(result, name) is not None:
             out[name] = getattr(result, name)
-    return _cli.jsonable(out)
+    return _cli.jsonable_object(out)
 
 
 def _distance_text(
@@ -282,15 +282,16 @@ def _distance_text(
         f"{num_configs} configuration{'s' if num_configs != 1 else ''} x {points.shape[0]} {noun}"
     ]
 
-    def at(array: np.ndarray, b: int, n: int) -> np.ndarray:
+    def at(array: np.ndarray, b: int, n: int) -> Any:  # an array, or a numpy scalar
         return array[b, n] if cloud else array[b]
 
-    min_only = result.closest_link is not None
+    closest = result.closest_link
+    min_only = closest is not None
     if len(pairs) > DETAILED_PAIRS:  # one summary row per pair
         rows = []
         for b, n in pairs[:SUMMARY_ROWS]:
             d = at(result.d, b, n)
-            index = int(at(result.closest_link, b, n)) if min_only else int(np.argmin(d))
+            index = int(at(closest, b, n)) if closest is not None else int(np.argmin(d))
             value = float(d) if min_only else float(d[index])
             rows.append([b, n, _link(links, index), *_m_mm(value)])
         lines.append(_cli.table(["q", "point", "closest_link", "distance_m", "distance_mm"], rows))
@@ -303,8 +304,8 @@ def _distance_text(
         d = at(result.d, b, n)
         jac = None if result.jacobian is None else at(result.jacobian, b, n)
         grad = None if result.point_gradient is None else at(result.point_gradient, b, n)
-        if min_only:
-            index = int(at(result.closest_link, b, n))
+        if closest is not None:
+            index = int(at(closest, b, n))
             lines.append(f"  closest: {_link(links, index)} at {float(d):.5f} m ({float(d) * 1000:.2f} mm)")
             if jac is not None:
                 lines.append(f"  dd/dq = {_vector(jac)}")
@@ -316,7 +317,7 @@ def _distance_text(
         headers += ["dd/dp"] if grad is not None else []
         rows = []
         for i, value in enumerate(d):
-            row = [_link(links, i), *_m_mm(float(value))]
+            row: list[object] = [_link(links, i), *_m_mm(float(value))]
             row += [_vector(jac[i])] if jac is not None else []
             row += [_vector(grad[i])] if grad is not None else []
             rows.append(row)
@@ -344,7 +345,7 @@ def _collision_json(result: CollisionResult, links: tuple[str, ...] | None, marg
     }
     if result.link_collided is not None:
         out["link_collided"] = result.link_collided
-    return _cli.jsonable(out)
+    return _cli.jsonable_object(out)
 
 
 def _collision_text(result: CollisionResult, links: tuple[str, ...] | None, margin: float) -> str:
@@ -362,7 +363,7 @@ def _collision_text(result: CollisionResult, links: tuple[str, ...] | None, marg
             int(result.closest_point[b]) if result.closest_point[b] >= 0 else "-",
         ]
         if result.link_collided is not None:
-            hit = [_link(links, i) for i in np.flatnonzero(result.link_collided[b])]
+            hit = [_link(links, int(i)) for i in np.flatnonzero(result.link_collided[b])]
             row.append(", ".join(hit) or "-")
         rows.append(row)
     collided = int(np.count_nonzero(result.collided))

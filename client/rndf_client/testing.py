@@ -23,6 +23,7 @@ from collections.abc import Iterable, Iterator
 from concurrent import futures
 from dataclasses import dataclass, field
 from types import TracebackType
+from typing import NoReturn
 
 import grpc
 import numpy as np
@@ -132,6 +133,12 @@ class _Abort(Exception):
     def __init__(self, code: grpc.StatusCode, details: str) -> None:
         super().__init__(details)
         self.code, self.details = code, details
+
+
+def _abort(context: grpc.ServicerContext, failure: _Abort) -> NoReturn:
+    """End the call with ``failure``'s status (``context.abort`` raises)."""
+    context.abort(failure.code, failure.details)
+    raise AssertionError("grpc's context.abort returned")  # it never does
 
 
 @dataclass
@@ -319,36 +326,46 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
 
     # --- rndf.v1.RndfService ------------------------------------------------------------------
 
-    def ListModels(self, request, context):
+    def ListModels(
+        self, request: rndf_service_pb2.ListModelsRequest, context: grpc.ServicerContext
+    ) -> rndf_service_pb2.ListModelsResponse:
         self._enter("ListModels", context)
         return rndf_service_pb2.ListModelsResponse(
             models=[self.robot.model(self.model_id, self.version)], default_model_id=self.model_id
         )
 
-    def GetModel(self, request, context):
+    def GetModel(
+        self, request: rndf_service_pb2.GetModelRequest, context: grpc.ServicerContext
+    ) -> rndf_service_pb2.GetModelResponse:
         self._enter("GetModel", context)
         try:
             self._model(request.model_id)
         except _Abort as exc:
-            context.abort(exc.code, exc.details)
+            _abort(context, exc)
         return rndf_service_pb2.GetModelResponse(model=self.robot.model(self.model_id, self.version))
 
-    def Distance(self, request, context):
+    def Distance(
+        self, request: rndf_service_pb2.DistanceRequest, context: grpc.ServicerContext
+    ) -> rndf_service_pb2.DistanceResponse:
         self._enter("Distance", context)
         try:
             return self._distance(request)
         except _Abort as exc:
-            context.abort(exc.code, exc.details)
+            _abort(context, exc)
 
-    def CheckCollision(self, request, context):
+    def CheckCollision(
+        self, request: rndf_service_pb2.CheckCollisionRequest, context: grpc.ServicerContext
+    ) -> rndf_service_pb2.CheckCollisionResponse:
         self._enter("CheckCollision", context)
         try:
             return self._collision(request)
         except _Abort as exc:
-            context.abort(exc.code, exc.details)
+            _abort(context, exc)
 
     def StreamDistance(
-        self, request_iterator: Iterable[rndf_service_pb2.StreamDistanceRequest], context
+        self,
+        request_iterator: Iterable[rndf_service_pb2.StreamDistanceRequest],
+        context: grpc.ServicerContext,
     ) -> Iterator[rndf_service_pb2.StreamDistanceResponse]:
         self._enter("StreamDistance", context)
         with self._lock:
@@ -403,7 +420,7 @@ class FakeRndfServer:
 
     def start(self) -> FakeRndfServer:
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=self.max_workers))
-        rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(self.service, server)
+        rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(self.service, server)  # type: ignore[no-untyped-call]
         if self.credentials is None:
             port = server.add_insecure_port(f"{self.host}:0")
         else:
