@@ -34,7 +34,7 @@ DEFAULT_TIMEOUT_S = 10.0
 
 
 class BaseClient(Generic[ChannelT]):
-    """Settings, channels and request building shared by the sync and async clients.
+    """Settings, the channel and request building shared by the sync and async clients.
 
     Args:
         address: one gRPC target, passed on as it is (``"host:port"``,
@@ -48,8 +48,9 @@ class BaseClient(Generic[ChannelT]):
             ``dns:///name:port`` target to follow a name whose addresses change.
         timeout: default deadline of each call in seconds, retries included;
             None for none. Every method takes ``timeout=`` to override it.
-        retry: retries on UNAVAILABLE, by gRPC itself for unary calls (at most 5
-            attempts, gRPC's cap), by the stream for its reopening;
+        retry: retries on UNAVAILABLE (unary calls also on the CANCELLED of a
+            stopping server), by gRPC itself for unary calls (at most 5 attempts,
+            gRPC's cap), by the stream for its reopening;
             ``RetryPolicy(max_attempts=1)`` turns them off.
         tls: None for plaintext, True for TLS with gRPC's bundled public roots,
             or a `TlsConfig` (own CA, mTLS client certificate, name override).

@@ -37,7 +37,7 @@ def add_connection_arguments(parser: argparse.ArgumentParser, *, default_attempt
         type=int,
         default=default_attempts,
         metavar="N",
-        help=f"tries per call, retrying UNAVAILABLE with backoff (default {default_attempts})",
+        help=f"tries per call, retrying UNAVAILABLE with backoff; at most 5 (default {default_attempts})",
     )
     group.add_argument("--token", help="bearer token (default: $RNDF_TOKEN; prefer it, argv is visible)")
     group.add_argument("--tls", action="store_true", help="use TLS (implied by the certificate flags)")
