@@ -5,6 +5,7 @@ stopped server, its retryPolicy re-sends the calls it turned away or cancelled).
 from __future__ import annotations
 
 import json
+import logging
 import re
 import signal
 import socket
@@ -13,6 +14,7 @@ import sys
 import threading
 import time
 import urllib.request
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -22,6 +24,7 @@ from rndf_client import DistanceClient, RndfError
 from rndf_server.testing import make_checkpoint
 
 THREADS = 4
+STREAMS = 4
 BEFORE_STOP_S = 1.5  # load on both servers before one is stopped
 AFTER_STOP_S = 2.0  # load on the survivor after
 
@@ -119,7 +122,9 @@ def two_servers(tmp_path):
             server.close()
 
 
-def test_a_stopped_server_costs_no_request(two_servers):
+def test_a_stopped_server_costs_no_request(two_servers, caplog):
+    """Four threads of unary calls and four streams; the streams on the stopped server
+    end with UNAVAILABLE once drained and reopen on the other (the SDK logs each reopening)."""
     first, second = two_servers
     q, points = np.zeros((2, 7), np.float32), np.full((2, 3), 0.3, np.float32)
     stop = threading.Event()
@@ -127,9 +132,16 @@ def test_a_stopped_server_costs_no_request(two_servers):
     done = [0] * THREADS
     done_after_stop = [0] * THREADS
     stopped = threading.Event()
+    stream_futures: list[Future] = []
 
     addresses = [f"localhost:{first.port}", f"localhost:{second.port}"]
-    with DistanceClient(addresses, timeout=10) as client:
+    with caplog.at_level(logging.INFO, logger="rndf_client"), DistanceClient(addresses, timeout=10) as client:
+        end = time.monotonic() + 30
+        while not (first.requests_served() and second.requests_served()):  # both connections up
+            assert time.monotonic() < end, "round_robin never used both servers"
+            client.distance(q, points)
+        # opened one after another with no other call in between: round_robin puts two on each
+        streams = [client.stream() for _ in range(STREAMS)]
 
         def load(worker: int) -> None:
             while not stop.is_set():
@@ -142,7 +154,13 @@ def test_a_stopped_server_costs_no_request(two_servers):
                 if stopped.is_set():
                     done_after_stop[worker] += 1
 
+        def load_streams() -> None:
+            while not stop.is_set():
+                stream_futures.extend(stream.distance(q, points) for stream in streams)
+                time.sleep(0.01)
+
         threads = [threading.Thread(target=load, args=(i,)) for i in range(THREADS)]
+        threads.append(threading.Thread(target=load_streams))
         for thread in threads:
             thread.start()
         time.sleep(BEFORE_STOP_S)
@@ -153,9 +171,18 @@ def test_a_stopped_server_costs_no_request(two_servers):
         stop.set()
         for thread in threads:
             thread.join(30)
+        for stream in streams:
+            stream.close(timeout=30)
     served_by_second = second.requests_served()
 
     errors = sorted({str(e) for e in failures})
     assert not failures, f"{len(failures)} of {sum(done) + len(failures)} requests failed: {errors[:5]}"
     assert served_by_first > 0 and served_by_second > 0, (served_by_first, served_by_second)
     assert all(n > 0 for n in done_after_stop), done_after_stop  # every thread kept going
+    stream_errors = [e for e in (f.exception(timeout=30) for f in stream_futures) if e is not None]
+    kinds = sorted({str(e) for e in stream_errors})
+    assert not stream_errors, f"{len(stream_errors)} of {len(stream_futures)} queries failed: {kinds[:5]}"
+    reopened = [r for r in caplog.records if "reopening" in r.getMessage()]
+    assert reopened and all("UNAVAILABLE" in r.getMessage() for r in reopened), [
+        r.getMessage() for r in reopened
+    ]
