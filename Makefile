@@ -4,7 +4,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test lint proto buf data check-gt quickstart-data
+.PHONY: setup run test lint typecheck proto buf data check-gt quickstart-data
 
 setup:
 	scripts/setup.sh
@@ -16,12 +16,17 @@ run: setup
 
 test: setup
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy
 	$(PY) scripts/generate_proto.py --check
 	scripts/buf.sh
 	$(PY) -m pytest
 
 lint:
 	$(VENV)/bin/ruff check .
+
+# mypy --strict on the client SDK and the model core (settings in pyproject.toml)
+typecheck:
+	$(VENV)/bin/mypy
 
 proto:
 	$(PY) scripts/generate_proto.py
