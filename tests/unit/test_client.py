@@ -398,10 +398,13 @@ def test_cancelled_by_the_server_is_retried_but_not_when_the_client_cancels(clie
     assert client.distance(np.zeros(3), np.zeros(3)).d.shape == (4,)
     assert service.count("Distance") == 2
     service.reset()
-    service.delay_s = 0.3
     request = rndf_service_pb2.ListModelsRequest()
+    service.delay_s = 2.0
     future = client._stub.ListModels.future(request, timeout=5)
-    time.sleep(0.1)  # the call reached the server
+    end = time.monotonic() + 5
+    while not service.count("ListModels"):  # the call reached the server
+        assert time.monotonic() < end
+        time.sleep(0.01)
     future.cancel()
     with pytest.raises(grpc.FutureCancelledError):
         future.result()
