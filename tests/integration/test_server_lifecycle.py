@@ -34,7 +34,8 @@ P = np.full((2, 3), 0.3, np.float32)
 
 def config(model_dir: Path, **kwargs) -> ServerConfig:
     kwargs.setdefault("drain_notice_s", 0.0)
-    return ServerConfig(address="127.0.0.1:0", model_dir=model_dir, torch_threads=1, **kwargs)
+    kwargs.setdefault("address", "127.0.0.1:0")
+    return ServerConfig(model_dir=model_dir, torch_threads=1, **kwargs)
 
 
 def distance(stub, metadata=None, timeout=10) -> pb.DistanceResponse:
@@ -341,3 +342,18 @@ def test_sigterm_under_load_drains_in_flight_requests(tmp_path, model_dir):
     messages = [entry["message"] for entry in log]
     assert "received SIGTERM: draining, then stopping" in messages
     assert any(m.startswith("stopped after draining") for m in messages)
+
+
+def test_a_port_in_use_fails_at_once_and_says_how_to_pick_another(model_dir):
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        started = time.monotonic()
+        with pytest.raises(StartupError) as info, run_server(config(model_dir, address=f"127.0.0.1:{port}")):
+            pass
+    assert time.monotonic() - started < 5  # before loading any model
+    assert f"cannot listen on 127.0.0.1:{port}" in str(info.value)
+    assert "--address HOST:PORT (or RNDF_ADDRESS)" in str(info.value)
