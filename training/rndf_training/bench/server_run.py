@@ -129,8 +129,6 @@ def _server(
 
 def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[str], None]) -> dict:
     """Paired and cloud requests through a loopback server, one request at a time."""
-    import torch
-
     from rndf.checkpoint import load_checkpoint
     from rndf.fast import fast_evaluator
 
@@ -156,102 +154,13 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
             checkpoint = load_checkpoint(path)
             model_id = checkpoint.model_id
             fast = fast_evaluator(checkpoint.network, workers=settings.fast_workers)
-            rows = []
-            for jac in (False, True):
-                for size in sizes:
-                    q, p = samples["q"][:size], samples["p"][:size]
-                    q_t, p_t = torch.from_numpy(q), torch.from_numpy(p)
-                    # the same batch in this process, in alternating runs: the share of
-                    # in-process speed that the service keeps, at one state of the machine
-                    in_process = fast.distance_and_jacobian if jac else fast.distance
-                    times = measure_side_by_side(
-                        {
-                            "grpc": (
-                                lambda q=q, p=p, jac=jac, model_id=model_id: client.distance(
-                                    q, p, mode="paired", jacobian=jac, model_id=model_id
-                                ),
-                                settings.min_time_s,
-                                3,
-                            ),
-                            "in_process": (
-                                lambda fn=in_process, q_t=q_t, p_t=p_t: fn(q_t, p_t),
-                                settings.min_time_s,
-                                3,
-                            ),
-                        }
-                    )
-                    t, t_in = times["grpc"], times["in_process"]
-                    rows.append(
-                        {
-                            "model_id": model_id,
-                            "mode": "paired",
-                            "configs": size,
-                            "points": 1,
-                            "samples": size,
-                            "jacobian": jac,
-                            "latency_p50_ms": t["median_s"] * 1e3,
-                            "us_per_sample": t["median_s"] / size * 1e6,
-                            "samples_per_s": size / t["median_s"],
-                            "in_process_samples_per_s": size / t_in["median_s"],
-                        }
-                    )
+            rows = _paired_rows(client, fast, model_id, samples, sizes, settings)
             # cloud: 1 configuration x 1,000 points (latency), and 16 x 1,024 (throughput)
-            cloud_p = samples["p"][:1000]
-            lat = []
-            q1 = samples["q"][:1]
-            client.distance(q1, cloud_p, mode="cloud", model_id=model_id)
-            handled_before = _handler_seconds(metrics_port, "Distance")
-            for _ in range(settings.latency_requests):
-                t0 = time.perf_counter()
-                client.distance(q1, cloud_p, mode="cloud", model_id=model_id)
-                lat.append(time.perf_counter() - t0)
-            handled_after = _handler_seconds(metrics_port, "Distance")
-            lat_ms = np.array(lat) * 1e3
-            rows.append(
-                {
-                    "model_id": model_id,
-                    "mode": "cloud",
-                    "configs": 1,
-                    "points": len(cloud_p),
-                    "samples": len(cloud_p),
-                    "jacobian": False,
-                    "latency_p50_ms": float(np.percentile(lat_ms, 50)),
-                    "latency_p90_ms": float(np.percentile(lat_ms, 90)),
-                    "latency_p99_ms": float(np.percentile(lat_ms, 99)),
-                    "server_handler_mean_ms": _mean_ms(handled_before, handled_after),
-                    "requests": len(lat),
-                    "us_per_sample": float(np.median(lat_ms)) * 1e3 / len(cloud_p),
-                    "samples_per_s": len(cloud_p) / (float(np.median(lat_ms)) * 1e-3),
-                }
-            )
-            n_points = min(1024, n_samples)
-            q16, p_cloud = samples["q"][:16], samples["p"][:n_points]
-            t = measure(
-                lambda q16=q16, p_cloud=p_cloud, model_id=model_id: client.distance(
-                    q16, p_cloud, mode="cloud", model_id=model_id
-                ),
-                min_time=settings.min_time_s,
-                min_reps=3,
-            )
-            rows.append(
-                {
-                    "model_id": model_id,
-                    "mode": "cloud",
-                    "configs": 16,
-                    "points": n_points,
-                    "samples": 16 * n_points,
-                    "jacobian": False,
-                    "latency_p50_ms": t["median_s"] * 1e3,
-                    "us_per_sample": t["median_s"] / (16 * n_points) * 1e6,
-                    "samples_per_s": 16 * n_points / t["median_s"],
-                }
-            )
+            rows.append(_cloud_latency_row(client, model_id, samples, settings, metrics_port))
+            rows.append(_cloud_throughput_row(client, model_id, samples, settings))
             # the server's answers against the fast path in process
-            size = min(16384, n_samples)
-            got = client.distance(samples["q"][:size], samples["p"][:size], mode="paired", model_id=model_id)
-            want = fast.distance(torch.from_numpy(samples["q"][:size]), torch.from_numpy(samples["p"][:size]))
-            results.setdefault("max_abs_diff_vs_in_process_m", {})[model_id] = float(
-                np.abs(got.d - want.numpy()).max()
+            results.setdefault("max_abs_diff_vs_in_process_m", {})[model_id] = _max_abs_diff(
+                client, fast, model_id, samples
             )
             for row in rows:
                 record(
@@ -263,3 +172,120 @@ def bench_grpc(settings: Settings, samples: dict[str, Any], record: Callable[[st
         results["rss_mb"] = _rss_mb(process.pid)
     results["server_log"] = str(log_path)
     return results
+
+
+def _paired_rows(client: Any, fast: Any, model_id: str, samples: dict[str, Any], sizes: Sequence[int],
+                 settings: Settings) -> list[dict]:
+    """Paired requests of each size, values and values + dd/dq, each timed beside the same
+    batch through the fast path in this process."""
+    import torch
+
+    rows = []
+    for jac in (False, True):
+        for size in sizes:
+            q, p = samples["q"][:size], samples["p"][:size]
+            q_t, p_t = torch.from_numpy(q), torch.from_numpy(p)
+            # the same batch in this process, in alternating runs: the share of
+            # in-process speed that the service keeps, at one state of the machine
+            in_process = fast.distance_and_jacobian if jac else fast.distance
+            times = measure_side_by_side(
+                {
+                    "grpc": (
+                        lambda q=q, p=p, jac=jac, model_id=model_id: client.distance(
+                            q, p, mode="paired", jacobian=jac, model_id=model_id
+                        ),
+                        settings.min_time_s,
+                        3,
+                    ),
+                    "in_process": (
+                        lambda fn=in_process, q_t=q_t, p_t=p_t: fn(q_t, p_t),
+                        settings.min_time_s,
+                        3,
+                    ),
+                }
+            )
+            t, t_in = times["grpc"], times["in_process"]
+            rows.append(
+                {
+                    "model_id": model_id,
+                    "mode": "paired",
+                    "configs": size,
+                    "points": 1,
+                    "samples": size,
+                    "jacobian": jac,
+                    "latency_p50_ms": t["median_s"] * 1e3,
+                    "us_per_sample": t["median_s"] / size * 1e6,
+                    "samples_per_s": size / t["median_s"],
+                    "in_process_samples_per_s": size / t_in["median_s"],
+                }
+            )
+    return rows
+
+
+def _cloud_latency_row(client: Any, model_id: str, samples: dict[str, Any], settings: Settings,
+                       metrics_port: int) -> dict:
+    """1 configuration x 1,000 points, settings.latency_requests times: latency percentiles and
+    the server's own mean time per call."""
+    cloud_p = samples["p"][:1000]
+    lat = []
+    q1 = samples["q"][:1]
+    client.distance(q1, cloud_p, mode="cloud", model_id=model_id)
+    handled_before = _handler_seconds(metrics_port, "Distance")
+    for _ in range(settings.latency_requests):
+        t0 = time.perf_counter()
+        client.distance(q1, cloud_p, mode="cloud", model_id=model_id)
+        lat.append(time.perf_counter() - t0)
+    handled_after = _handler_seconds(metrics_port, "Distance")
+    lat_ms = np.array(lat) * 1e3
+    return {
+        "model_id": model_id,
+        "mode": "cloud",
+        "configs": 1,
+        "points": len(cloud_p),
+        "samples": len(cloud_p),
+        "jacobian": False,
+        "latency_p50_ms": float(np.percentile(lat_ms, 50)),
+        "latency_p90_ms": float(np.percentile(lat_ms, 90)),
+        "latency_p99_ms": float(np.percentile(lat_ms, 99)),
+        "server_handler_mean_ms": _mean_ms(handled_before, handled_after),
+        "requests": len(lat),
+        "us_per_sample": float(np.median(lat_ms)) * 1e3 / len(cloud_p),
+        "samples_per_s": len(cloud_p) / (float(np.median(lat_ms)) * 1e-3),
+    }
+
+
+def _cloud_throughput_row(client: Any, model_id: str, samples: dict[str, Any], settings: Settings) -> dict:
+    """16 configurations x 1,024 points: throughput."""
+    n_samples = samples["q"].shape[0]
+    n_points = min(1024, n_samples)
+    q16, p_cloud = samples["q"][:16], samples["p"][:n_points]
+    t = measure(
+        lambda q16=q16, p_cloud=p_cloud, model_id=model_id: client.distance(
+            q16, p_cloud, mode="cloud", model_id=model_id
+        ),
+        min_time=settings.min_time_s,
+        min_reps=3,
+    )
+    return {
+        "model_id": model_id,
+        "mode": "cloud",
+        "configs": 16,
+        "points": n_points,
+        "samples": 16 * n_points,
+        "jacobian": False,
+        "latency_p50_ms": t["median_s"] * 1e3,
+        "us_per_sample": t["median_s"] / (16 * n_points) * 1e6,
+        "samples_per_s": 16 * n_points / t["median_s"],
+    }
+
+
+def _max_abs_diff(client: Any, fast: Any, model_id: str, samples: dict[str, Any]) -> float:
+    """Max |d| difference between the server's answers and the fast path's in this process,
+    on the first 16,384 samples."""
+    import torch
+
+    n_samples = samples["q"].shape[0]
+    size = min(16384, n_samples)
+    got = client.distance(samples["q"][:size], samples["p"][:size], mode="paired", model_id=model_id)
+    want = fast.distance(torch.from_numpy(samples["q"][:size]), torch.from_numpy(samples["p"][:size]))
+    return float(np.abs(got.d - want.numpy()).max())
