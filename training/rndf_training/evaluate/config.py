@@ -20,7 +20,7 @@ class EvalConfig:
     jacobian_samples: int = 500  # samples for the Jacobian check (0: skip it)
     jacobian_h: float = 1e-4  # central-difference step (rad)
     jacobian_min_m: float = 0.002  # Jacobian pairs need jacobian_min_m < |d_true| ...
-    jacobian_max_m: float = 0.1  # ... <= jacobian_max_m
+    jacobian_max_m: float = CLOSE_M  # ... <= jacobian_max_m (the close points)
     iso_configs: int = 3  # configurations in isosurface.png (0: no figure)
     iso_resolution: int = 80  # grid points per axis for marching cubes
     iso_margin_m: float = 0.05  # grid box: posed robot's bounding box grown by this (m)

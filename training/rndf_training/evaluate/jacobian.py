@@ -16,6 +16,7 @@ from rndf_training.dataset import Dataset
 from rndf_training.evaluate.field import GroundTruth
 from rndf_training.evaluate.inference import as_tensor, flat_shards, param_dtype
 from rndf_training.evaluate.stats import json_float, percentile_summary
+from rndf_training.thresholds import CLOSE_M
 
 __all__ = ["STATIC_JACOBIAN", "finite_difference_jacobian", "jacobian_agreement", "model_jacobian",
            "select_jacobian_samples"]
@@ -24,7 +25,7 @@ STATIC_JACOBIAN = 1e-6  # m/rad: an exact Jacobian below this norm means the lin
 
 
 def select_jacobian_samples(dataset: Dataset, n: int, *, seed: int = 0, min_m: float = 0.002,
-                            max_m: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                            max_m: float = CLOSE_M) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Draw ``n`` samples (without replacement, seeded) among those with at least one link
     at min_m < |d_true| <= max_m.
 
@@ -91,7 +92,7 @@ def model_jacobian(network: nn.Module, q: np.ndarray, p: np.ndarray, *,
 
 def jacobian_agreement(network: nn.Module, ground_truth: GroundTruth, q: np.ndarray, p: np.ndarray,
                        sdf: np.ndarray, link_names: Sequence[str] | None = None, *,
-                       h: float = 1e-4, min_m: float = 0.002, max_m: float = 0.1,
+                       h: float = 1e-4, min_m: float = 0.002, max_m: float = CLOSE_M,
                        device: torch.device | str = "cpu") -> dict[str, Any]:
     """Compare the model's dd/dq with finite differences of the exact field.
 
