@@ -46,3 +46,37 @@ check-gt: setup
 quickstart-data: setup
 	$(VENV)/bin/rndf-train data --robot iiwa --configs 2000 --seed 0 --out data/iiwa-quickstart
 	$(VENV)/bin/rndf-train stats data/iiwa-quickstart
+
+# Container images, compose and Kubernetes: docker/README.md. Not part of `make test`.
+# DOCKER_BASE: the base image (default: the Dockerfiles' own, python:3.11-slim-bookworm /
+# debian:bookworm-slim; a local stand-in, local/debian:bookworm, is used where it exists).
+IMAGE ?= rndf-server:dev
+DOCKER_BASE ?= $(shell docker image inspect local/debian:bookworm >/dev/null 2>&1 && echo local/debian:bookworm)
+BASE_ARG = $(if $(DOCKER_BASE),--build-arg BASE=$(DOCKER_BASE))
+
+.PHONY: docker-wheels image image-test image-train image-cuda compose-images compose-test
+
+# the CPU torch wheel of $PIP_FIND_LINKS, where there is one, into the build context
+docker-wheels:
+	@for wheel in $(PIP_FIND_LINKS)/torch-2.13.0+cpu-*.whl; do \
+	  if [ -f "$$wheel" ]; then cp -u "$$wheel" docker/wheels/; fi; done
+
+image: docker-wheels
+	docker build -f docker/server.Dockerfile $(BASE_ARG) -t $(IMAGE) .
+	@docker image inspect -f '$(IMAGE): {{.Size}} bytes' $(IMAGE)
+
+image-test: setup image
+	$(PY) docker/image_test.py --image $(IMAGE)
+
+image-train: docker-wheels
+	docker build -f docker/train.Dockerfile $(BASE_ARG) -t rndf-train:dev .
+
+image-cuda:
+	docker build -f docker/server-cuda.Dockerfile -t rndf-server:cuda .
+
+compose-images: image
+	docker build $(BASE_ARG) -t rndf-proxy:dev docker/proxy
+	docker build $(BASE_ARG) -t rndf-prometheus:dev docker/prometheus
+
+compose-test: setup compose-images
+	$(PY) docker/compose_test.py
