@@ -103,8 +103,14 @@ def _duration(seconds: float) -> str:
 
 def service_config(retry: RetryPolicy) -> str:
     """The channel's service config, JSON: round_robin over every address of its target
-    (instead of gRPC's default pick_first), and ``retry`` for the unary methods."""
-    config: dict[str, Any] = {"loadBalancingConfig": [{"round_robin": {}}]}
+    (instead of gRPC's default pick_first), over the addresses whose ``grpc.health.v1``
+    status for the service is SERVING (client-side health checking: a replica that starts
+    draining says NOT_SERVING first, and gets no new calls from then on), and ``retry``
+    for the unary methods."""
+    config: dict[str, Any] = {
+        "loadBalancingConfig": [{"round_robin": {}}],
+        "healthCheckConfig": {"serviceName": _SERVICE.full_name},
+    }
     policy = retry.grpc_retry_policy()
     if policy is not None:
         names = [{"service": _SERVICE.full_name, "method": method} for method in _UNARY_METHODS]

@@ -186,3 +186,29 @@ def test_a_stopped_server_costs_no_request(two_servers, caplog):
     assert reopened and all("UNAVAILABLE" in r.getMessage() for r in reopened), [
         r.getMessage() for r in reopened
     ]
+
+
+def test_the_client_skips_a_replica_whose_health_is_not_serving(tmp_path):
+    """Client-side health checking (healthCheckConfig in the service config): a replica with
+    no model reports NOT_SERVING, and round_robin sends it nothing, so no call gets its
+    NOT_FOUND; the same holds for a replica in its drain notice."""
+    from rndf_server.app import run_server
+    from rndf_server.config import ServerConfig
+
+    models = tmp_path / "models"
+    make_checkpoint(models / "arm.safetensors", model_id="arm")
+    settings = {"address": "127.0.0.1:0", "torch_threads": 1, "drain_notice_s": 0.0, "model_poll_s": 0.0}
+    with (
+        run_server(ServerConfig(model_dir=models, **settings)) as healthy,
+        run_server(ServerConfig(model_dir=tmp_path / "empty", **settings)) as empty,
+        DistanceClient([healthy.address, empty.address], timeout=10) as client,
+    ):
+        for _ in range(40):
+            assert client.distance(np.zeros((1, 7)), np.full((1, 3), 0.3)).d.shape == (1, 8)
+        served = healthy.metrics.registry.get_sample_value(
+            "rndf_requests_total", {"method": "Distance", "code": "OK"}
+        )
+        refused = empty.metrics.registry.get_sample_value(
+            "rndf_requests_total", {"method": "Distance", "code": "NOT_FOUND"}
+        )
+    assert served == 40 and not refused
