@@ -20,7 +20,6 @@ from typing import Protocol, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from rndf_client._arrays import ArrayDecodeError, decode, encode
 from rndf_client._errors import ProtocolError
 from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, tensor_pb2
 from rndf_client._requests import CollisionOptions, DistanceOptions
@@ -33,6 +32,7 @@ from rndf_client._results import (
     ModelList,
     PointMode,
 )
+from rndf_client.wire import ArrayDecodeError, decode, encode
 
 F32 = tensor_pb2.DATA_TYPE_FLOAT32
 I32 = tensor_pb2.DATA_TYPE_INT32

@@ -4,7 +4,8 @@ The fake robot's links are spheres whose centres move linearly with q:
 ``centre_l(q) = base_l + A_l @ q`` and ``d_l(q, p) = |p - centre_l(q)| - radius_l``,
 so distances, dd/dq and dd/dp are exact and cheap (`FakeRobot.evaluate` is the
 float64 reference). The service speaks the whole rndf.v1 contract, checks
-requests the way the real server does, and can be told to fail or stall::
+requests with the server's own validation (`rndf_client.wire`), and can be told to fail
+or stall::
 
     with FakeRndfServer() as server:
         server.service.fail(grpc.StatusCode.UNAVAILABLE, times=2)
@@ -23,13 +24,14 @@ from collections.abc import Iterable, Iterator
 from concurrent import futures
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import grpc
 import numpy as np
 
-from rndf_client._arrays import ArrayDecodeError, decode, encode
+from rndf_client import wire
 from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, rndf_service_pb2_grpc, tensor_pb2
+from rndf_client.wire import encode
 
 __all__ = ["CallRecord", "FakeRndfServer", "FakeRndfService", "FakeRobot"]
 
@@ -47,6 +49,9 @@ class FakeRobot:
         motion: float64 ``(L, 3, m)`` d(centre)/dq.
         radius: float64 ``(L,)`` metres.
         lower, upper: float64 ``(m,)`` joint limits, radians.
+        training_margin: the joint range it "was trained on" is the limits widened by
+            this fraction of each range (split over both ends), as a real model's
+            sampler records; beyond it the fake refuses q as the real server does.
     """
 
     joint_names: tuple[str, ...]
@@ -56,6 +61,7 @@ class FakeRobot:
     radius: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    training_margin: float = 0.05
 
     @classmethod
     def make(cls, num_joints: int = 3, num_links: int = 4, seed: int = 0) -> FakeRobot:
@@ -75,6 +81,19 @@ class FakeRobot:
     @property
     def num_joints(self) -> int:
         return len(self.joint_names)
+
+    def spec(self) -> wire.ModelSpec:
+        """What request validation needs of this robot."""
+        pad = 0.5 * self.training_margin * (self.upper - self.lower)
+        return wire.ModelSpec(
+            n_joints=self.num_joints,
+            n_links=len(self.link_names),
+            joint_names=self.joint_names,
+            lower=self.lower,
+            upper=self.upper,
+            trained_lower=self.lower - pad,
+            trained_upper=self.upper + pad,
+        )
 
     def evaluate(
         self, q: np.ndarray, points: np.ndarray, mode: str
@@ -103,6 +122,7 @@ class FakeRobot:
 
     def model(self, model_id: str, version: str) -> model_pb2.Model:
         """This robot as a Model message."""
+        spec = self.spec()
         return model_pb2.Model(
             id=model_id,
             version=version,
@@ -113,8 +133,14 @@ class FakeRobot:
                 name="fake",
                 link_names=self.link_names,
                 joints=[
-                    model_pb2.Joint(name=n, type=model_pb2.JOINT_TYPE_REVOLUTE, lower=lo, upper=hi)
-                    for n, lo, hi in zip(self.joint_names, self.lower, self.upper, strict=True)
+                    model_pb2.Joint(
+                        name=n, type=model_pb2.JOINT_TYPE_REVOLUTE, lower=lo, upper=hi,
+                        trained_lower=tlo, trained_upper=thi,
+                    )
+                    for n, lo, hi, tlo, thi in zip(
+                        self.joint_names, self.lower, self.upper, spec.trained_lower, spec.trained_upper,
+                        strict=True,
+                    )
                 ],
             ),
             accuracy=model_pb2.Accuracy(rmse=0.0, mae=0.0, max_abs_error=0.0, num_samples=1, dataset="exact"),
@@ -158,6 +184,8 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         delay_s: seconds every unary call sleeps before answering.
         stream_window: StreamDistance answers its queries in groups of this
             many, each group in reverse order (so answers arrive out of order).
+        limits: request limits and joint policy, as the real server's flags set them;
+            `rndf_client.wire.Limits()` (the server's defaults) by default.
     """
 
     def __init__(
@@ -169,8 +197,11 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         token: str | None = None,
         delay_s: float = 0.0,
         stream_window: int = 1,
+        limits: wire.Limits | None = None,
     ) -> None:
         self.robot = FakeRobot.make() if robot is None else robot
+        self._spec = self.robot.spec()
+        self.limits = wire.Limits() if limits is None else limits
         self.model_id, self.version = model_id, version
         self.token = token
         self.delay_s = delay_s
@@ -245,40 +276,31 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         if self.delay_s and method != "StreamDistance":
             time.sleep(self.delay_s)
 
-    def _model(self, model_id: str) -> None:
+    def _model(self, model_id: str, prefix: str = "") -> None:
         if model_id not in ("", self.model_id):
             raise _Abort(
-                grpc.StatusCode.NOT_FOUND, f"model_id: no model {model_id!r}; have [{self.model_id!r}]"
+                grpc.StatusCode.NOT_FOUND,
+                f"{prefix}model_id: no model {model_id!r}; have [{self.model_id!r}]",
             )
 
-    def _decode(
-        self, tensor: tensor_pb2.Tensor, name: str, shape: tuple[int | str | None, ...]
-    ) -> np.ndarray:
+    def _checked(self, check: Any, request: Any, prefix: str) -> Any:
+        """``check(request, spec, limits, prefix)`` of rndf_client.wire, its RequestError as
+        the status the real server answers."""
         try:
-            array = decode(tensor, expected_shape=shape, name=name)
-        except ArrayDecodeError as exc:
-            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc)) from exc
-        if not np.isfinite(array).all():
-            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, f"{name}: every value must be finite")
-        return array
+            return check(request, self._spec, self.limits, prefix)
+        except wire.RequestError as exc:
+            raise _Abort(grpc.StatusCode[exc.code], exc.message) from None
 
-    def _q(self, tensor: tensor_pb2.Tensor, strict: bool) -> np.ndarray:
-        q = self._decode(tensor, "q", ("B", self.robot.num_joints))
-        if strict and ((q < self.robot.lower) | (q > self.robot.upper)).any():
-            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "q: configuration outside the joint limits")
-        return q
-
-    def _distance(self, request: rndf_service_pb2.DistanceRequest) -> rndf_service_pb2.DistanceResponse:
-        self._model(request.model_id)
-        q = self._q(request.q, request.strict_joint_limits)
-        if request.point_mode == rndf_service_pb2.POINT_MODE_PAIRED:
-            mode, points = "paired", self._decode(request.points, "points", (q.shape[0], 3))
-        elif request.point_mode == rndf_service_pb2.POINT_MODE_CLOUD:
-            mode, points = "cloud", self._decode(request.points, "points", ("N", 3))
-        else:
-            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "point_mode: must be PAIRED or CLOUD")
+    def _distance(
+        self, request: rndf_service_pb2.DistanceRequest, prefix: str = ""
+    ) -> rndf_service_pb2.DistanceResponse:
+        self._model(request.model_id, prefix)
+        inputs: wire.DistanceInputs = self._checked(wire.check_distance, request, prefix)
+        q, points, mode = inputs.q, inputs.points, "cloud" if inputs.cloud else "paired"
         d, grad_q, grad_p = self.robot.evaluate(q, points, mode)
-        response = rndf_service_pb2.DistanceResponse(model_id=self.model_id, model_version=self.version)
+        response = rndf_service_pb2.DistanceResponse(
+            model_id=self.model_id, model_version=self.version, q_clamped=inputs.q_clamped
+        )
         if request.min_over_links:
             closest = d.argmin(axis=-1)  # (*P,)
             pick = closest[..., None]
@@ -294,13 +316,11 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         return response
 
     def _collision(
-        self, request: rndf_service_pb2.CheckCollisionRequest
+        self, request: rndf_service_pb2.CheckCollisionRequest, prefix: str = ""
     ) -> rndf_service_pb2.CheckCollisionResponse:
-        self._model(request.model_id)
-        q = self._q(request.q, request.strict_joint_limits)
-        obstacles = self._decode(request.obstacle_points, "obstacle_points", ("N", 3))
-        if request.safety_margin < 0:
-            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "safety_margin: must be >= 0")
+        self._model(request.model_id, prefix)
+        inputs: wire.CollisionInputs = self._checked(wire.check_collision, request, prefix)
+        q, obstacles = inputs.q, inputs.obstacles
         b, n, num_links = q.shape[0], obstacles.shape[0], len(self.robot.link_names)
         if n:
             d = self.robot.evaluate(q, obstacles, "cloud")[0]  # (B, N, L)
@@ -319,6 +339,7 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
             min_distance=encode(min_distance, dtype=_F32),
             closest_link=encode(closest_link, dtype=_I32),
             closest_point=encode(closest_point, dtype=_I32),
+            q_clamped=inputs.q_clamped,
         )
         if request.return_link_collided:
             response.link_collided.CopyFrom(encode(link_collided, dtype=_BOOL))
@@ -389,15 +410,45 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         kind = request.WhichOneof("query")
         try:
             if kind == "distance":
-                response.distance.CopyFrom(self._distance(request.distance))
+                response.distance.CopyFrom(self._distance(request.distance, "distance."))
             elif kind == "check_collision":
-                response.check_collision.CopyFrom(self._collision(request.check_collision))
+                answer = self._collision(request.check_collision, "check_collision.")
+                response.check_collision.CopyFrom(answer)
             else:
                 raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "query: exactly one must be set")
         except _Abort as exc:
             response.error.code = exc.code.value[0]
             response.error.message = exc.details
         return response
+
+
+# grpc.health.v1.HealthCheckResponse{status: SERVING}, serialised by hand: the fake needs no
+# grpcio-health-checking, and the SDK's channels ask for health (client-side health checks)
+_SERVING = b"\x08\x01"
+
+
+def _health_handler() -> grpc.GenericRpcHandler:
+    """grpc.health.v1.Health answering SERVING for every service, on Check and Watch."""
+
+    def check(request: bytes, context: grpc.ServicerContext) -> bytes:
+        return _SERVING
+
+    def watch(request: bytes, context: grpc.ServicerContext) -> Iterator[bytes]:
+        yield _SERVING
+        ended = threading.Event()
+        context.add_callback(ended.set)
+        ended.wait()
+
+    def raw(data: bytes) -> bytes:
+        return data
+
+    return grpc.method_handlers_generic_handler(
+        "grpc.health.v1.Health",
+        {
+            "Check": grpc.unary_unary_rpc_method_handler(check, raw, raw),
+            "Watch": grpc.unary_stream_rpc_method_handler(watch, raw, raw),
+        },
+    )
 
 
 @dataclass
@@ -421,6 +472,7 @@ class FakeRndfServer:
     def start(self) -> FakeRndfServer:
         server = grpc.server(futures.ThreadPoolExecutor(max_workers=self.max_workers))
         rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(self.service, server)  # type: ignore[no-untyped-call]
+        server.add_generic_rpc_handlers((_health_handler(),))
         if self.credentials is None:
             port = server.add_insecure_port(f"{self.host}:0")
         else:

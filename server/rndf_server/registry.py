@@ -18,6 +18,7 @@ import torch
 
 from rndf.checkpoint import Checkpoint, RobotInfo
 from rndf.networks import DistanceNetwork
+from rndf_client.wire import ModelSpec
 from rndf_server.errors import NotFound, StartupError
 
 __all__ = ["ModelRegistry", "ServedModel", "resolve_device"]
@@ -90,6 +91,7 @@ class ServedModel:
     upper: np.ndarray = field(repr=False)
     trained_lower: np.ndarray = field(repr=False)
     trained_upper: np.ndarray = field(repr=False)
+    spec: ModelSpec = field(repr=False)  # what request validation needs (rndf_client.wire)
 
     @classmethod
     def from_checkpoint(cls, checkpoint: Checkpoint, device: torch.device) -> ServedModel:
@@ -101,6 +103,15 @@ class ServedModel:
         upper = np.where(unlimited | ~np.isfinite(limits[:, 1]), np.inf, limits[:, 1])
         pad = 0.5 * _limit_expansion(checkpoint) * (upper - lower)  # inf - inf = nan where unlimited
         pad = np.where(np.isfinite(pad), pad, 0.0)
+        spec = ModelSpec(
+            n_joints=len(robot.joint_names),
+            n_links=len(robot.link_names),
+            joint_names=tuple(robot.joint_names),
+            lower=lower,
+            upper=upper,
+            trained_lower=lower - pad,
+            trained_upper=upper + pad,
+        )
         return cls(
             id=checkpoint.model_id,
             version=checkpoint.model_version,
@@ -111,8 +122,9 @@ class ServedModel:
             checkpoint=checkpoint,
             lower=lower,
             upper=upper,
-            trained_lower=lower - pad,
-            trained_upper=upper + pad,
+            trained_lower=spec.trained_lower,
+            trained_upper=spec.trained_upper,
+            spec=spec,
         )
 
     @property

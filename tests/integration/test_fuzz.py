@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rndf.checkpoint import load_checkpoint
-from rndf_client._arrays import decode, encode
+from rndf_client.wire import decode, encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc
 from rndf_client._gen.rndf.v1 import tensor_pb2

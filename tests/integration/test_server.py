@@ -18,7 +18,7 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 from rndf.checkpoint import load_checkpoint
 from rndf.networks import distance_and_jacobian
 from rndf.ports import free_port
-from rndf_client._arrays import decode, encode
+from rndf_client.wire import decode, encode
 from rndf_client._gen.rndf.v1 import model_pb2, tensor_pb2
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc

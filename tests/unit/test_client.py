@@ -30,7 +30,6 @@ from rndf_client import (
     Unauthenticated,
     Unavailable,
 )
-from rndf_client._arrays import encode
 from rndf_client._errors import error_from_code
 from rndf_client._gen.rndf.v1 import rndf_service_pb2
 from rndf_client._messages import build_collision, build_distance
@@ -38,6 +37,7 @@ from rndf_client._options import channel_options, parse_addresses, service_confi
 from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._targets import ChannelTarget, channel_target, split_host_port
 from rndf_client.testing import FakeRndfServer, FakeRndfService
+from rndf_client.wire import encode
 
 FAST_RETRY = RetryPolicy(max_attempts=3, initial_backoff_s=0.001, max_backoff_s=0.005)
 NO_RETRY = RetryPolicy(max_attempts=1)
@@ -264,9 +264,12 @@ def test_wrong_joint_count_is_the_servers_invalid_argument(client):
 
 
 def test_strict_joint_limits_are_passed_on(client):
-    client.distance(np.full(3, 3.0), np.zeros(3))  # outside the fake's +-2.5, but not strict
-    with pytest.raises(InvalidArgument, match="outside the joint limits"):
-        client.distance(np.full(3, 3.0), np.zeros(3), strict_joint_limits=True)
+    # outside the fake's +-2.5 but inside its trained range (+-2.625): answered unless strict
+    client.distance(np.full(3, 2.6), np.zeros(3))
+    with pytest.raises(InvalidArgument, match="outside the limits .*strict_joint_limits"):
+        client.distance(np.full(3, 2.6), np.zeros(3), strict_joint_limits=True)
+    with pytest.raises(InvalidArgument, match=r"q: element \[0, 0\] = 3 is outside the trained range"):
+        client.distance(np.full(3, 3.0), np.zeros(3))  # beyond it: refused, as by the real server
 
 
 def test_check_collision_round_trip(client, service):

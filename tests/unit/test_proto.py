@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rndf_client._arrays import ArrayDecodeError, decode, encode
+from rndf_client.wire import ArrayDecodeError, decode, encode
 from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, tensor_pb2
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -64,7 +64,7 @@ def test_stubs_import_without_torch_or_the_model_package():
         sys.meta_path.insert(0, Block())
         from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, tensor_pb2
         from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc
-        import rndf_client._arrays
+        import rndf_client.wire
         assert rndf_service_pb2_grpc.RndfServiceStub
         print("ok")
         """
