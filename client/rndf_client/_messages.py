@@ -223,6 +223,7 @@ def parse_distance(response: rndf_service_pb2.DistanceResponse, plan: DistancePl
         mode=plan.mode,
         model_id=response.model_id,
         model_version=response.model_version,
+        q_clamped=response.q_clamped,
     )
 
 
@@ -300,6 +301,7 @@ def parse_collision(
         link_collided=per_link,
         model_id=response.model_id,
         model_version=response.model_version,
+        q_clamped=response.q_clamped,
     )
 
 
@@ -333,6 +335,8 @@ def parse_model(model: model_pb2.Model) -> ModelInfo:
             type=_JOINT_TYPES.get(j.type, "unspecified"),
             lower=j.lower if j.HasField("lower") else None,
             upper=j.upper if j.HasField("upper") else None,
+            trained_lower=j.trained_lower if j.HasField("trained_lower") else None,
+            trained_upper=j.trained_upper if j.HasField("trained_upper") else None,
         )
         for j in model.robot.joints
     )

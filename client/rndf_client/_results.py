@@ -46,6 +46,9 @@ class DistanceResult:
         mode: how points paired up with q: ``"paired"`` or ``"cloud"``.
         model_id: the model that answered.
         model_version: its version.
+        q_clamped: some configuration lay beyond the model's trained joint range and
+            was clamped into it (only from a server run with ``--joint-domain clamp``;
+            by default such requests are refused with InvalidArgument).
     """
 
     d: np.ndarray
@@ -55,6 +58,7 @@ class DistanceResult:
     mode: PointMode
     model_id: str
     model_version: str
+    q_clamped: bool = False
 
 
 @dataclass(frozen=True)
@@ -73,6 +77,7 @@ class CollisionResult:
         link_collided: bool ``(B, L)`` per link; only with ``link_collided=True``.
         model_id: the model that answered.
         model_version: its version.
+        q_clamped: as `DistanceResult.q_clamped`.
     """
 
     collided: np.ndarray
@@ -82,6 +87,7 @@ class CollisionResult:
     link_collided: np.ndarray | None
     model_id: str
     model_version: str
+    q_clamped: bool = False
 
 
 @dataclass(frozen=True)
@@ -93,12 +99,17 @@ class JointInfo:
         type: ``"revolute"`` (radians), ``"continuous"`` (radians, no limits),
             ``"prismatic"`` (metres) or ``"unspecified"`` (unit unknown).
         lower, upper: position limits in the joint's unit; None when absent.
+        trained_lower, trained_upper: the range the model was trained on (the limits
+            widened by the training margin); q beyond it is refused by default. None
+            when absent.
     """
 
     name: str
     type: str
     lower: float | None
     upper: float | None
+    trained_lower: float | None = None
+    trained_upper: float | None = None
 
 
 @dataclass(frozen=True)

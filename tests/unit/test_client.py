@@ -266,7 +266,7 @@ def test_wrong_joint_count_is_the_servers_invalid_argument(client):
 def test_strict_joint_limits_are_passed_on(client):
     # outside the fake's +-2.5 but inside its trained range (+-2.625): answered unless strict
     client.distance(np.full(3, 2.6), np.zeros(3))
-    with pytest.raises(InvalidArgument, match="outside the limits .*strict_joint_limits"):
+    with pytest.raises(InvalidArgument, match=r"outside the limits .*strict_joint_limits"):
         client.distance(np.full(3, 2.6), np.zeros(3), strict_joint_limits=True)
     with pytest.raises(InvalidArgument, match=r"q: element \[0, 0\] = 3 is outside the trained range"):
         client.distance(np.full(3, 3.0), np.zeros(3))  # beyond it: refused, as by the real server
@@ -711,3 +711,20 @@ def test_stream_cancel_fails_pending_queries(client, service):
     stream.cancel()
     with pytest.raises(rndf_client.Cancelled):
         future.result(timeout=5)
+
+
+def test_the_trained_range_and_q_clamped_reach_the_results():
+    from rndf_client import wire
+    from rndf_client.testing import FakeRndfServer, FakeRndfService
+
+    service = FakeRndfService(limits=wire.Limits(joint_domain="clamp"))
+    with FakeRndfServer(service) as server, DistanceClient(server.address) as client:
+        joint = client.get_model().joints[0]
+        assert (joint.lower, joint.upper) == (-2.5, 2.5)
+        assert (joint.trained_lower, joint.trained_upper) == pytest.approx((-2.625, 2.625))
+        clamped = client.distance(np.full(3, 9.0), np.zeros(3))
+        assert clamped.q_clamped
+        at_edge = client.distance(np.full(3, 2.625), np.zeros(3))
+        np.testing.assert_allclose(clamped.d, at_edge.d, atol=1e-6)
+        assert not at_edge.q_clamped
+        assert client.check_collision(np.full(3, -9.0), np.zeros((2, 3))).q_clamped
