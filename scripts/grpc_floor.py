@@ -25,8 +25,8 @@ import grpc
 import numpy as np
 
 from rndf.ports import free_port
-from rndf_client.wire import encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client.wire import encode
 
 
 def cloud_request(points: int) -> rndf_service_pb2.DistanceRequest:

@@ -30,9 +30,9 @@ import grpc
 import numpy as np
 
 from rndf.ports import free_port
-from rndf_client.wire import encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc
+from rndf_client.wire import encode
 
 M = 7  # the iiwa's joints; --model-dir models must have 7 too
 JOINT_LIMIT = 2.0  # rad: inside every iiwa joint's limits

@@ -19,10 +19,10 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from rndf.checkpoint import load_checkpoint, save_checkpoint
 from rndf.domain import Domain
-from rndf_client.wire import decode, encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc
 from rndf_client._gen.rndf.v1 import tensor_pb2
+from rndf_client.wire import decode, encode
 from rndf_server import compute
 from rndf_server.app import run_server
 from rndf_server.config import ServerConfig

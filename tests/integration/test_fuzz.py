@@ -21,10 +21,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from rndf.checkpoint import load_checkpoint
-from rndf_client.wire import decode, encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc
 from rndf_client._gen.rndf.v1 import tensor_pb2
+from rndf_client.wire import decode, encode
 from rndf_server.app import run_server
 from rndf_server.config import ServerConfig
 from rndf_server.testing import make_checkpoint

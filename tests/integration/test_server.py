@@ -18,10 +18,10 @@ from grpc_reflection.v1alpha.proto_reflection_descriptor_database import ProtoRe
 from rndf.checkpoint import load_checkpoint
 from rndf.networks import distance_and_jacobian
 from rndf.ports import free_port
-from rndf_client.wire import decode, encode
 from rndf_client._gen.rndf.v1 import model_pb2, tensor_pb2
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc
+from rndf_client.wire import decode, encode
 from rndf_server.app import run_server
 from rndf_server.config import ServerConfig
 from rndf_server.testing import JOINT_LIMIT, fake_robot, make_checkpoint

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
-from rndf_client.wire import decode, encode
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc as pb_grpc
+from rndf_client.wire import decode, encode
 from rndf_server.app import run_server
 from rndf_server.config import ServerConfig
 from rndf_server.errors import StartupError

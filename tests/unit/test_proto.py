@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rndf_client.wire import ArrayDecodeError, decode, encode
 from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, tensor_pb2
+from rndf_client.wire import ArrayDecodeError, decode, encode
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 F32, I32, BOOL = tensor_pb2.DATA_TYPE_FLOAT32, tensor_pb2.DATA_TYPE_INT32, tensor_pb2.DATA_TYPE_BOOL
