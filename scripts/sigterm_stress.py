@@ -147,7 +147,9 @@ def one_run(
                 "still running after the grace period: " + "".join(log[-3:]),
             )
         seconds = time.monotonic() - signalled
-        note = "" if seconds <= grace else f"took {seconds:.2f} s, over the grace period"
+        note = ""
+        if seconds > grace:
+            note = f"took {seconds:.2f} s, over the grace period: " + "".join(log[-4:])
         if code != 0:
             note = "exit code " + str(code) + ": " + "".join(log[-3:])
         return Outcome(run, loaded, code, seconds, counter[0], note)
