@@ -132,11 +132,11 @@ def sequential_latency(address: str, n: int, q: np.ndarray, points: np.ndarray) 
     """Seconds per Distance call, one call at a time (after 50 warm-up calls)."""
     with DistanceClient(address, timeout=10, retry=RETRY) as client:
         for _ in range(50):
-            client.distance(q, points)
+            client.distance(q, points, mode="paired")
         seconds = np.empty(n)
         for i in range(n):
             start = time.perf_counter()
-            client.distance(q, points)
+            client.distance(q, points, mode="paired")
             seconds[i] = time.perf_counter() - start
     return seconds
 
@@ -165,7 +165,7 @@ def failover_run(n: int, threads: int, kill_at: float, q: np.ndarray, points: np
                 return
             start = time.perf_counter()
             try:
-                client.distance(q, points)
+                client.distance(q, points, mode="paired")
             except RndfError as e:
                 failures.append(f"{type(e).__name__}: {e}")
             seconds[i] = time.perf_counter() - start

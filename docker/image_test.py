@@ -97,7 +97,7 @@ def main() -> int:
         with DistanceClient(f"127.0.0.1:{port}", timeout=30) as client:
             model = client.get_model()
             q, points = inputs(model, np.random.default_rng(0))
-            answer = client.distance(q, points).d  # (B, L)
+            answer = client.distance(q, points, mode="paired").d  # (B, L)
         checkpoint = load_checkpoint(bundled_model_dir() / f"{model.id}.safetensors")
         if checkpoint.model_version != model.version:
             raise AssertionError(f"the image serves {model.id} {model.version}, the checkout has "

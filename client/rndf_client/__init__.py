@@ -3,7 +3,7 @@
     >>> from rndf_client import DistanceClient
     >>> with DistanceClient("localhost:50051") as client:            # doctest: +SKIP
     ...     model = client.get_model()                                 # joint and link names
-    ...     result = client.distance(q, points)                        # q (B, m), points (B, 3)
+    ...     result = client.distance(q, points, mode="paired")         # q (B, m), points (B, 3)
     ...     result.d                                                   # (B, L) metres
 
 `AsyncDistanceClient` is the same for asyncio. Every failed call raises a

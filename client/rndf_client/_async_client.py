@@ -35,7 +35,7 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
     """asyncio client of an rndf server; see `DistanceClient` for every method::
 
         async with AsyncDistanceClient("localhost:50051") as client:
-            result = await client.distance(q, points)
+            result = await client.distance(q, points, mode="paired")
 
     Concurrent calls from many tasks share the client's connections. See
     `BaseClient` for the constructor's arguments.

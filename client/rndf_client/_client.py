@@ -35,7 +35,7 @@ class DistanceClient(BaseClient[grpc.Channel]):
     the same connections). Close it, or use it as a context manager::
 
         with DistanceClient("localhost:50051") as client:
-            result = client.distance(q, points)       # q (B, m), points (B, 3)
+            result = client.distance(q, points, mode="paired")  # q (B, m), points (B, 3)
             result.d                                  # (B, L) metres
 
     Failed calls raise a subclass of `RndfError` chosen by the status code;
@@ -110,9 +110,10 @@ class DistanceClient(BaseClient[grpc.Channel]):
                 point b evaluated at configuration b. Cloud mode: ``(N, 3)``,
                 every point at every configuration. ``(3,)`` is one point (in
                 cloud mode the N axis is then dropped from every output).
-            mode: ``"paired"`` or ``"cloud"``. None infers it: paired when
-                points has B rows (one per configuration), else cloud. Pass it
-                when N happens to equal B but you mean a cloud.
+            mode: ``"paired"`` or ``"cloud"``. None infers it only where the
+                shapes allow one reading: one configuration and one point (paired),
+                one configuration or one point (cloud); with several of each it
+                raises ValueError: pass the mode.
             jacobian: also return dd/dq.
             point_gradient: also return dd/dp.
             min_over_links: return only the minimum over links and its link index.

@@ -134,6 +134,26 @@ class DistanceQuery:
         return self.parse(response.distance)
 
 
+def infer_mode(num_configs: int, num_points: int, q_shape: str, points_shape: str) -> PointMode:
+    """The point mode that ``mode=None`` stands for, where the shapes allow one reading only.
+
+    One configuration and one point: paired (cloud gives the same distances). One
+    configuration or one point (and not both): cloud, the only reading. Several of each:
+    ValueError, whether or not the counts match, since B points at B configurations may be
+    meant either way and B configurations with N != B points are as likely a paired call
+    with a wrong count as a cloud.
+    """
+    if num_configs == 1 and num_points == 1:
+        return "paired"
+    if num_configs == 1 or num_points == 1:
+        return "cloud"
+    raise ValueError(
+        f"mode: q of shape {q_shape} and points of shape {points_shape} could be meant as "
+        "either mode: pass mode='paired' (point b at configuration b, points (B, 3)) or "
+        "mode='cloud' (every point at every configuration, points (N, 3))"
+    )
+
+
 def build_distance(q: npt.ArrayLike, points: npt.ArrayLike, options: DistanceOptions) -> DistanceQuery:
     """Check the arguments of ``distance`` and build its query; see `DistanceClient.distance`."""
     q32, single_q = _configurations(q)
@@ -141,7 +161,7 @@ def build_distance(q: npt.ArrayLike, points: npt.ArrayLike, options: DistanceOpt
     num_configs = q32.shape[0]
     mode = options.mode
     if mode is None:
-        mode = "paired" if p32.shape[0] == num_configs else "cloud"
+        mode = infer_mode(num_configs, p32.shape[0], _shape(q32), _shape(p32))
     elif mode not in _WIRE_MODE:
         raise ValueError(f"mode: expected 'paired' or 'cloud', got {mode!r}")
     if mode == "paired" and p32.shape[0] != num_configs:

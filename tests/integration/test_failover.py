@@ -139,14 +139,14 @@ def test_a_stopped_server_costs_no_request(two_servers, caplog):
         end = time.monotonic() + 30
         while not (first.requests_served() and second.requests_served()):  # both connections up
             assert time.monotonic() < end, "round_robin never used both servers"
-            client.distance(q, points)
+            client.distance(q, points, mode="paired")
         # opened one after another with no other call in between: round_robin puts two on each
         streams = [client.stream() for _ in range(STREAMS)]
 
         def load(worker: int) -> None:
             while not stop.is_set():
                 try:
-                    client.distance(q, points)
+                    client.distance(q, points, mode="paired")
                 except RndfError as exc:  # counted, and the load goes on
                     failures.append(exc)
                     continue
@@ -156,7 +156,7 @@ def test_a_stopped_server_costs_no_request(two_servers, caplog):
 
         def load_streams() -> None:
             while not stop.is_set():
-                stream_futures.extend(stream.distance(q, points) for stream in streams)
+                stream_futures.extend(stream.distance(q, points, mode="paired") for stream in streams)
                 time.sleep(0.01)
 
         threads = [threading.Thread(target=load, args=(i,)) for i in range(THREADS)]

@@ -147,7 +147,7 @@ def test_client_imports_without_torch_or_server_packages():
 
 def test_paired_round_trip_matches_the_fake(client, service):
     q, points = random_inputs(5, 5)
-    result = client.distance(q, points, jacobian=True, point_gradient=True)
+    result = client.distance(q, points, mode="paired", jacobian=True, point_gradient=True)
     d, jac, grad = reference(service, q, points, "paired")
     assert result.mode == "paired" and result.model_id == "fake" and result.model_version == "0.0.1"
     assert result.d.shape == (5, 4) and result.d.dtype == np.float32
@@ -161,7 +161,7 @@ def test_paired_round_trip_matches_the_fake(client, service):
 
 def test_cloud_round_trip_matches_the_fake(client, service):
     q, points = random_inputs(2, 6, seed=1)
-    result = client.distance(q, points, jacobian=True)
+    result = client.distance(q, points, mode="cloud", jacobian=True)
     d, jac, _ = reference(service, q, points, "cloud")
     assert result.mode == "cloud"
     assert result.d.shape == (2, 6, 4)  # (B, N, L)
@@ -173,7 +173,7 @@ def test_cloud_round_trip_matches_the_fake(client, service):
 
 def test_min_over_links_gives_the_closest_link(client, service):
     q, points = random_inputs(3, 4, seed=2)
-    result = client.distance(q, points, min_over_links=True, jacobian=True, point_gradient=True)
+    result = client.distance(q, points, mode="cloud", min_over_links=True, jacobian=True, point_gradient=True)
     d, jac, _ = reference(service, q, points, "cloud")
     closest = d.argmin(axis=-1)
     assert result.d.shape == (3, 4) and result.closest_link.shape == (3, 4)
@@ -184,11 +184,20 @@ def test_min_over_links_gives_the_closest_link(client, service):
     np.testing.assert_allclose(result.jacobian, picked, rtol=1e-5, atol=1e-6)
 
 
-def test_mode_is_inferred_from_shapes_unless_given(client):
+def test_mode_is_inferred_only_where_the_shapes_allow_one_reading(client, service):
     q, points = random_inputs(3, 3)
-    assert client.distance(q, points).d.shape == (3, 4)  # N == B: paired
+    assert client.distance(q, points, mode="paired").d.shape == (3, 4)
     assert client.distance(q, points, mode="cloud").d.shape == (3, 3, 4)
-    assert client.distance(q, points[:2]).d.shape == (3, 2, 4)  # N != B: cloud
+    assert client.distance(q[:1], points[:1]).mode == "paired"  # 1 x 1: the same distances either way
+    assert client.distance(q[:1], points).d.shape == (1, 3, 4)  # one configuration: cloud
+    assert client.distance(q, points[:1]).d.shape == (3, 1, 4)  # one point: cloud
+    # several of each, equal counts or not: refused before anything is sent
+    for some_points in (points, points[:2], np.vstack([points, points])):
+        with pytest.raises(ValueError, match=r"pass mode='paired' \(point b at configuration b.*mode='cloud'"):
+            client.distance(q, some_points)
+    with pytest.raises(ValueError, match=r"q of shape \(2, 3\) and points of shape \(3, 3\)"):
+        client.distance(q[:2], points)
+    assert service.count("Distance") == 5  # the five answered calls above
 
 
 def test_single_configuration_and_single_point_drop_their_axes(client, service):
@@ -202,8 +211,10 @@ def test_single_configuration_and_single_point_drop_their_axes(client, service):
 
 def test_any_real_dtype_is_sent_as_little_endian_float32(client, service):
     q, points = random_inputs(2, 2)
-    expected = client.distance(q.astype(np.float32), points).d
-    np.testing.assert_array_equal(client.distance(q.astype(">f8"), points.astype(">f4")).d, expected)
+    expected = client.distance(q.astype(np.float32), points, mode="paired").d
+    np.testing.assert_array_equal(
+        client.distance(q.astype(">f8"), points.astype(">f4"), mode="paired").d, expected
+    )
     np.testing.assert_array_equal(
         client.distance([[0, 0, 0]], [[1, 0, 0]]).d, client.distance(np.zeros((1, 3)), [[1.0, 0, 0]]).d
     )
@@ -343,7 +354,7 @@ def test_error_from_code_numbers_and_pickling():
 
 
 def test_malformed_response_is_a_protocol_error():
-    query = build_distance(np.zeros((2, 3)), np.zeros((2, 3)), DistanceOptions())
+    query = build_distance(np.zeros((2, 3)), np.zeros((2, 3)), DistanceOptions(mode="paired"))
     bad = rndf_service_pb2.DistanceResponse(distance=encode(np.zeros((3, 4), np.float32)))
     with pytest.raises(ProtocolError, match=r"distance: expected shape \[2, L\], got \[3, 4\]"):
         query.parse(bad)
@@ -617,7 +628,7 @@ def test_stream_matches_out_of_order_answers_by_request_id(client, service):
     service.stream_window = 4  # answers come in groups of four, each group reversed
     inputs = [random_inputs(2, 3, seed=s) for s in range(8)]
     with client.stream() as stream:
-        futures = [stream.distance(q, p, jacobian=True) for q, p in inputs]
+        futures = [stream.distance(q, p, mode="cloud", jacobian=True) for q, p in inputs]
         collision = stream.check_collision(inputs[0][0], inputs[0][1], safety_margin=0.1)
     for (q, p), future in zip(inputs, futures, strict=True):
         result = future.result(timeout=5)

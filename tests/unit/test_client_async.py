@@ -50,7 +50,7 @@ def test_round_trips_match_the_fake(server, service):
 
     async def main():
         async with AsyncDistanceClient(server.address) as client:
-            paired = await client.distance(q, points, jacobian=True, point_gradient=True)
+            paired = await client.distance(q, points, mode="paired", jacobian=True, point_gradient=True)
             cloud = await client.distance(q, points, mode="cloud")
             single = await client.distance(q[0], points[0])
             collision = await client.check_collision(q, points, safety_margin=0.2, link_collided=True)
@@ -132,7 +132,7 @@ def test_stream_matches_out_of_order_answers(server, service):
     async def main():
         async with AsyncDistanceClient(server.address) as client:
             async with client.stream() as stream:
-                futures = [stream.distance(q, p) for q, p in batches]  # all sent before any is awaited
+                futures = [stream.distance(q, p, mode="cloud") for q, p in batches]  # all sent first
                 results = await asyncio.gather(*futures)  # two full windows: answered, reversed
                 collision = stream.check_collision(*batches[0])
                 bad = stream.distance(np.zeros(3), np.zeros(3), model_id="nope")
