@@ -3,13 +3,16 @@
     rndf-query --address localhost:50051 models
     rndf-query distance --q 0 0 0 0 0 0 0 --points 0.5 0 0.5 --jacobian
     rndf-query distance --input queries.npz --mode cloud --json
-    rndf-query collision --q 0 0 0 0 0 0 0 --obstacles 0.5 0 0.5 0.4 0 0.6 --margin 0.05
+    rndf-query collision --q 0 0 0 0 0 0 0 --points 0.5 0 0.5 0.4 0 0.6 --margin 0.05
+    rndf-query distance --model iiwa-rndf-k128 --q 0 0 0 0 0 0 0 --points 0.5 0 0.5
 
-Prints a table (distances in metres and millimetres) or, with ``--json``, the
-full arrays. ``--input`` reads a .json or .npz file holding ``q`` (B, m) and
-``points`` (``obstacle_points`` for collision), or a .npy file holding the
-points; ``--q``/``--points`` override what the file gives. Exit status: 0 ok,
-1 server error (its status is printed), 2 bad usage.
+The connection flags (``--address``, ``--model``, ``--timeout`` ...) go before or after the
+command. Both queries take their points as ``--points`` (``collision`` also accepts its old
+spelling, ``--obstacles``). Prints a table (distances in metres and millimetres) or, with
+``--json``, the full arrays. ``--input`` reads a .json or .npz file holding ``q`` (B, m) and
+``points`` (``obstacle_points`` for collision), or a .npy file holding the points;
+``--q``/``--points`` override what the file gives. Exit status: 0 ok, 1 server error (its
+status is printed), 2 bad usage.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ import numpy as np
 from rndf_client import _cli
 from rndf_client._client import DistanceClient
 from rndf_client._errors import RndfError
-from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList
+from rndf_client._results import Accuracy, CollisionResult, DistanceResult, ModelInfo, ModelList
 
 PROG = "rndf-query"
 DETAILED_PAIRS = 4  # up to this many (configuration, point) pairs get a per-link table
@@ -40,15 +43,23 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="exit status: 0 ok, 1 server error, 2 bad usage",
     )
     _cli.add_connection_arguments(parser, default_attempts=3)
+    # The same flags after the command: SUPPRESS leaves the attribute alone unless the flag is
+    # given there, so the top-level parser's value (or default) stands otherwise.
+    connection = argparse.ArgumentParser(add_help=False)
+    _cli.add_connection_arguments(connection, default_attempts=3)
+    for action in connection._actions:
+        action.default = argparse.SUPPRESS
     commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    models = commands.add_parser("models", help="list the server's models")
+    models = commands.add_parser("models", help="list the server's models", parents=[connection])
     models.add_argument("-v", "--verbose", action="store_true", help="also list joints and links")
     models.add_argument("--json", action="store_true", help="print JSON")
 
-    def add_query_arguments(sub: argparse.ArgumentParser, points_flag: str, points_help: str) -> None:
+    def add_query_arguments(
+        sub: argparse.ArgumentParser, points_flags: tuple[str, ...], points_help: str
+    ) -> None:
         sub.add_argument("--q", type=float, nargs="+", metavar="Q", help="one configuration: m joint values")
-        sub.add_argument(points_flag, dest="points", type=float, nargs="+", metavar="XYZ", help=points_help)
+        sub.add_argument(*points_flags, dest="points", type=float, nargs="+", metavar="XYZ", help=points_help)
         sub.add_argument(
             "--input", type=Path, metavar="FILE", help=".json/.npz with q and points, or .npy points"
         )
@@ -57,15 +68,26 @@ def build_parser() -> argparse.ArgumentParser:
         )
         sub.add_argument("--json", action="store_true", help="print JSON")
 
-    distance = commands.add_parser("distance", help="signed distance from each link to points")
-    add_query_arguments(distance, "--points", "points, metres: x y z [x y z ...]")
-    distance.add_argument("--mode", choices=("paired", "cloud"), help="default: paired if one point per q")
+    distance = commands.add_parser(
+        "distance", help="signed distance from each link to points", parents=[connection]
+    )
+    add_query_arguments(distance, ("--points",), "points, metres: x y z [x y z ...]")
+    distance.add_argument(
+        "--mode",
+        choices=("paired", "cloud"),
+        help="paired: point b at configuration b; cloud: every point at every configuration "
+        "(needed with several configurations and several points; else the one reading)",
+    )
     distance.add_argument("--jacobian", action="store_true", help="also dd/dq")
     distance.add_argument("--point-gradient", action="store_true", help="also dd/dp")
     distance.add_argument("--min-over-links", action="store_true", help="only the closest link")
 
-    collision = commands.add_parser("collision", help="whether q comes within a margin of obstacle points")
-    add_query_arguments(collision, "--obstacles", "obstacle points, metres: x y z [x y z ...]")
+    collision = commands.add_parser(
+        "collision", help="whether q comes within a margin of obstacle points", parents=[connection]
+    )
+    add_query_arguments(
+        collision, ("--points", "--obstacles"), "obstacle points, metres: x y z [x y z ...]"
+    )
     collision.add_argument("--margin", type=float, default=0.0, metavar="M", help="safety margin, metres")
     collision.add_argument("--link-collided", action="store_true", help="also say which links collide")
     return parser
@@ -121,8 +143,7 @@ def _load_arrays(args: argparse.Namespace) -> tuple[np.ndarray, np.ndarray]:
     if q is None:
         raise ValueError("give a configuration with --q (or 'q' in --input)")
     if points is None:
-        flag = "--points" if args.command == "distance" else "--obstacles"
-        raise ValueError(f"give points with {flag} (or '{points_key}' in --input)")
+        raise ValueError(f"give points with --points (or '{points_key}' in --input)")
     return np.atleast_2d(np.asarray(q, dtype=np.float64)), np.asarray(points, dtype=np.float64)
 
 
@@ -135,6 +156,11 @@ def _run(
     assert arrays is not None
     q, points = arrays
     if args.command == "distance":
+        if args.mode is None and q.shape[0] > 1 and points.shape[0] > 1:
+            raise ValueError(
+                f"{q.shape[0]} configurations and {points.shape[0]} points: pass --mode paired "
+                "(point b at configuration b) or --mode cloud (every point at every configuration)"
+            )
         result = client.distance(
             q,
             points,
@@ -232,13 +258,25 @@ def _models_text(models: ModelList, verbose: bool) -> str:
             m.num_joints,
             m.num_links,
             m.architecture or "-",
-            "-" if m.accuracy is None else f"{m.accuracy.rmse * 1000:.2f}",
+            *_rmse_columns(m.accuracy),
             m.device or "-",
         ]
         for m in models
     ]
-    text = _cli.table(["id", "version", "robot", "joints", "links", "arch", "rmse_mm", "device"], rows)
+    headers = ["id", "version", "robot", "joints", "links", "arch", *RMSE_COLUMNS, "device"]
+    text = _cli.table(headers, rows)
     text += "\n(* default model)" if models.default_model_id else "\n(no default model: pass --model)"
+    evaluated = [m for m in models if m.accuracy is not None]
+    if evaluated:
+        text += (
+            "\nRMSE of the signed distance against exact ground truth on each model's evaluation set: "
+            "rmse_all over every (q, point, link) sample; rmse_close / rmse_far the mean over links "
+            "of each link's RMSE where |d| <= 100 mm / > 100 mm (as rndf-train eval reports them)"
+        )
+        for m in evaluated:
+            a = m.accuracy
+            assert a is not None
+            text += f"\n  {m.id}: {a.num_samples:,} samples of set {a.dataset[:12] or '-'}"
     if verbose:
         for m in models:
             joints = [[j.name, j.type, _limit(j.lower), _limit(j.upper)] for j in m.joints]
@@ -246,6 +284,18 @@ def _models_text(models: ModelList, verbose: bool) -> str:
             text += _cli.table(["name", "type", "lower", "upper"], joints, indent="  ")
             text += f"\n{m.id} links (distance outputs): " + ", ".join(m.link_names)
     return text
+
+
+# The table's accuracy columns: the figures of GetModel's Accuracy (rmse, and the evaluation
+# record's rmse_close_m / rmse_far_m in its extra map) in mm.
+RMSE_COLUMNS = ("rmse_all_mm", "rmse_close_mm", "rmse_far_mm")
+
+
+def _rmse_columns(accuracy: Accuracy | None) -> list[str]:
+    if accuracy is None:
+        return ["-"] * len(RMSE_COLUMNS)
+    close, far = accuracy.extra.get("rmse_close_m"), accuracy.extra.get("rmse_far_m")
+    return [f"{x * 1000:.2f}" if x is not None else "-" for x in (accuracy.rmse, close, far)]
 
 
 def _limit(value: float | None) -> str:

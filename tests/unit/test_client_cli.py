@@ -75,7 +75,11 @@ def test_distance_json(query, service):
 def test_distance_from_input_files(query, service, tmp_path):
     points = np.array([[0.5, 0.0, 0.5], [0.0, 0.3, 0.4]])
     np.savez(tmp_path / "in.npz", q=np.zeros((2, 3)), points=points)
-    status, out, _ = query("distance", "--input", str(tmp_path / "in.npz"), "--json", "--min-over-links")
+    status, _, err = query("distance", "--input", str(tmp_path / "in.npz"), "--json")
+    assert status == 2 and "--mode paired" in err and "--mode cloud" in err  # 2 x 2: either mode
+    status, out, _ = query(
+        "distance", "--input", str(tmp_path / "in.npz"), "--mode", "paired", "--json", "--min-over-links"
+    )
     assert status == 0
     answer = json.loads(out)
     assert answer["mode"] == "paired" and np.shape(answer["distance_m"]) == (2,)
@@ -127,6 +131,52 @@ def test_collision_table_and_json(query):
     assert answer["link_collided"][0][0] is True
     status, out, _ = query("collision", *Q, "--input", "/dev/null.npy")
     assert status == 2
+
+
+def test_collision_takes_points_like_distance_and_its_old_flag(query):
+    args = ("collision", *Q, "--margin", "0.05", "--json")
+    new = json.loads(query(*args, "--points", "0", "0", "0.1", "2", "2", "2")[1])
+    old = json.loads(query(*args, "--obstacles", "0", "0", "0.1", "2", "2", "2")[1])
+    assert new == old and new["collided"] == [True]
+    status, _, err = query("collision", *Q)
+    assert status == 2 and "give points with --points" in err
+
+
+@pytest.mark.parametrize("command", ["models", "distance", "collision"])
+def test_connection_flags_go_before_or_after_the_command(query, command):
+    argv = [] if command == "models" else [*Q, *POINT]
+    before = query("--model", "fake", command, *argv, "--json")
+    after = query(command, *argv, "--model", "fake", "--json")
+    assert before[0] == after[0] == 0 and before[1] == after[1]
+    if command != "models":
+        assert json.loads(after[1])["model_id"] == "fake"
+        status, _, err = query(command, *argv, "--model", "nope")
+        assert status == 1 and "NOT_FOUND" in err and "nope" in err
+    status, _, err = query(command, *argv, "--attempts", "0")
+    assert status == 2 and "attempts" in err  # a bad connection flag after the command is read
+
+
+def test_flags_after_the_command_win_and_unset_ones_keep_their_defaults(server, capsys):
+    args = query_cli.build_parser().parse_args(["--timeout", "3", "models", "--address", server.address])
+    assert (args.timeout, args.address, args.attempts, args.model) == (3.0, [server.address], 3, None)
+    args = query_cli.build_parser().parse_args(["--model", "a", "models", "--model", "b"])
+    assert args.model == "b"
+
+
+def test_models_table_names_each_rmse(query):
+    from rndf_client import Accuracy, ModelInfo, ModelList
+
+    accuracy = Accuracy(rmse=0.0012, mae=0.0007, max_abs_error=0.05, num_samples=200000,
+                        dataset="a9b6c97ceab8d86e", extra={"rmse_close_m": 0.0011, "rmse_far_m": 0.001})
+    model = ModelInfo(id="m", version="1.0.0", robot_name="r", joints=(), link_names=("a",),
+                      accuracy=accuracy)
+    text = query_cli._models_text(ModelList((model, ModelInfo("n", "1", "r", (), ("a",))), "m"), False)
+    header, row_m, row_n = text.splitlines()[:3]
+    assert header.split()[6:10] == ["rmse_all_mm", "rmse_close_mm", "rmse_far_mm", "device"]
+    assert row_m.split()[7:10] == ["1.20", "1.10", "1.00"]
+    assert row_n.split()[6:9] == ["-", "-", "-"]
+    assert "over every (q, point, link) sample" in text and "|d| <= 100 mm" in text
+    assert "200,000 samples of set a9b6c97ceab8" in text
 
 
 def test_server_errors_exit_1_with_the_status(query, service):
