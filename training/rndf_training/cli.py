@@ -112,6 +112,7 @@ def _cmd_check_gt(args: argparse.Namespace) -> int:
 
 def _cmd_fit(args: argparse.Namespace) -> int:
     from rndf_training.train import TrainConfig, fit
+    from rndf_training.train.distributed import is_main_process
 
     config = TrainConfig(
         arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
@@ -126,6 +127,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         native=args.native,
     )
     summary = fit(args.data, args.out, config, resume=args.resume, progress=not args.quiet)
+    if not is_main_process():  # under torchrun, rank 0 reports the run
+        return 0
     objective = "RMSE"
     if config.close_weight != 1.0:
         objective += f" (close outputs weighted {config.close_weight:g})"

@@ -1,6 +1,7 @@
 """The training loop: set up (or resume) a run, then epoch after epoch train, validate, log,
 keep the best checkpoint and save the state, until the epochs, a time budget or early
-stopping end it."""
+stopping end it. Under torchrun, every rank trains on its share of each global batch
+(rndf_training.train.distributed) and rank 0 alone writes the run's files and its progress."""
 
 from __future__ import annotations
 
@@ -22,10 +23,11 @@ from rndf_training.dataset import Dataset
 from rndf_training.train.config import TrainConfig
 from rndf_training.train.data import TrainingData
 from rndf_training.train.device import describe_hardware, select_device
+from rndf_training.train.distributed import Distributed, process_group
 from rndf_training.train.log import log_epoch, open_log, tensorboard_writer
 from rndf_training.train.loss import evaluate_rmse, link_weight_tensor, loss_weights
 from rndf_training.train.optimisation import Optimisation, build_optimisation
-from rndf_training.train.state import Progress, restore_state, save_state, training_state
+from rndf_training.train.state import Progress, read_state, restore_state, save_state, training_state
 
 __all__ = ["fit"]
 
@@ -39,13 +41,24 @@ def fit(
     progress: bool = True,
     on_epoch: Callable[[dict], None] | None = None,
 ) -> dict:
-    """Train; returns the summary written to ``OUT/summary.json``."""
-    out = Path(out)
+    """Train; returns the summary written to ``OUT/summary.json``. Under torchrun (WORLD_SIZE > 1)
+    every rank runs this and returns the summary; rank 0 writes OUT and, with ``progress``,
+    prints (``on_epoch`` is called on every rank)."""
+    with process_group(select_device(config.device)) as (distributed, device):
+        return _fit(data_dir, Path(out), config, resume=resume, progress=progress and distributed.is_main,
+                    on_epoch=on_epoch, distributed=distributed, device=device)
+
+
+def _fit(data_dir: str | os.PathLike, out: Path, config: TrainConfig, *, resume: bool, progress: bool,
+         on_epoch: Callable[[dict], None] | None, distributed: Distributed, device: torch.device) -> dict:
+    """fit's work, on this rank's device among ``distributed``'s ranks."""
     state_path = out / "state.pt"
-    _check_settings(out, state_path, config, resume)
+    distributed.from_main(lambda: _check_settings(out, state_path, config, resume))
+    if config.batch_size < distributed.world_size:
+        raise ValueError(f"batch_size {config.batch_size} is smaller than the {distributed.world_size} "
+                         "processes that share each batch")
     if config.threads:
         torch.set_num_threads(config.threads)
-    device = select_device(config.device)
     dataset = Dataset(data_dir)
     robot = _dataset_robot(dataset)
     torch.manual_seed(config.seed)
@@ -60,15 +73,20 @@ def fit(
     network = build_network(config.network_config(robot.n_joints, robot.n_links)).to(device)
     pool, epoch_samples, steps_per_epoch, opt = build_optimisation(network, device, config, data, train_index)
 
-    run = restore_state(state_path, device, config, dataset, data_dir, network, opt) if resume else Progress()
-    out.mkdir(parents=True, exist_ok=True)
+    run = Progress()
+    if resume:  # under torchrun, rank 0 reads state.pt (its machine holds OUT) and sends it to every rank
+        state = distributed.from_main(lambda: read_state(state_path, "cpu")) if distributed.active else None
+        run = restore_state(state_path, device, config, dataset, data_dir, network, opt, state=state)
+    distributed.broadcast_parameters(opt.parameters)  # every rank starts from rank 0's weights
+    if distributed.is_main:
+        out.mkdir(parents=True, exist_ok=True)
 
     model_id = config.model_id or (f"{robot.name}-{config.arch}"
                                    + (f"-k{config.k}" if config.arch == "rndf" else ""))
     dataset_record = _dataset_record(dataset, data_dir)
-    writer = tensorboard_writer(out / "tb")
+    writer = tensorboard_writer(out / "tb") if distributed.is_main else None
     log_path = out / "log.csv"
-    fields = open_log(log_path)
+    fields = open_log(log_path) if distributed.is_main else []
 
     # The compiled module shares parameters with `network`; checkpoints use `network`.
     train_forward = torch.compile(network) if config.compile else network
@@ -83,25 +101,28 @@ def fit(
             break
         t0 = time.perf_counter()
         sq_sum, n_seen = _train_epoch(train_forward, data, pool, epoch_samples, steps_per_epoch, config,
-                                      step_link_weights, opt, run.epoch, progress)
-        seconds = time.perf_counter() - t0
+                                      step_link_weights, opt, run.epoch, progress, distributed)
+        seconds = distributed.all_reduce_max(time.perf_counter() - t0)  # the same on every rank
         run.train_seconds += seconds
         run.epoch += 1
         val = evaluate_rmse(network, data, val_index, close_weight=config.close_weight,
-                            link_weights=link_weights)
+                            link_weights=link_weights, distributed=distributed)
         row = _epoch_row(run.epoch, opt, sq_sum, n_seen, seconds, val)
         run.history.append({**row, "val_per_link_rmse_mm": val["per_link_rmse_mm"]})
-        log_epoch(row, val, log_path, fields, writer, progress)
+        if distributed.is_main:
+            log_epoch(row, val, log_path, fields, writer, progress)
         improved = val["objective_mm"] < run.best_rmse
         if improved:
             run.best_rmse, run.best_epoch = val["objective_mm"], run.epoch
-            training_record = _training_record(config, run, device, opt, network)
+        if improved and distributed.is_main:
+            training_record = _training_record(config, run, device, opt, network, distributed)
             save_checkpoint(Checkpoint(
                 network=network, model_id=model_id, model_version=config.model_version,
                 robot=RobotInfo.from_description(robot), dataset=dataset_record, domain=domain,
                 training={**training_record, "validation": val},
             ), out / "best.safetensors")
-        save_state(state_path, training_state(config, network, opt, run, dataset))
+        if distributed.is_main:
+            save_state(state_path, training_state(config, network, opt, run, dataset))
         if on_epoch is not None:
             on_epoch(row)
     if writer is not None:
@@ -117,11 +138,13 @@ def fit(
         "wall_seconds_this_run": time.perf_counter() - started,
         "hardware": describe_hardware(device),
         "gradients": opt.gradients,
+        "processes": distributed.world_size,
         "parameters": count_parameters(network),
         "config": config.to_dict(),
         "dataset": dataset_record,
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    if distributed.is_main:
+        (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
@@ -185,9 +208,11 @@ def _stop_reason(config: TrainConfig, run: Progress, seconds_before_this_run: fl
 
 def _train_epoch(train_forward: Callable, data: TrainingData, pool: torch.Tensor, epoch_samples: int,
                  steps_per_epoch: int, config: TrainConfig, step_link_weights: torch.Tensor | None,
-                 opt: Optimisation, epoch: int, progress: bool) -> tuple[float, int]:
+                 opt: Optimisation, epoch: int, progress: bool, distributed: Distributed
+                 ) -> tuple[float, int]:
     """One epoch of steps over a fresh draw of the pool; returns (the sum over samples of each
-    step's mean squared error, samples seen)."""
+    step's mean squared error, samples seen). Under torchrun each rank steps on its slice of
+    each global batch, with the global batch's RMSE gradient (all ranks the same)."""
     from tqdm import tqdm
 
     order = pool[torch.randperm(len(pool), generator=opt.generator)[:epoch_samples]]
@@ -195,7 +220,8 @@ def _train_epoch(train_forward: Callable, data: TrainingData, pool: torch.Tensor
     bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
                disable=not progress, leave=False, unit="step")
     for step in bar:
-        q, p, d = data.batch(order[step * config.batch_size:(step + 1) * config.batch_size])
+        batch_index = order[step * config.batch_size:(step + 1) * config.batch_size]  # (B,) global
+        q, p, d = data.batch(distributed.share(batch_index))  # this rank's (B / world,) of it
         weights = loss_weights(d, config.close_weight, step_link_weights)  # (B, L) or None
         if opt.native_loss is not None:
             mse = opt.native_loss(q, p, d, weights) ** 2  # sets the gradients of the RMSE
@@ -205,12 +231,18 @@ def _train_epoch(train_forward: Callable, data: TrainingData, pool: torch.Tensor
             loss = torch.sqrt(mse)  # RMSE, the paper's loss (weighted by --close/link-weights)
             opt.optimizer.zero_grad(set_to_none=True)
             loss.backward()
+        if distributed.active:  # the global batch's RMSE gradient, on every rank
+            rmse = float(torch.sqrt(mse.detach()))
+            weight_sum = d.numel() if weights is None else float(weights.sum(dtype=torch.float64))
+            gradients = [param.grad for param in opt.parameters]
+            sse, weight_sum = distributed.reduce_rmse_gradients(gradients, rmse, weight_sum)
+            mse = torch.tensor(sse / weight_sum)
         if config.clip_grad_norm:
             torch.nn.utils.clip_grad_norm_(opt.parameters, config.clip_grad_norm, foreach=True)
         opt.optimizer.step()
         opt.scheduler.step()
-        sq_sum += float(mse.detach()) * len(q)
-        n_seen += len(q)
+        sq_sum += float(mse.detach()) * len(batch_index)
+        n_seen += len(batch_index)
         if step % 50 == 0:
             bar.set_postfix(train_mm=f"{1e3 * math.sqrt(sq_sum / n_seen):.2f}")
     return sq_sum, n_seen
@@ -233,7 +265,7 @@ def _epoch_row(epoch: int, opt: Optimisation, sq_sum: float, n_seen: int, second
 
 
 def _training_record(config: TrainConfig, run: Progress, device: torch.device, opt: Optimisation,
-                     network: DistanceNetwork) -> dict:
+                     network: DistanceNetwork, distributed: Distributed) -> dict:
     """The checkpoint's training record (its validation figures are added beside it)."""
     return {
         "config": config.to_dict(),
@@ -243,6 +275,7 @@ def _training_record(config: TrainConfig, run: Progress, device: torch.device, o
         "train_seconds": run.train_seconds,
         "hardware": describe_hardware(device),
         "gradients": opt.gradients,
+        "processes": distributed.world_size,
         "device": str(device),
         "torch": torch.__version__,
         "parameters": count_parameters(network),

@@ -10,6 +10,7 @@ import torch
 from rndf.networks import DistanceNetwork
 from rndf_training.thresholds import CLOSE_M
 from rndf_training.train.data import TrainingData
+from rndf_training.train.distributed import SINGLE_PROCESS, Distributed
 
 __all__ = ["evaluate_rmse", "link_weight_tensor", "loss_weights"]
 
@@ -45,10 +46,14 @@ def link_weight_tensor(link_weights: tuple[float, ...], n_links: int) -> torch.T
 @torch.no_grad()
 def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Tensor,
                   batch_size: int = 16384, close_weight: float = 1.0,
-                  link_weights: torch.Tensor | None = None) -> dict:
+                  link_weights: torch.Tensor | None = None,
+                  distributed: Distributed = SINGLE_PROCESS) -> dict:
     """RMSE (mm) over all links, close (|d| <= 100 mm) and far points, and per link; and the
     training objective, the RMSE weighted by close_weight on the close outputs and by
-    link_weights (L,) on each link's."""
+    link_weights (L,) on each link's. Under torchrun each rank evaluates its share of ``index``
+    and the sums are added over ranks, so every rank gets the same figures."""
+    n = len(index)
+    index = distributed.share(index)
     was_training = network.training
     network.eval()
     L = data.sdf.shape[1]
@@ -62,7 +67,8 @@ def evaluate_rmse(network: DistanceNetwork, data: TrainingData, index: torch.Ten
         sq_close += (err * close).sum(0)
         n_close += close.sum(0)
     network.train(was_training)
-    n = len(index)
+    if distributed.active:  # (3, L): every rank's sums added
+        sq_sum, sq_close, n_close = distributed.all_reduce_sum(torch.stack([sq_sum, sq_close, n_close]))
     n_far = n - n_close
     per_link = torch.sqrt(sq_sum / n) * 1e3
     close_sq, far_sq = sq_close.sum(), (sq_sum - sq_close).sum()

@@ -16,7 +16,7 @@ from rndf_training.dataset import Dataset
 from rndf_training.train.config import TrainConfig
 from rndf_training.train.optimisation import Optimisation
 
-__all__ = ["RESUMABLE_CHANGES", "Progress", "restore_state", "save_state", "training_state"]
+__all__ = ["RESUMABLE_CHANGES", "Progress", "read_state", "restore_state", "save_state", "training_state"]
 
 logger = logging.getLogger(__name__)
 
@@ -37,10 +37,13 @@ class Progress:
 
 
 def restore_state(state_path: Path, device: torch.device, config: TrainConfig, dataset: Dataset,
-                  data_dir: str | os.PathLike, network: DistanceNetwork, opt: Optimisation) -> Progress:
+                  data_dir: str | os.PathLike, network: DistanceNetwork, opt: Optimisation,
+                  state: dict | None = None) -> Progress:
     """Load ``state.pt`` into the network, optimiser, schedule and RNGs; refuses other settings
-    than those a resume may change, and another dataset. Returns where the run stood."""
-    state = torch.load(state_path, map_location=device, weights_only=False)
+    than those a resume may change, and another dataset. Returns where the run stood.
+    ``state``: state.pt's contents read already (under torchrun, rank 0's, sent to every rank)."""
+    if state is None:
+        state = read_state(state_path, device)
     saved = {**TrainConfig().to_dict(), **state["config"]}  # settings newer than the run: defaults
     changed = sorted(k for k, v in config.to_dict().items() if saved[k] != v)
     if set(changed) - RESUMABLE_CHANGES:
@@ -69,6 +72,11 @@ def restore_state(state_path: Path, device: torch.device, config: TrainConfig, d
                     list(saved["link_weights"]) or "all 1", list(config.link_weights) or "all 1")
         run.best_rmse, run.best_epoch = math.inf, -1
     return run
+
+
+def read_state(state_path: Path, device: torch.device | str) -> dict:
+    """state.pt's contents, its tensors on ``device``."""
+    return torch.load(state_path, map_location=device, weights_only=False)
 
 
 def training_state(config: TrainConfig, network: DistanceNetwork, opt: Optimisation, run: Progress,
