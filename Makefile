@@ -4,7 +4,7 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: setup run test lint typecheck proto buf data check-gt quickstart-data
+.PHONY: setup run test lint typecheck proto buf data check-gt quickstart-data wheel
 
 setup:
 	scripts/setup.sh
@@ -23,6 +23,15 @@ test: setup
 
 lint:
 	$(VENV)/bin/ruff check .
+
+# The distribution as a wheel in dist/, for machines without a clone (README.md, "Installing"):
+# pip install dist/rndf-*.whl (the client), 'dist/rndf-...whl[server]' and so on for the extras.
+# Needs only a Python with pip (setuptools comes by pip's build isolation); build/ is emptied
+# first so that no module deleted since the last build stays in the wheel.
+WHEEL_PYTHON ?= $(if $(wildcard $(PY)),$(PY),python3)
+wheel:
+	rm -rf build/lib build/bdist.*
+	$(WHEEL_PYTHON) -m pip wheel --no-deps -w dist .
 
 # mypy --strict on the client SDK and the model core (settings in pyproject.toml)
 typecheck:

@@ -22,10 +22,22 @@ if [ ! -x "$VENV/bin/python" ]; then
 fi
 PIP=("$VENV/bin/python" -m pip --disable-pip-version-check)
 
-if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
+torch_version() { "$VENV/bin/python" -c "import torch; print('torch', torch.__version__)" 2>/dev/null || true; }
+TORCH_VERSION=$(torch_version)
+if [ -z "$TORCH_VERSION" ]; then
   echo "setup: installing $TORCH_SPEC"
   "${PIP[@]}" install -q "$TORCH_SPEC"
+  TORCH_VERSION=$(torch_version)
 fi
-echo "setup: installing rndf[$EXTRAS]"
-"${PIP[@]}" install -q -e ".[$EXTRAS]"
-echo "setup: done ($("$VENV/bin/python" -c 'import torch; print("torch", torch.__version__)'))"
+# The editable install is redone only when pyproject.toml (its dependencies, extras and
+# console scripts) changed since the last one for these extras: the stamp records it.
+STAMP="$VENV/.rndf-installed-$EXTRAS"
+if [ -f "$STAMP" ] && [ "$STAMP" -nt pyproject.toml ] && "$VENV/bin/python" -c "import rndf" >/dev/null 2>&1; then
+  echo "setup: rndf[$EXTRAS] is installed and current (pyproject.toml older than $STAMP)"
+else
+  echo "setup: installing rndf[$EXTRAS]"
+  rm -f "$STAMP"
+  "${PIP[@]}" install -q -e ".[$EXTRAS]"
+  touch "$STAMP"
+fi
+echo "setup: done ($TORCH_VERSION)"
