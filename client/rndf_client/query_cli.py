@@ -269,14 +269,14 @@ def _models_text(models: ModelList, verbose: bool) -> str:
     evaluated = [m for m in models if m.accuracy is not None]
     if evaluated:
         text += (
-            "\nRMSE of the signed distance against exact ground truth on each model's evaluation set: "
-            "rmse_all over every (q, point, link) sample; rmse_close / rmse_far the mean over links "
-            "of each link's RMSE where |d| <= 100 mm / > 100 mm (as rndf-train eval reports them)"
+            "\nrmse: the signed distance's error against exact ground truth on each model's evaluation"
+            "\n  set; all: over every (q, point, link) sample; close / far: the mean over links of each"
+            "\n  link's RMSE where |d| <= 100 mm / > 100 mm (the figures rndf-train eval reports)"
         )
         for m in evaluated:
             a = m.accuracy
             assert a is not None
-            text += f"\n  {m.id}: {a.num_samples:,} samples of set {a.dataset[:12] or '-'}"
+            text += f"\n  {m.id}: {a.num_samples:,} (q, point) samples of set {a.dataset[:12] or '-'}"
     if verbose:
         for m in models:
             joints = [[j.name, j.type, _limit(j.lower), _limit(j.upper)] for j in m.joints]

@@ -175,8 +175,8 @@ def test_models_table_names_each_rmse(query):
     assert header.split()[6:10] == ["rmse_all_mm", "rmse_close_mm", "rmse_far_mm", "device"]
     assert row_m.split()[7:10] == ["1.20", "1.10", "1.00"]
     assert row_n.split()[6:9] == ["-", "-", "-"]
-    assert "over every (q, point, link) sample" in text and "|d| <= 100 mm" in text
-    assert "200,000 samples of set a9b6c97ceab8" in text
+    assert "all: over every (q, point, link) sample" in text and "where |d| <= 100 mm / > 100 mm" in text
+    assert "  m: 200,000 (q, point) samples of set a9b6c97ceab8" in text and "  n:" not in text
 
 
 def test_server_errors_exit_1_with_the_status(query, service):
