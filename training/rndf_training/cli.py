@@ -1,6 +1,8 @@
 """``rndf-train``: datasets, training and evaluation from the command line.
 
     rndf-train data  --robot iiwa --configs 50000 --seed 0 --out data/iiwa-train
+    rndf-train data  --robot iiwa --configs 50000 --seed 0 --shards 0:50 --out part-a
+    rndf-train merge-data data/iiwa-train part-a part-b
     rndf-train stats data/iiwa-train
     rndf-train check-gt --robot iiwa
     rndf-train eval --model runs/iiwa-rndf-k64/best.safetensors --data data/iiwa-test
@@ -49,6 +51,17 @@ def _add_robot_arguments(parser: argparse.ArgumentParser) -> None:
                         help="URDF geometry to use (default: the preset's, else collision)")
 
 
+def _shard_range(text: str) -> tuple[int, int]:
+    """An argparse type for --shards: "START:STOP" -> (START, STOP)."""
+    start, sep, stop = text.partition(":")
+    try:
+        if sep:
+            return int(start), int(stop)
+    except ValueError:
+        pass
+    raise argparse.ArgumentTypeError(f"takes START:STOP (shard indices, STOP excluded), got {text!r}")
+
+
 def _cmd_data(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -78,14 +91,31 @@ def _cmd_data(args: argparse.Namespace) -> int:
             shard_size=args.shard_size,
             workers=args.workers,
             progress=bar.update,
+            shards=args.shards,
         )
-    m, stats = result.manifest, result.manifest["statistics"]
+    m = result.manifest
+    if "shard_range" in m:
+        start, stop = m["shard_range"]
+        print(f"shards {start}:{stop} of dataset {args.out}: {m['n_samples']} samples; "
+              f"{result.generated_shards} generated, {result.reused_shards} reused; {result.seconds:.1f} s")
+        print("join every range with: rndf-train merge-data OUT PART...")
+        return 0
+    stats = m["statistics"]
     print(f"dataset {args.out}: {m['n_configs']} configurations x {m['points_per_config']} points "
           f"= {m['n_samples']} samples, {len(m['robot']['link_names'])} links each")
     print(f"shards: {result.generated_shards} generated, {result.reused_shards} reused; "
           f"{result.seconds:.1f} s, {result.samples_per_second:,.0f} labelled samples/s")
     print(f"inside {stats['inside_fraction']:.3f}, within 30 mm {stats['within_30mm_fraction']:.3f}, "
           f"within 100 mm {stats['within_100mm_fraction']:.3f}")
+    return 0
+
+
+def _cmd_merge_data(args: argparse.Namespace) -> int:
+    from rndf_training.dataset_merge import merge_datasets
+
+    m = merge_datasets(args.out, args.parts)
+    print(f"dataset {args.out}: {len(m['shards'])} shards of {len(args.parts)} parts, "
+          f"{m['n_configs']} configurations, {m['n_samples']} samples")
     return 0
 
 
@@ -220,8 +250,16 @@ def build_parser() -> argparse.ArgumentParser:
                       help="box for far points (m; default: the robot's reach + near margin)")
     data.add_argument("--shard-size", type=int, default=500, help="configurations per shard")
     data.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    data.add_argument("--shards", type=_shard_range, default=None, metavar="START:STOP",
+                      help="generate only shards START..STOP-1 of this dataset (one machine's part; "
+                           "join the parts with merge-data)")
     data.add_argument("--quiet", action="store_true", help="no progress bar")
     data.set_defaults(run=_cmd_data)
+
+    merge = sub.add_parser("merge-data", help="join dataset parts made with --shards into one dataset")
+    merge.add_argument("out", help="the merged dataset's directory (new or empty)")
+    merge.add_argument("parts", nargs="+", help="the parts' directories")
+    merge.set_defaults(run=_cmd_merge_data)
 
     stats = sub.add_parser("stats", help="print a dataset's sampling statistics")
     stats.add_argument("data", help="dataset directory")

@@ -15,6 +15,12 @@ drawn from ``SeedSequence([seed, i])``, so a dataset is the same whatever the
 number of workers or the order shards finish in, and an interrupted run resumes
 by generating only the shards that are missing or fail their checksums. Labels are
 computed from the float32-rounded inputs, so stored inputs and labels agree exactly.
+
+``shards=(start, stop)`` generates only shards ``[start, stop)`` of the dataset (several
+processes or machines each a range, into their own directories); such a directory's manifest
+says which range it holds (``shard_range``) and is not a dataset until
+:func:`rndf_training.dataset_merge.merge_datasets` joins every range into one, identical to
+the dataset generated in one go.
 """
 
 from __future__ import annotations
@@ -49,6 +55,12 @@ __all__ = [
     "RobotSpec",
     "dataset_statistics",
     "generate_dataset",
+    "generation_lock",
+    "n_shards",
+    "settings_keys",
+    "shard_dir",
+    "shard_is_valid",
+    "write_json",
 ]
 
 logger = logging.getLogger(__name__)
@@ -84,7 +96,7 @@ def _sha256(path: Path) -> str:
 
 
 @contextlib.contextmanager
-def _generation_lock(out: Path) -> Iterator[None]:
+def generation_lock(out: Path) -> Iterator[None]:
     """Hold ``out``'s generation lock (an flock on out/.lock, freed with the process):
     a second ``rndf-train data`` on the same directory waits for the first, then finds its
     shards done, instead of marking the manifest incomplete under the first's readers."""
@@ -101,7 +113,11 @@ def _generation_lock(out: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def _write_json(path: Path, obj: dict) -> None:
+_generation_lock = generation_lock  # its earlier, private name
+
+
+def write_json(path: Path, obj: dict) -> None:
+    """``obj`` as indented JSON into ``path``, whole or not at all (a temporary file, then a rename)."""
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
     os.replace(tmp, path)
@@ -121,6 +137,11 @@ def _init_worker(spec: RobotSpec, sampler_config: dict, workspace: list, threads
     field = RobotDistanceField(robot)
     config = SamplerConfig.from_dict({**sampler_config, "workspace": tuple(workspace)})
     _WORKER.update(robot=robot, field=field, sampler=Sampler(robot, config, field.links))
+
+
+def n_shards(n_configs: int, shard_size: int) -> int:
+    """How many shards a dataset of n_configs configurations has."""
+    return (n_configs + shard_size - 1) // shard_size
 
 
 def _generate_shard(seed: int, index: int, start: int, stop: int, shard_dir: str) -> dict:
@@ -152,13 +173,13 @@ def _generate_shard(seed: int, index: int, start: int, stop: int, shard_dir: str
         "samples": int(sdf.shape[0] * sdf.shape[1]),
         "files": files,
     }
-    _write_json(tmp / "shard.json", record)
+    write_json(tmp / "shard.json", record)
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     return record
 
 
-def _shard_is_valid(shard_dir: Path, start: int, stop: int, verify_checksums: bool) -> dict | None:
+def shard_is_valid(shard_dir: Path, start: int, stop: int, verify_checksums: bool) -> dict | None:
     try:
         record = json.loads((shard_dir / "shard.json").read_text())
     except (OSError, ValueError):
@@ -214,6 +235,12 @@ def _settings(spec: RobotSpec, robot: RobotDescription, config: SamplerConfig, w
     }
 
 
+def settings_keys() -> tuple[str, ...]:
+    """The manifest's entries that define a dataset (what every shard range of it must share)."""
+    return ("format", "format_version", "robot", "sampler", "workspace", "seed", "n_configs",
+            "shard_size", "points_per_config", "units", "sign")
+
+
 def generate_dataset(
     spec: RobotSpec,
     out: str | os.PathLike,
@@ -225,26 +252,37 @@ def generate_dataset(
     workers: int | None = None,
     verify_checksums: bool = True,
     progress: Callable[[int], None] | None = None,
+    shards: tuple[int, int] | None = None,
 ) -> GenerationResult:
     """Generate (or resume) a dataset of ``n_configs`` configurations in ``out``.
 
     progress: called with the number of configurations finished after each shard.
+    shards: (start, stop) generates only those shards (a part, to merge; see the module's
+    docstring); None or the whole range, the dataset.
     Raises DatasetError when ``out`` holds a dataset made with other settings.
     """
     if n_configs < 1:
         raise ValueError(f"n_configs must be >= 1, got {n_configs}")
     if shard_size < 1:
         raise ValueError(f"shard_size must be >= 1, got {shard_size}")
+    total = n_shards(n_configs, shard_size)
+    if shards is not None:
+        start, stop = shards
+        if not 0 <= start < stop <= total:
+            raise ValueError(f"shards {start}:{stop} is not a range within the dataset's {total} shards "
+                             f"(0:{total}; {n_configs} configurations, {shard_size} per shard)")
+        if (start, stop) == (0, total):
+            shards = None  # every shard: the dataset itself
     config = sampler_config or SamplerConfig()
     robot = spec.load()
     sampler = Sampler(robot, config)
     settings = _settings(spec, robot, config, sampler.workspace, n_configs, seed, shard_size)
 
     out = Path(out)
-    with _generation_lock(out):
+    with generation_lock(out):
         return _generate_locked(spec, out, settings, config, n_configs=n_configs, seed=seed,
                                 shard_size=shard_size, workers=workers, verify_checksums=verify_checksums,
-                                progress=progress)
+                                progress=progress, shards=shards)
 
 
 def _generate_locked(
@@ -259,6 +297,7 @@ def _generate_locked(
     workers: int | None,
     verify_checksums: bool,
     progress: Callable[[int], None] | None,
+    shards: tuple[int, int] | None,
 ) -> GenerationResult:
     """generate_dataset's work, under the directory's lock."""
     manifest_path = out / "manifest.json"
@@ -274,14 +313,20 @@ def _generate_locked(
                 f"{out} holds a dataset made with other settings ({', '.join(differing)}); "
                 "choose another --out or delete it"
             )
+        held = previous.get("shard_range")
+        if held != (None if shards is None else list(shards)):
+            what = "the whole dataset" if held is None else f"shards {held[0]}:{held[1]}"
+            raise DatasetError(f"{out} holds {what} of this dataset, not "
+                               + ("all of it" if shards is None else f"shards {shards[0]}:{shards[1]}")
+                               + "; choose another --out")
     (out / "shards").mkdir(exist_ok=True)
 
-    bounds = [(i, i * shard_size, min((i + 1) * shard_size, n_configs))
-              for i in range((n_configs + shard_size - 1) // shard_size)]
+    first, last = (0, n_shards(n_configs, shard_size)) if shards is None else shards
+    bounds = [(i, i * shard_size, min((i + 1) * shard_size, n_configs)) for i in range(first, last)]
     records: dict[int, dict] = {}
     pending = []
     for index, start, stop in bounds:
-        record = _shard_is_valid(_shard_dir(out, index), start, stop, verify_checksums)
+        record = shard_is_valid(shard_dir(out, index), start, stop, verify_checksums)
         if record is None:
             pending.append((index, start, stop))
         else:
@@ -290,10 +335,13 @@ def _generate_locked(
                 progress(stop - start)
     reused = len(records)
     logger.info("%s: %d shards to generate, %d reused", out, len(pending), reused)
-    shards = [records.get(i) for i, _, _ in bounds]
-    if not pending and previous is not None and previous.get("complete") and previous.get("shards") == shards:
+    found = [records.get(i) for i, _, _ in bounds]
+    part = {} if shards is None else {"shard_range": list(shards)}  # a part's manifest says which
+    finished = (previous is not None and (bool(previous.get("complete")) or bool(part))
+                and previous.get("shards") == found)
+    if not pending and finished:
         return GenerationResult(previous, 0, reused, 0.0)  # complete already: the manifest stays as it is
-    _write_json(manifest_path, {**settings, "complete": False})
+    write_json(manifest_path, {**settings, "complete": False, **part})
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(pending) or 1))
     initargs = (spec, config.to_dict(), settings["workspace"], 1)
@@ -302,14 +350,14 @@ def _generate_locked(
         if workers == 1:
             _init_worker(*initargs)
             for index, start, stop in pending:
-                records[index] = _generate_shard(seed, index, start, stop, str(_shard_dir(out, index)))
+                records[index] = _generate_shard(seed, index, start, stop, str(shard_dir(out, index)))
                 if progress:
                     progress(stop - start)
         else:
             with ProcessPoolExecutor(workers, mp_context=get_context("spawn"),
                                      initializer=_init_worker, initargs=initargs) as pool:
                 futures = {
-                    pool.submit(_generate_shard, seed, i, a, b, str(_shard_dir(out, i))): (i, a, b)
+                    pool.submit(_generate_shard, seed, i, a, b, str(shard_dir(out, i))): (i, a, b)
                     for i, a, b in pending
                 }
                 for future in as_completed(futures):
@@ -319,6 +367,12 @@ def _generate_locked(
                         progress(stop - start)
     seconds = time.perf_counter() - started
 
+    if shards is not None:  # a part: its shards' records, no statistics (the merged dataset's)
+        n_samples = int(sum(r["samples"] for r in records.values()))
+        manifest = {**settings, "complete": False, **part, "n_samples": n_samples,
+                    "shards": [records[i] for i, _, _ in bounds]}
+        write_json(manifest_path, manifest)
+        return GenerationResult(manifest, len(pending), reused, seconds)
     manifest = {
         **settings,
         "complete": True,
@@ -326,11 +380,12 @@ def _generate_locked(
         "shards": [records[i] for i, _, _ in bounds],
     }
     manifest["statistics"] = dataset_statistics(Dataset(out, manifest))
-    _write_json(manifest_path, manifest)
+    write_json(manifest_path, manifest)
     return GenerationResult(manifest, len(pending), reused, seconds)
 
 
-def _shard_dir(out: Path, index: int) -> Path:
+def shard_dir(out: Path, index: int) -> Path:
+    """Shard ``index``'s directory in the dataset directory ``out``."""
     return out / "shards" / f"shard-{index:05d}"
 
 
@@ -355,6 +410,11 @@ class Dataset:
                 f"{self.root}: dataset format version {manifest.get('format_version')} "
                 f"is not supported (this rndf reads version {DATASET_FORMAT_VERSION})"
             )
+        if manifest.get("shard_range") is not None:
+            start, stop = manifest["shard_range"]
+            raise DatasetError(f"{self.root} holds shards {start}:{stop} of a dataset of "
+                               f"{n_shards(manifest['n_configs'], manifest['shard_size'])} (rndf-train data "
+                               "--shards), not a dataset: join every range with rndf-train merge-data")
         if not manifest.get("complete"):
             raise DatasetError(f"{self.root}: generation did not finish; run the same "
                                "`rndf-train data` command again to resume it")
@@ -382,7 +442,7 @@ class Dataset:
     def shards(self) -> Iterator[dict[str, np.ndarray]]:
         """Yield each shard's arrays (memory-mapped, read-only)."""
         for record in self.manifest["shards"]:
-            shard = _shard_dir(self.root, record["index"])
+            shard = shard_dir(self.root, record["index"])
             arrays = {}
             for name in ARRAYS:
                 path = shard / f"{name}.npy"
