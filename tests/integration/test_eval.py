@@ -105,6 +105,22 @@ def test_cli_end_to_end(tiny_data, model, capsys):
     assert set(report["files"]) == {"report_md", "report_json", "error_per_link_png", "isosurface_png"}
     md = (out_dir / "report.md").read_text()
     assert md.startswith("# Evaluation of test-rndf 0.0.1") and "## Jacobian" in md
+    assert "target" not in md.lower() and "met" not in md.split()  # no verdict unless --targets
+
+
+def test_cli_targets_judges_only_when_asked_and_only_a_model_in_range(tiny_data, model, tmp_path, capsys):
+    out = tmp_path / "ev"
+    assert main(["eval", "--model", str(model), "--data", str(tiny_data), "--out", str(out),
+                 "--iso-configs", "0", "--jacobian-samples", "0", "--targets", *FAST]) == 0
+    printed = capsys.readouterr().out
+    md = (out / "report.md").read_text()
+    report = json.loads((out / "report.json").read_text())
+    close = report["distance"]["mean_of_links"]["rmse_close_mm"]
+    assert close > 10  # an untrained network: far off
+    for text in (printed, md):
+        assert "## This project's targets (--targets)" in text
+        assert f"not judged: the close RMSE (mean of links) is {close:.2f} mm, above 10 mm" in text
+        assert " met" not in text
 
 
 def test_cli_json_without_robot_checks(tiny_data, model, tmp_path, capsys):

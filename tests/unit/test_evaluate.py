@@ -237,3 +237,41 @@ def test_report_markdown_handles_missing_sections():
     assert "### RMSE by true distance" in text and "| a | n/a | 2.00 |" in text
     del results["distance"]["by_band"]  # a report written before the band table
     assert "RMSE by true distance" not in report_markdown(results)
+
+
+def _report_results(pred):
+    return {
+        "model": {"model_id": "m", "model_version": "1", "path": "m.safetensors", "parameters": 10,
+                  "robot": "r", "urdf_sha256": "0" * 64, "network": {"arch": "rndf", "k": 64}},
+        "dataset": {"path": "d", "manifest_sha256": "1" * 64, "seed": 1, "n_configs": 1,
+                    "points_per_config": 5, "n_samples": 5, "held_out": True},
+        "device": "cpu", "hardware": "x", "dtype": "float32", "settings": {"chunk_size": 4},
+        "timing": {"inference_seconds": 0.0, "samples_per_s": None, "total_seconds": 0.1},
+        "distance": distance_metrics(pred, TRUE, ["a", "b"]),
+        "jacobian": None, "isosurface": [], "paper_table_i": None,
+    }
+
+
+def test_the_ratio_is_shown_without_a_verdict_and_judged_only_with_targets():
+    even = _report_results(TRUE + np.array([0.001, 0.0012]))  # every error 1 / 1.2 mm: ratio 1.2
+    text = report_markdown(even)
+    assert "Worst / first link close RMSE: b / a = 1.20" in text
+    assert "target" not in text.lower() and "met" not in text.split()
+    judged = report_markdown(even, targets=True)
+    assert judged.startswith(text.rstrip("\n"))
+    assert "## This project's targets (--targets)" in judged
+    assert "- worst / first link close RMSE <= 1.5 (uniform accuracy over the links): 1.20: met" in judged
+    uneven = report_markdown(_report_results(TRUE + np.array([0.001, 0.002])), targets=True)
+    assert "= 2.00" in uneven and "2.00: NOT met" in uneven
+
+
+def test_a_model_far_off_gets_no_ratio_and_no_verdict():
+    off = _report_results(TRUE + 0.2)  # a 1-epoch model, 200 mm off on every link: ratio 1.00
+    assert off["distance"]["close_rmse_ratio"]["value"] == pytest.approx(1.0)
+    text = report_markdown(off)
+    assert ("Worst / first link close RMSE: not shown: the close RMSE (mean of links) is 200.00 mm, "
+            "above 10 mm, where a ratio of the links' errors says nothing") in text
+    assert "1.00" not in text and "met" not in text.split()
+    judged = report_markdown(off, targets=True)
+    assert "1.5 (uniform accuracy over the links): not judged: the close RMSE" in judged
+    assert " met" not in judged

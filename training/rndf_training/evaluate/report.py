@@ -15,7 +15,14 @@ import numpy as np
 from rndf_training.evaluate.evaluation import Evaluation
 from rndf_training.evaluate.stats import json_float
 
-__all__ = ["checkpoint_record", "default_out_dir", "report_markdown", "write_outputs"]
+__all__ = ["RATIO_SHOWN_UP_TO_MM", "checkpoint_record", "default_out_dir", "report_markdown", "write_outputs"]
+
+# The worst / first link ratio of close RMSEs is shown only while the close RMSE (mean of links)
+# is at most this: about the paper's least accurate baseline (N-JSDF, 8.4 mm close, Table I).
+# Beyond it the model is not yet a distance function to within a centimetre, and a ratio of its
+# links' errors (a 1-epoch model 200 mm off on every link scores about 1) says nothing of how
+# evenly accurate it is.
+RATIO_SHOWN_UP_TO_MM = 10.0
 
 
 def _fmt(x: Any, digits: int = 2) -> str:
@@ -24,11 +31,12 @@ def _fmt(x: Any, digits: int = 2) -> str:
     return f"{x:.{digits}f}"
 
 
-def report_markdown(results: dict[str, Any]) -> str:
+def report_markdown(results: dict[str, Any], targets: bool = False) -> str:
     """The report as markdown: header lines, the Table I style distance table, the
-    min-over-links line, the Jacobian table and the isosurface table."""
+    min-over-links line, the Jacobian table and the isosurface table; with ``targets``, the
+    model judged against this project's targets (``rndf-train eval --targets``) too."""
     lines = (_header_lines(results) + _distance_lines(results) + _jacobian_lines(results)
-             + _isosurface_lines(results))
+             + _isosurface_lines(results) + (_target_lines(results) if targets else []))
     return "\n".join(lines) + "\n"
 
 
@@ -92,13 +100,7 @@ def _distance_lines(results: dict[str, Any]) -> list[str]:
         "over every (sample, link) pair; *min over links*: the robot's distance min_l d_l "
         "(accuracy per sample). Missed collisions: truly collided, predicted free / truly collided.",
     ]
-    ratio = dist["close_rmse_ratio"]
-    if ratio["value"] is not None:
-        verdict = "met" if ratio["met"] else "NOT met"
-        lines.append(f"\nWorst / first link close RMSE: {ratio['worst_link']} / {ratio['first_link']} = "
-                     f"{ratio['value']:.2f} (target <= {ratio['target']:g}: {verdict})")
-    else:
-        lines.append("\nWorst / first link close RMSE: n/a (no close points on the first link)")
+    lines.append("\n" + _ratio_line(dist))
     bands = dist.get("by_band")
     if bands:
         lines += ["", "### RMSE by true distance (mm)", "",
@@ -115,6 +117,41 @@ def _distance_lines(results: dict[str, Any]) -> list[str]:
                      f"{paper['link_1_close_mm']}, link 8 close {paper['link_8_close_mm']}, accuracy "
                      f"{paper['accuracy']}, {paper['parameters']:,} parameters.")
     return lines
+
+
+def _ratio_shown(dist: dict[str, Any]) -> tuple[bool, str]:
+    """Whether the worst / first link ratio means something here, and if not, why."""
+    ratio, close = dist["close_rmse_ratio"], dist["mean_of_links"]["rmse_close_mm"]
+    if ratio["value"] is None:
+        return False, "n/a (no close points on the first link)"
+    if close is None or close > RATIO_SHOWN_UP_TO_MM:
+        return False, (f"not shown: the close RMSE (mean of links) is {_fmt(close)} mm, above "
+                       f"{RATIO_SHOWN_UP_TO_MM:g} mm, where a ratio of the links' errors says nothing")
+    return True, ""
+
+
+def _ratio_line(dist: dict[str, Any]) -> str:
+    """The worst / first link close RMSE, where it means something; no verdict."""
+    shown, why = _ratio_shown(dist)
+    if not shown:
+        return f"Worst / first link close RMSE: {why}"
+    ratio = dist["close_rmse_ratio"]
+    return (f"Worst / first link close RMSE: {ratio['worst_link']} / {ratio['first_link']} = "
+            f"{ratio['value']:.2f}")
+
+
+def _target_lines(results: dict[str, Any]) -> list[str]:
+    """This project's targets and the model against them (asked for with --targets)."""
+    dist = results["distance"]
+    ratio = dist["close_rmse_ratio"]
+    shown, why = _ratio_shown(dist)
+    if shown:
+        verdict = f"{ratio['value']:.2f}: " + ("met" if ratio["value"] <= ratio["target"] else "NOT met")
+    else:
+        verdict = "not judged: " + why.removeprefix("not shown: ")
+    return ["", "## This project's targets (--targets)", "",
+            f"- worst / first link close RMSE <= {ratio['target']:g} (uniform accuracy over the links): "
+            + verdict]
 
 
 def _jacobian_lines(results: dict[str, Any]) -> list[str]:
@@ -210,9 +247,10 @@ def default_out_dir(model: str | os.PathLike) -> Path:
     return model.with_name(f"{model.stem}-eval")
 
 
-def write_outputs(evaluation: Evaluation, out: str | os.PathLike) -> dict[str, str]:
-    """Write report.md, report.json, error_per_link.png and (with panels) isosurface.png
-    into ``out``; returns {name: path}. report.json records the paths too."""
+def write_outputs(evaluation: Evaluation, out: str | os.PathLike, targets: bool = False) -> dict[str, str]:
+    """Write report.md (with ``targets``, judged against this project's targets),
+    report.json, error_per_link.png and (with panels) isosurface.png into ``out``; returns
+    {name: path}. report.json records the paths too."""
     from rndf_training import plots
 
     out = Path(out)
@@ -230,7 +268,7 @@ def write_outputs(evaluation: Evaluation, out: str | os.PathLike) -> dict[str, s
                                title=results["model"]["model_id"])
     results["timing"]["plot_seconds"] = time.perf_counter() - t0
     results["files"] = {k: str(v) for k, v in paths.items()}
-    paths["report_md"].write_text(report_markdown(results))
+    paths["report_md"].write_text(report_markdown(results, targets=targets))
     tmp = paths["report_json"].with_name("report.json.tmp")
     tmp.write_text(json.dumps(_json_safe(results), indent=2, allow_nan=False) + "\n")
     os.replace(tmp, paths["report_json"])
