@@ -36,7 +36,7 @@ def test_fit_resume_and_checkpoint(tiny_data, tmp_path, capsys):
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3, 4]
     assert float(rows[-1]["val_rmse_mm"]) < float(rows[0]["val_rmse_mm"])  # it learns
     ckpt = load_checkpoint(run / "best.safetensors", expect_robot="iiwa")
-    assert ckpt.model_id == "iiwa-rndf-k64"
+    assert ckpt.model_id == "iiwa-rndf-k64-run"  # from the run directory: not the bundled model's id
     assert ckpt.training["config"]["arch"] == "rndf" and ckpt.training["parameters"] == 95098
     assert ckpt.dataset["n_samples"] == 40 * 32
     from rndf_training.dataset import Dataset

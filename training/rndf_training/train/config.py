@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import re
 from dataclasses import dataclass
+from pathlib import Path
 
 from rndf.networks import NetworkConfig
 
-__all__ = ["TrainConfig"]
+__all__ = ["TrainConfig", "default_model_id"]
 
 
 @dataclass(frozen=True)
@@ -47,7 +50,7 @@ class TrainConfig:
     # RNDF on the CPU: loss and gradients by the C kernel (rndf_training.native_step); "auto"
     # where it builds, "on" fails where it does not, "off" is torch's autograd
     native: str = "auto"
-    model_id: str = ""  # default: {robot}-{arch}[-k{K}]
+    model_id: str = ""  # default: default_model_id(), from the run directory's name
     model_version: str = "1.0.0"
 
     def __post_init__(self) -> None:  # any sequence of numbers -> a tuple of floats, comparable on resume
@@ -59,3 +62,16 @@ class TrainConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def default_model_id(robot_name: str, config: TrainConfig, out: str | os.PathLike) -> str:
+    """The model id of a run trained without ``--model-id``: ``{robot}-{arch}[-k{K}]-{run}``,
+    run being the name of its directory ``out`` (characters other than letters, digits, ".",
+    "_" and "-" made "-"); the run's name alone where it starts with that prefix already.
+
+    Never the bare ``{robot}-{arch}[-k{K}]`` of the bundled models, so that a model trained by
+    the README's commands does not clash with them in a model directory.
+    """
+    prefix = f"{robot_name}-{config.arch}" + (f"-k{config.k}" if config.arch == "rndf" else "")
+    run = re.sub(r"[^A-Za-z0-9._-]+", "-", Path(os.path.abspath(out)).name).strip("-.") or "run"
+    return run if run.startswith(prefix + "-") else f"{prefix}-{run}"

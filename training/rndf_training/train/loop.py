@@ -20,7 +20,7 @@ from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, build_network, count_parameters
 from rndf.robot import RobotDescription
 from rndf_training.dataset import Dataset
-from rndf_training.train.config import TrainConfig
+from rndf_training.train.config import TrainConfig, default_model_id
 from rndf_training.train.data import TrainingData
 from rndf_training.train.device import describe_hardware, select_device
 from rndf_training.train.distributed import Distributed, process_group
@@ -81,8 +81,7 @@ def _fit(data_dir: str | os.PathLike, out: Path, config: TrainConfig, *, resume:
     if distributed.is_main:
         out.mkdir(parents=True, exist_ok=True)
 
-    model_id = config.model_id or (f"{robot.name}-{config.arch}"
-                                   + (f"-k{config.k}" if config.arch == "rndf" else ""))
+    model_id = config.model_id or default_model_id(robot.name, config, out)
     dataset_record = _dataset_record(dataset, data_dir)
     writer = tensorboard_writer(out / "tb") if distributed.is_main else None
     log_path = out / "log.csv"
