@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
+import time
 
 import numpy as np
 import pytest
@@ -61,8 +63,14 @@ def test_resume_regenerates_only_missing_or_corrupt_shards(dataset_dir, tmp_path
         f.seek(-4, 2)
         f.write(b"\x00\x00\x80\x7f")
     args = ["data", "--robot", "iiwa", "--seed", "3", "--out", str(copy), "--workers", "1", *SMALL]
+    started = time.perf_counter()
     assert main(args) == 0
-    assert "2 generated, 1 reused" in capsys.readouterr().out
+    wall = time.perf_counter() - started
+    out = capsys.readouterr().out
+    assert "2 generated, 1 reused" in out
+    # the shards' time and the command's, each named (the second is at least the first)
+    shards, total = map(float, re.search(r"generating them ([\d.]+) s .* ([\d.]+) s in all", out).groups())
+    assert shards <= total and total >= wall - 0.1
     after = _arrays(copy)
     for name in before:
         np.testing.assert_array_equal(before[name], after[name])

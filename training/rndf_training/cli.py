@@ -14,12 +14,14 @@ import argparse
 import json
 import logging
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 __all__ = ["main"]
 
 logger = logging.getLogger("rndf_training")
+_STARTED = time.perf_counter()  # this module loads as rndf-train starts: the wall time's origin
 
 
 def _package_map(items: Sequence[str]) -> tuple[tuple[str, str], ...]:
@@ -40,6 +42,19 @@ def _number_list(kind: type, what: str) -> Callable[[str], tuple]:
         except ValueError:
             raise argparse.ArgumentTypeError(f"takes comma-separated {what}, got {text!r}") from None
     return parse
+
+
+class _DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Help that ends each option's line with its default, unless the help names it already or
+    there is none to name (a flag, a required option, an empty list)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or not action.option_strings or isinstance(default, bool)
+                or default in (None, argparse.SUPPRESS, (), [])):
+            return text
+        return f"{text} (default: {default})"
 
 
 def _add_robot_arguments(parser: argparse.ArgumentParser) -> None:
@@ -103,8 +118,9 @@ def _cmd_data(args: argparse.Namespace) -> int:
     stats = m["statistics"]
     print(f"dataset {args.out}: {m['n_configs']} configurations x {m['points_per_config']} points "
           f"= {m['n_samples']} samples, {len(m['robot']['link_names'])} links each")
-    print(f"shards: {result.generated_shards} generated, {result.reused_shards} reused; "
-          f"{result.seconds:.1f} s, {result.samples_per_second:,.0f} labelled samples/s")
+    print(f"shards: {result.generated_shards} generated, {result.reused_shards} reused; generating them "
+          f"{result.seconds:.1f} s ({result.samples_per_second:,.0f} labelled samples/s), "
+          f"{time.perf_counter() - _STARTED:.1f} s in all (with start-up, meshes and statistics)")
     print(f"inside {stats['inside_fraction']:.3f}, within 30 mm {stats['within_30mm_fraction']:.3f}, "
           f"within 100 mm {stats['within_100mm_fraction']:.3f}")
     return 0
@@ -195,12 +211,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     evaluation = evaluate_checkpoint(args.model, args.data, device=args.device, config=config,
                                      robot=args.robot)
     out = args.out if args.out else default_out_dir(args.model)
-    paths = write_outputs(evaluation, out)
+    paths = write_outputs(evaluation, out, targets=args.targets)
     if args.json:
         with open(paths["report_json"]) as f:
             print(f.read(), end="")
     else:
-        print(report_markdown(evaluation.results))
+        print(report_markdown(evaluation.results, targets=args.targets))
     for path in paths.values():
         print(f"wrote {path}")
     if args.record:
@@ -266,18 +282,22 @@ def build_parser() -> argparse.ArgumentParser:
     stats.add_argument("--json", action="store_true", help="print JSON instead of markdown")
     stats.set_defaults(run=_cmd_stats)
 
-    fit = sub.add_parser("fit", help="train RNDF or a baseline (resumable)")
+    fit = sub.add_parser("fit", help="train RNDF or a baseline (resumable)",
+                         formatter_class=_DefaultsHelpFormatter)
     fit.add_argument("--data", required=True, help="training dataset directory")
     fit.add_argument("--out", required=True, help="run directory (checkpoints, logs)")
-    fit.add_argument("--arch", choices=["rndf", "multihead", "njsdf"], default="rndf")
+    fit.add_argument("--arch", choices=["rndf", "multihead", "njsdf"], default="rndf",
+                     help="RNDF, or one of the paper's baselines")
     fit.add_argument("--k", type=int, default=64, help="RNDF feature size K (64 or 128)")
-    fit.add_argument("--epochs", type=int, default=100)
+    fit.add_argument("--epochs", type=int, default=100,
+                     help="at most this many (early stopping may end sooner)")
     # batch, lr and clipping defaults: TrainConfig's (why these, there; a test holds them equal)
-    fit.add_argument("--batch-size", type=int, default=1024)
+    fit.add_argument("--batch-size", type=int, default=1024, help="(q, p) samples per step")
     fit.add_argument("--lr", type=float, default=5e-3, help="peak learning rate (cosine decay)")
-    fit.add_argument("--final-lr-ratio", type=float, default=0.01)
-    fit.add_argument("--warmup-steps", type=int, default=500)
-    fit.add_argument("--weight-decay", type=float, default=0.0)
+    fit.add_argument("--final-lr-ratio", type=float, default=0.01,
+                     help="the learning rate decays to --lr times this")
+    fit.add_argument("--warmup-steps", type=int, default=500, help="linear warm-up from 0")
+    fit.add_argument("--weight-decay", type=float, default=0.0, help="Adam's weight decay")
     fit.add_argument("--clip-grad-norm", type=float, default=0.5, metavar="N",
                      help="rescale each step's gradient to a global L2 norm of at most N (0: off; "
                           "default 0.5). May change on --resume")
@@ -296,9 +316,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "--oversample-links)")
     fit.add_argument("--epoch-samples", type=int, default=0,
                      help="samples per epoch (default: the whole training split)")
-    fit.add_argument("--val-fraction", type=float, default=0.02)
+    fit.add_argument("--val-fraction", type=float, default=0.02,
+                     help="fraction of the configurations held out for validation")
     fit.add_argument("--patience", type=int, default=15, help="early-stopping patience (epochs)")
-    fit.add_argument("--seed", type=int, default=0)
+    fit.add_argument("--seed", type=int, default=0, help="initial weights, validation split, sampling")
     fit.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     fit.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: default)")
     fit.add_argument("--max-minutes", type=float, default=0.0,
@@ -307,8 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--run-minutes", type=float, default=0.0,
                      help="stop after this much training in this invocation (for a session's "
                           "share); continue later with --resume (0: no limit)")
-    fit.add_argument("--model-id", default=None, help="default: ROBOT-ARCH[-kK]")
-    fit.add_argument("--model-version", default="1.0.0")
+    fit.add_argument("--model-id", default=None,
+                     help="the checkpoint's model id (default: ROBOT-ARCH[-kK]-RUN, RUN the --out "
+                          "directory's name, never a bundled model's id)")
+    fit.add_argument("--model-version", default="1.0.0", help="the checkpoint's model version")
     fit.add_argument("--compile", action="store_true", help="torch.compile the training forward")
     fit.add_argument("--native", choices=("auto", "on", "off"), default="auto",
                      help="RNDF on the CPU: losses and gradients by the C kernel (1.8-2.5x torch's "
@@ -335,6 +358,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--robot", default=None,
                     help="robot preset or URDF for meshes and ground truth (default: the model's)")
     ev.add_argument("--json", action="store_true", help="print report.json instead of markdown")
+    ev.add_argument("--targets", action="store_true",
+                    help="also judge the model against this project's targets (worst / first link "
+                         "close RMSE <= 1.5, once the close RMSE is within range)")
     ev.add_argument("--record", action="store_true",
                     help="write the figures (metres) into the checkpoint; the server reports them")
     ev.set_defaults(run=_cmd_eval)
