@@ -160,15 +160,7 @@ class RobotDescription:
             meshes=tuple(meshes),
             geometry=geometry,
         )
-        flawed = [m for m in meshes if m.problems()]
-        if flawed:
-            logger.warning(
-                "%s: %d of %d link meshes have problems: %s",
-                name,
-                len(flawed),
-                len(meshes),
-                "; ".join(f"{m.link}: {', '.join(m.problems())}" for m in flawed),
-            )
+        _report_mesh_problems(description)
         return description
 
     # --------------------------------------------------------------- properties
@@ -248,3 +240,28 @@ def _build_chain(urdf_text: str) -> Any:
         return pk.build_chain_from_urdf(urdf_text)
     except Exception as exc:  # pytorch-kinematics raises assorted errors on bad trees
         raise RobotAssetError(f"cannot build a kinematic chain from the URDF: {exc}") from exc
+
+
+# (robot name, URDF sha256, geometry) of the robots whose mesh problems were reported in this
+# process: a description loaded again (every train and eval command loads its robot a few times)
+# says nothing more
+_REPORTED_MESH_PROBLEMS: set[tuple[str, str, str]] = set()
+
+
+def _report_mesh_problems(robot: RobotDescription) -> None:
+    """One short WARNING per robot and process for meshes that are not watertight or have several
+    bodies; the per-link details at DEBUG (``-v`` on the command lines)."""
+    flawed = [m for m in robot.meshes if m.problems()]
+    if not flawed:
+        return
+    key = (robot.name, robot.urdf_sha256, robot.geometry)
+    details = "; ".join(f"{m.link}: {', '.join(m.problems())}" for m in flawed)
+    if key not in _REPORTED_MESH_PROBLEMS:
+        _REPORTED_MESH_PROBLEMS.add(key)
+        n, leaky = len(robot.meshes), sum(not m.watertight for m in flawed)
+        several = sum(m.n_bodies > 1 for m in flawed)
+        parts = [f"{leaky} of {n} link meshes are not watertight (signs from a winding number)"]
+        parts = parts if leaky else []
+        parts += [f"{several} of {n} have several bodies"] if several else []
+        logger.warning("%s: %s; details with -v (DEBUG)", robot.name, ", ".join(parts))
+    logger.debug("%s link mesh problems: %s", robot.name, details)

@@ -10,6 +10,7 @@ import pytest
 import torch
 import trimesh
 
+import rndf.robot as robot_module
 from rndf.assets import RobotAssetError
 from rndf.robot import RobotDescription
 from rndf_training.reference_checks import check_fk
@@ -32,13 +33,21 @@ def test_allegro_preset(allegro):
     assert all(m.watertight for m in allegro.meshes)
 
 
-def test_mesh_problems_are_reported(iiwa, caplog):
+def test_mesh_problems_are_reported_once_and_briefly(iiwa, caplog, monkeypatch):
     link7 = iiwa.meshes[7]
     assert not link7.watertight and link7.n_bodies == 3
     assert "3 separate bodies" in " ".join(link7.problems())
-    with caplog.at_level(logging.WARNING, logger="rndf.robot"):
+    monkeypatch.setattr(robot_module, "_REPORTED_MESH_PROBLEMS", set())  # as in a new process
+    with caplog.at_level(logging.DEBUG, logger="rndf.robot"):
         RobotDescription.load("iiwa")
-    assert "not watertight" in caplog.text and "lbr_iiwa_link_7" in caplog.text
+        RobotDescription.load("iiwa")  # loaded again: no second warning
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert warnings == ["iiwa: 8 of 8 link meshes are not watertight (signs from a winding number), "
+                        "1 of 8 have several bodies; details with -v (DEBUG)"]
+    details = [r.getMessage() for r in caplog.records
+               if r.levelno == logging.DEBUG and "problems" in r.getMessage()]
+    assert len(details) == 2 and "lbr_iiwa_link_7: not watertight" in details[0]
+    assert "3 separate bodies" in details[0]
     report = {row["link"]: row for row in iiwa.mesh_report()}
     assert report["lbr_iiwa_link_7"]["bodies"] == 3
 

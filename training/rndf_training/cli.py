@@ -79,6 +79,7 @@ def _shard_range(text: str) -> tuple[int, int]:
 
 def _cmd_data(args: argparse.Namespace) -> int:
     from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
 
     from rndf_training.dataset import RobotSpec, generate_dataset
     from rndf_training.sampler import SamplerConfig
@@ -96,7 +97,9 @@ def _cmd_data(args: argparse.Namespace) -> int:
         workspace=workspace,
     )
     spec = RobotSpec(args.robot, _package_map(args.package_map), args.geometry)
-    with tqdm(total=args.configs, unit="config", desc="ground truth", disable=args.quiet) as bar:
+    # log records (the robot's mesh warning, say) print above the bar, not through it
+    with logging_redirect_tqdm(), tqdm(total=args.configs, unit="config", desc="ground truth",
+                                       disable=args.quiet) as bar:
         result = generate_dataset(
             spec,
             args.out,
