@@ -4,6 +4,8 @@
     d = fast.distance(q, p)                              # q (B, m), p (B, 3) -> (B, L)
     d, dd_dq, dd_dp = fast.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
                                                          # (B, L), (B, L, m), (B, L, 3)
+    d, link, dd_dq, dd_dp = fast.min_distance_and_gradient(q, p, wrt_q=True, wrt_p=True)
+                                                         # (B, L), (B,) the closest link, (B, m), (B, 3)
 
 ``FastRNDF`` evaluates a snapshot of the network's weights. On the CPU in float32 it calls
 the compiled C kernel of ``rndf.native`` (values and derivatives), where a C compiler is
@@ -11,7 +13,8 @@ found; elsewhere (CUDA, float64, no compiler, ``RNDF_NATIVE=0``) it runs a hand-
 torch pass: the L heads' weights stacked into (L, in, out) tensors by the network's layout
 (``rndf.layout``), so that each head layer is one batched product over all heads; feature
 passing summed in place; rows in chunks that stay in the L2 cache, on a pool of one-thread
-workers on CPU; and the Jacobian from a hand-written reverse pass over all links at once.
+workers on CPU; and the Jacobian from a hand-written reverse pass over all links at once
+(``min_distance_and_gradient``: one reverse pass seeded at each row's closest link only).
 Both give the eager network's answers to float32 rounding. What was measured to choose
 this design: docs/bench/fast-path.md; ``rndf-bench`` measures every path side by side.
 
@@ -28,7 +31,7 @@ import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -36,7 +39,16 @@ from torch import Tensor
 
 from rndf.layout import KERNEL_TOPOLOGY
 from rndf.native import NativeForward, NativeUnavailable, kernel_rows
-from rndf.networks import RNDF, DistanceJacobian, DistanceNetwork, check_inputs, distance_and_jacobian
+from rndf.networks import (
+    RNDF,
+    DistanceJacobian,
+    DistanceNetwork,
+    MinDistanceGradient,
+    check_inputs,
+    check_links,
+    distance_and_jacobian,
+    min_distance_and_gradient,
+)
 
 __all__ = ["EagerEvaluator", "FastRNDF", "default_fast_chunks", "fast_evaluator"]
 
@@ -78,6 +90,11 @@ class _Evaluator:
     ) -> DistanceJacobian:
         raise NotImplementedError
 
+    def min_distance_and_gradient(
+        self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False, link: Tensor | None = None
+    ) -> MinDistanceGradient:
+        raise NotImplementedError
+
     def __call__(self, q: Tensor, p: Tensor) -> Tensor:
         return self.distance(q, p)
 
@@ -94,7 +111,8 @@ class EagerEvaluator(_Evaluator):
     """The eager network behind the evaluator interface, in chunks (any architecture).
 
     Values under ``torch.inference_mode``; derivatives through
-    ``rndf.networks.distance_and_jacobian`` (one forward, L reverse passes).
+    ``rndf.networks.distance_and_jacobian`` (one forward, L reverse passes), the closest
+    link's alone through ``rndf.networks.min_distance_and_gradient`` (one of each).
     """
 
     def __init__(
@@ -132,6 +150,28 @@ class EagerEvaluator(_Evaluator):
             _cat([r.d for r in parts], q, (n_links,)),
             _cat([r.dd_dq for r in parts if r.dd_dq is not None], q, (n_links, m)) if wrt_q else None,
             _cat([r.dd_dp for r in parts if r.dd_dp is not None], q, (n_links, 3)) if wrt_p else None,
+        )
+
+    def min_distance_and_gradient(
+        self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False, link: Tensor | None = None
+    ) -> MinDistanceGradient:
+        """d (B, L), the closest link (B,) (or ``link`` where given) and its derivatives
+        dd_dq (B, m), dd_dp (B, 3): ``rndf.networks.min_distance_and_gradient`` in chunks."""
+        self._check(q, p)
+        if link is not None:
+            check_links(link, q.shape[0], self.n_links, q.device)
+        step = self.jacobian_chunk_samples
+        with torch.no_grad():
+            parts = [
+                min_distance_and_gradient(self.network, q[i : i + step], p[i : i + step], wrt_q=wrt_q,
+                                          wrt_p=wrt_p, link=None if link is None else link[i : i + step])
+                for i in range(0, q.shape[0], step)
+            ]
+        return MinDistanceGradient(
+            _cat([r.d for r in parts], q, (self.n_links,)),
+            torch.cat([r.link for r in parts]) if parts else q.new_zeros(0, dtype=torch.int64),
+            _cat([r.dd_dq for r in parts if r.dd_dq is not None], q, (self.n_joints,)) if wrt_q else None,
+            _cat([r.dd_dp for r in parts if r.dd_dp is not None], q, (3,)) if wrt_p else None,
         )
 
 
@@ -380,6 +420,43 @@ class FastRNDF(_Evaluator):
         self._map(chunk, self._ranges(n, self.jacobian_chunk_samples))
         return DistanceJacobian(d, dd_dq, dd_dp)
 
+    def min_distance_and_gradient(
+        self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False, link: Tensor | None = None
+    ) -> MinDistanceGradient:
+        """q (B, m), p (B, 3) -> (d (B, L), link (B,) int64, dd_dq (B, m) or None, dd_dp (B, 3)
+        or None): every link's distance, and the derivatives of one link per sample, the
+        closest (the first of its smallest distances, as ``torch.min`` picks it) or
+        ``link`` where given. One forward pass and one reverse pass seeded at that link only
+        (heads past a chunk's highest link skipped): about twice the values' time, where
+        ``distance_and_jacobian`` does the reverse pass of every link."""
+        self._check(q, p)
+        if link is not None:
+            check_links(link, q.shape[0], self.n_links, q.device)
+        if not (wrt_q or wrt_p):
+            d = self.distance(q, p)
+            return MinDistanceGradient(d, d.min(dim=1).indices if link is None else link, None, None)
+        n, m = q.shape[0], self.n_joints
+        d = q.new_empty((n, self.n_links))
+        chosen = q.new_empty(n, dtype=torch.int64) if link is None else link.contiguous()
+        dd_dq = q.new_empty((n, m)) if wrt_q else None
+        dd_dp = q.new_empty((n, 3)) if wrt_p else None
+        if self._native is not None:
+            self._native.closest_gradient_unchecked(kernel_rows(q), p.contiguous(), d, chosen, dd_dq, dd_dp,
+                                                    link is None, self.workers)
+            return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
+
+        def chunk(i: int, j: int) -> None:
+            d_i, link_i, dx = self._closest(q[i:j], p[i:j], None if link is None else link[i:j])
+            d[i:j] = d_i  # (b, L); dx (b, m + 3)
+            chosen[i:j] = link_i
+            if dd_dq is not None:
+                dd_dq[i:j] = dx[:, :m]
+            if dd_dp is not None:
+                dd_dp[i:j] = dx[:, m:]
+
+        self._map(chunk, self._ranges(n, self.jacobian_chunk_samples))
+        return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
+
     # ------------------------------------------------------------------ one chunk
     def _encode(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
         x = torch.cat([q, p], 1)  # (b, n), n = m + 3
@@ -408,16 +485,61 @@ class FastRNDF(_Evaluator):
 
     def _jacobian(self, q: Tensor, p: Tensor) -> tuple[Tensor, Tensor]:
         """One chunk: q (b, m), p (b, 3) -> d (b, L), dd/dx (L, b, m + 3)."""
+        saved = self._saved_forward(q, p)
+        f, n_links = saved.f, self.n_links
+        b, k = f.shape[0], self.k
+        # ---- reverse: the head MLPs after the feature sum, every link at once
+        w1_t, w2_t, w_in_t, *_ = self._heads_t
+        g_h = self._tails_reverse(saved, self._seed)  # (L, b, 64): dd_l / dH_l, H_l the summed feature
+        # head j feeds outputs j..L-1 through the feature sum: push those L - j cotangents
+        # back through its fc_in and residual block to the global feature f
+        g_f = torch.zeros((n_links, b, k), dtype=f.dtype, device=f.device)  # dd_l / df
+        for j in range(n_links):
+            n = n_links - j
+            c = g_h[j:] * saved.dg_in[j]  # (n, b, 64)
+            c = torch.matmul(c, w_in_t[j]).mul_(saved.dg2[j])  # (n, b, K): at the residual sum
+            u = torch.matmul(c, w2_t[j]).mul_(saved.dg1[j])  # (n, b, K/2)
+            g = g_f[j:]
+            g += c  # the residual's identity path
+            g.view(n * b, k).addmm_(u.view(n * b, -1), w1_t[j])
+        # ---- reverse: the backbone, all L cotangents as one batch
+        return saved.d, self._backbone_reverse(saved, g_f)  # (b, L), (L, b, n)
+
+    def _closest(self, q: Tensor, p: Tensor, link: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
+        """One chunk, one link per row: q (b, m), p (b, 3), link (b,) int64 or None (each
+        row's closest, the first of its smallest distances) -> d (b, L), link (b,),
+        dd_link/dx (b, m + 3)."""
+        saved = self._saved_forward(q, p)
+        d, f = saved.d, saved.f
+        if link is None:
+            link = d.min(dim=1).indices  # (b,): the first link on ties, as DistanceWork takes it
+        # heads beyond the chunk's highest link feed no seeded output: left out
+        top = int(link.max()) + 1
+        links = torch.arange(top, device=f.device)
+        one_hot = (links[:, None] == link[None, :]).to(f.dtype)[..., None]  # (top, b, 1)
+        w1_t, w2_t, w_in_t, *_ = self._heads_t
+        g_h = self._tails_reverse(saved, self._seed[:top] * one_hot, top)  # (top, b, 64), zero but at link
+        # feature passing: h_j feeds H_j .. H_(L-1), so its cotangent is the sum of theirs
+        # (one term per row is not zero: the sum is exact)
+        g_h = g_h.flip(0).cumsum(0).flip(0)
+        c = g_h * saved.dg_in[:top]  # (top, b, 64)
+        c = torch.bmm(c, w_in_t[:top]).mul_(saved.dg2[:top])  # (top, b, K): at the residual sums
+        u = torch.bmm(c, w2_t[:top]).mul_(saved.dg1[:top])  # (top, b, K/2)
+        g_f = torch.baddbmm(c, u, w1_t[:top]).sum(0, keepdim=True)  # (1, b, K): summed over the heads
+        return d, link, self._backbone_reverse(saved, g_f)[0]  # (b, L), (b,), (b, n)
+
+    def _saved_forward(self, q: Tensor, p: Tensor) -> _SavedForward:
+        """One chunk's forward pass, keeping every GELU's derivative gelu'(z) (computed once
+        per layer): q (b, m), p (b, 3)."""
         x, enc = self._encode(q, p)
         one = self._one
-        # ---- forward, keeping every GELU's derivative gelu'(z), computed once per layer
         a, dg_bb = enc, []
         for w, bias in self._bb:
             z = torch.addmm(bias, a, w)
             dg_bb.append(_gelu_backward(one.expand_as(z), z))
             a = F.gelu(z)
         f = torch.cat([a, enc], 1)
-        b, n_links, k = f.shape[0], self.n_links, self.k
+        b, n_links = f.shape[0], self.n_links
         (w1, b1), (w2, b2), (w_in, b_in), *rest = self._heads
         z = torch.baddbmm(b1, f.expand(n_links, b, -1), w1)  # (L, b, K/2)
         dg1 = _gelu_backward(one.expand_as(z), z)
@@ -434,36 +556,49 @@ class FastRNDF(_Evaluator):
             if i < len(rest) - 1:
                 dg_rest.append(_gelu_backward(one.expand_as(a), a))
                 a = F.gelu(a)
-        d = a[..., 0].T  # (b, L)
+        return _SavedForward(a[..., 0].T, x, f, dg_bb, dg1, dg2, dg_in, dg_rest)  # d: (L, b, 1) -> (b, L)
 
-        # ---- reverse: the head MLPs after the feature sum, every link at once
-        w1_t, w2_t, w_in_t, *rest_t = self._heads_t
-        c = self._seed * dg_rest[-1]  # (L, b, 8)
+    def _tails_reverse(self, saved: _SavedForward, seed: Tensor, heads: int | None = None) -> Tensor:
+        """The first ``heads`` (default all L) heads' tails in reverse: ``seed`` (heads, 1 or
+        b, 8), the cotangent at the last layer's input (its weight times the output's
+        cotangent) -> dd/dH (heads, b, 64), H the summed feature."""
+        heads = self.n_links if heads is None else heads
+        _, _, _, *rest_t = self._heads_t
+        dg_rest = [dg[:heads] for dg in saved.dg_rest]
+        c = seed * dg_rest[-1]  # (heads, b, 8)
         for w_t, dg in zip(reversed(rest_t[1:-1]), reversed(dg_rest[:-1]), strict=True):
-            c = torch.bmm(c, w_t).mul_(dg)
-        g_h = torch.bmm(c, rest_t[0])  # (L, b, 64): dd_l / dH_l, H_l the summed feature
-        # head j feeds outputs j..L-1 through the feature sum: push those L - j cotangents
-        # back through its fc_in and residual block to the global feature f
-        g_f = torch.zeros((n_links, b, k), dtype=f.dtype, device=f.device)  # dd_l / df
-        for j in range(n_links):
-            n = n_links - j
-            c = g_h[j:] * dg_in[j]  # (n, b, 64)
-            c = torch.matmul(c, w_in_t[j]).mul_(dg2[j])  # (n, b, K): at the residual sum
-            u = torch.matmul(c, w2_t[j]).mul_(dg1[j])  # (n, b, K/2)
-            g = g_f[j:]
-            g += c  # the residual's identity path
-            g.view(n * b, k).addmm_(u.view(n * b, -1), w1_t[j])
-        # ---- reverse: the backbone, all L cotangents as one batch
+            c = torch.bmm(c, w_t[:heads]).mul_(dg)
+        return torch.bmm(c, rest_t[0][:heads])
+
+    def _backbone_reverse(self, saved: _SavedForward, g_f: Tensor) -> Tensor:
+        """Cotangents at the feature f, g_f (c, b, K), through the backbone and the encoding:
+        -> dd/dx (c, b, n), n = m + 3."""
+        x, k = saved.x, self.k
         n_x = x.shape[1]
         n_enc = 3 * n_x
         g = g_f[..., : k - n_enc]
-        for w_t, dg in zip(reversed(self._bb_t), reversed(dg_bb), strict=True):
+        for w_t, dg in zip(reversed(self._bb_t), reversed(saved.dg_bb), strict=True):
             g = torch.matmul(g * dg, w_t)
-        g_enc = g_f[..., k - n_enc :] + g  # (L, b, 3n): the skip connection and the backbone
+        g_enc = g_f[..., k - n_enc :] + g  # (c, b, 3n): the skip connection and the backbone
         # ---- the encoding [x, sin x, cos x]: d/dx = [1, cos x, -sin x]
         dx = torch.addcmul(g_enc[..., :n_x], g_enc[..., n_x : 2 * n_x], torch.cos(x))
-        dx = torch.addcmul(dx, g_enc[..., 2 * n_x :], torch.sin(x), value=-1.0)
-        return d, dx  # (b, L), (L, b, n)
+        return torch.addcmul(dx, g_enc[..., 2 * n_x :], torch.sin(x), value=-1.0)
+
+
+class _SavedForward(NamedTuple):
+    """One chunk's forward pass with what its reverse passes need: d (b, L); x = [q, p]
+    (b, n); the feature f (b, K); gelu'(z) of every GELU layer: the backbone's (b, width)
+    each, the heads' res1 (L, b, K/2), res2 (L, b, K), fc_in (L, b, 64) and their tails'
+    (L, b, width) each."""
+
+    d: Tensor
+    x: Tensor
+    f: Tensor
+    dg_bb: list[Tensor]
+    dg1: Tensor
+    dg2: Tensor
+    dg_in: Tensor
+    dg_rest: list[Tensor]
 
 
 def fast_evaluator(

@@ -4,6 +4,8 @@
     kernel = NativeForward(network)          # an rndf.networks.RNDF; raises NativeUnavailable
     d = kernel(q, p)                         # q (B, m), p (B, 3) float32 CPU -> d (B, L)
     kernel.jacobian(q, p, d, dd_dq, dd_dp)   # fills d (B, L), dd_dq (B, L, m), dd_dp (B, L, 3)
+    kernel.closest_gradient(q, p, d, link, dd_dq, dd_dp)  # d (B, L); link (B,) int64 the closest link;
+                                             # dd_dq (B, m), dd_dp (B, 3) of that link only
     kernel.refresh(network); kernel.train_gradients(q, p, y, d, grads)  # see rndf_training.native_step
 
 The kernel takes blocks of rows through every layer while they stay in cache, with bias,
@@ -58,7 +60,7 @@ _SOURCE = Path(__file__).with_name("csrc") / "rndf_forward.c"
 _SOURCES = (_SOURCE, _SOURCE.with_name("gelu_table.h"))  # what the build key hashes
 # What the kernel is compiled for (rndf_forward.c's RNDF_ABI_VERSION, MAX_LAYERS, MAX_WIDTH, PAD);
 # check_build compares them, and the structs below, with what a build reports
-_ABI_VERSION = 10
+_ABI_VERSION = 11
 _MAX_LAYERS = 8  # dense layers per repeated part (backbone, tail)
 _MAX_WIDTH = 1024  # widest padded activation
 _PAD = 16  # output widths are padded to a multiple of this (the C kernel's PAD; its vectors divide it)
@@ -205,6 +207,10 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
                                   ctypes.c_long, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
                                   ctypes.c_int]
     lib.rndf_jacobian.restype = ctypes.c_int
+    lib.rndf_closest_gradient.argtypes = [
+        ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
+        ctypes.c_void_p, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int]
+    lib.rndf_closest_gradient.restype = ctypes.c_int
     lib.rndf_train_gradients.argtypes = [
         ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p,
         ctypes.c_long, ctypes.c_void_p, ctypes.POINTER(_Grads), ctypes.POINTER(ctypes.c_double), ctypes.c_int]
@@ -422,6 +428,33 @@ class NativeForward:
             _check_output("dd_dp", dd_dp, (n, n_links, 3))
         self.jacobian_unchecked(q, p, d, dd_dq, dd_dp, _threads(threads))
 
+    def closest_gradient(
+        self, q: Tensor, p: Tensor, d: Tensor, link: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None, *,
+        choose: bool = True, threads: int = 1,
+    ) -> None:
+        """One link's derivatives per row: fill d (B, L) (every link's value) and, for link
+        (B,) int64, dd_dq (B, m) and dd_dp (B, 3) of that link (contiguous; either derivative
+        may be None). ``choose``: the kernel writes into ``link`` each row's closest link (the
+        first of its smallest distances, as ``torch.min`` picks it); else it reads the links
+        to take from it (each in [0, L)). One forward pass keeping the GELU derivatives, then
+        one reverse pass seeded at that link only, per block of 32 rows: about the cost of a
+        values pass more, where ``jacobian`` costs L reverse passes' worth."""
+        q, p = self._inputs(q, p)
+        n = q.shape[0]
+        _check_output("d", d, (n, self.n_links))
+        if tuple(link.shape) != (n,) or link.dtype != torch.int64 or link.device.type != "cpu" \
+                or not link.is_contiguous():
+            raise ValueError(f"link must be a contiguous int64 CPU tensor of shape ({n},), got "
+                             f"{link.dtype} {tuple(link.shape)} on {link.device}")
+        if not choose and n and (int(link.min()) < 0 or int(link.max()) >= self.n_links):
+            raise ValueError(f"link must hold links in [0, {self.n_links}), got {int(link.min())} to "
+                             f"{int(link.max())}")
+        if dd_dq is not None:
+            _check_output("dd_dq", dd_dq, (n, self.n_joints))
+        if dd_dp is not None:
+            _check_output("dd_dp", dd_dp, (n, 3))
+        self.closest_gradient_unchecked(q, p, d, link, dd_dq, dd_dp, choose, _threads(threads))
+
     # The C calls themselves, for callers that have checked every tensor already (as above:
     # float32 on the CPU, of these shapes, contiguous, except that q may be one row
     # broadcast to every row, as ``kernel_rows`` leaves it); rndf.fast calls them once per batch.
@@ -436,6 +469,15 @@ class NativeForward:
             ctypes.byref(self._net), q.data_ptr(), q.stride(0), p.data_ptr(), q.shape[0], d.data_ptr(),
             None if dd_dq is None else dd_dq.data_ptr(), None if dd_dp is None else dd_dp.data_ptr(),
             threads))
+
+    def closest_gradient_unchecked(
+        self, q: Tensor, p: Tensor, d: Tensor, link: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None,
+        choose: bool = True, threads: int = 1,
+    ) -> None:
+        _raise_for(self._lib.rndf_closest_gradient(
+            ctypes.byref(self._net), q.data_ptr(), q.stride(0), p.data_ptr(), q.shape[0], d.data_ptr(),
+            link.data_ptr(), int(choose), None if dd_dq is None else dd_dq.data_ptr(),
+            None if dd_dp is None else dd_dp.data_ptr(), threads))
 
     def train_gradients(self, q: Tensor, p: Tensor, y: Tensor, d: Tensor, grads: list[tuple[Tensor, Tensor]],
                         threads: int = 1, weights: Tensor | None = None) -> float:

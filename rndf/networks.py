@@ -49,14 +49,17 @@ __all__ = [
     "RNDF",
     "DistanceJacobian",
     "DistanceNetwork",
+    "MinDistanceGradient",
     "MultiHeadMLP",
     "NetworkConfig",
     "NeuralJSDF",
     "build_network",
     "check_inputs",
+    "check_links",
     "count_parameters",
     "distance_and_jacobian",
     "encoding_size",
+    "min_distance_and_gradient",
     "position_encoding",
 ]
 
@@ -507,6 +510,78 @@ def distance_and_jacobian(
     dd_dq = grads[0] if wrt_q else None
     dd_dp = grads[-1] if wrt_p else None
     return DistanceJacobian(d, dd_dq, dd_dp)
+
+
+class MinDistanceGradient(NamedTuple):
+    """d: (B, L) every link's distance; link: (B,) int64, the link whose derivatives follow
+    (the closest: the first of the row's smallest distances, unless given); dd_dq: (B, m)
+    or None and dd_dp: (B, 3) or None, of that link. ``d_min``: (B,), d at that link."""
+
+    d: Tensor
+    link: Tensor
+    dd_dq: Tensor | None
+    dd_dp: Tensor | None
+
+    @property
+    def d_min(self) -> Tensor:
+        return self.d.gather(1, self.link[:, None])[:, 0]
+
+
+def check_links(link: Tensor, n_samples: int, n_links: int, device: torch.device) -> None:
+    """Raise ValueError unless ``link`` is an int64 (n_samples,) tensor on ``device`` of links
+    in [0, n_links)."""
+    if not isinstance(link, Tensor) or link.dtype != torch.int64 or tuple(link.shape) != (n_samples,):
+        raise ValueError(f"link must be an int64 tensor of shape ({n_samples},), got "
+                         f"{getattr(link, 'dtype', type(link).__name__)} {tuple(getattr(link, 'shape', ()))}")
+    if link.device != device:
+        raise ValueError(f"link is on {link.device}, the samples on {device}")
+    if n_samples and (int(link.min()) < 0 or int(link.max()) >= n_links):
+        raise ValueError(f"link must hold links in [0, {n_links}), got {int(link.min())} to "
+                         f"{int(link.max())}")
+
+
+def min_distance_and_gradient(
+    model: nn.Module,
+    q: Tensor,
+    p: Tensor,
+    *,
+    wrt_q: bool = True,
+    wrt_p: bool = False,
+    link: Tensor | None = None,
+) -> MinDistanceGradient:
+    """Every link's distance and the derivatives of one link per sample, for any network
+    here: the closest link's (the first of the smallest distances, as ``torch.min`` picks
+    it), or ``link`` (B,) int64 where given.
+
+    q: (B, m), p: (B, 3) -> MinDistanceGradient(d (B, L), link (B,), dd_dq (B, m) if wrt_q
+    else None, dd_dp (B, 3) if wrt_p else None). One forward pass and one reverse pass
+    whose cotangent is one-hot at each sample's link (``distance_and_jacobian`` does L), so
+    that its derivatives are that link's row of the full Jacobian; grad modes as there.
+    """
+    check_inputs(q, p, getattr(model, "n_joints", None))
+    if link is not None:
+        check_links(link, q.shape[0], getattr(model, "n_links", 1 << 62), q.device)
+    if not (wrt_q or wrt_p):
+        d = model(q, p)
+        return MinDistanceGradient(d, d.min(dim=1).indices if link is None else link, None, None)
+    # as distance_and_jacobian: out of inference mode, on copies of inference tensors
+    grad_enabled = torch.is_grad_enabled()
+    with torch.inference_mode(False), torch.set_grad_enabled(grad_enabled):
+        if q.is_inference():
+            q = q.clone()
+        if p.is_inference():
+            p = p.clone()
+        if wrt_q and wrt_p:
+            d, vjp_fn = _vjp(model, q, p)
+        elif wrt_q:
+            d, vjp_fn = _vjp(lambda q_: model(q_, p), q)
+        else:
+            d, vjp_fn = _vjp(lambda p_: model(q, p_), p)
+        if link is None:
+            link = d.detach().min(dim=1).indices  # (B,): the first link on ties
+        cotangent = F.one_hot(link, d.shape[1]).to(d.dtype)  # (B, L): 1 at each sample's link
+        grads = vjp_fn(cotangent)  # (B, m) and/or (B, 3)
+    return MinDistanceGradient(d, link, grads[0] if wrt_q else None, grads[-1] if wrt_p else None)
 
 
 def _vjp(fn: Callable[..., Tensor], *primals: Tensor) -> tuple[Tensor, Callable[..., tuple[Tensor, ...]]]:

@@ -26,6 +26,12 @@
  * the encoding [x, sin x, cos x] take all L. Transposed copies of the weights (wt) make
  * every reverse product the same row-times-matrix kernel as the forward's.
  *
+ * One link's derivatives per row (rndf_closest_gradient): the same forward pass, then the
+ * closest link of each row (or one given per row) and one reverse pass with a single
+ * cotangent per row, seeded at that link only: the tail of each link that some row of the
+ * block is closest to, heads 0 .. the block's highest such link once each, the backbone
+ * once (see closest_reverse_block).
+ *
  * Training (rndf_train_gradients): the forward pass also keeps every layer's input, then
  * one reverse pass with the single cotangent d - y gives every weight's and bias's
  * gradient (see "training gradients" below).
@@ -79,7 +85,7 @@
 #define MAX_LAYERS 8    /* dense layers per repeated part (backbone, tail); native.py's _MAX_LAYERS */
 #define MAX_WIDTH 1024  /* widest padded activation; native.py's _MAX_WIDTH */
 
-#define RNDF_ABI_VERSION 10 /* native.py's _ABI_VERSION: change both with the structs below */
+#define RNDF_ABI_VERSION 11 /* native.py's _ABI_VERSION: change both with the structs or entry points */
 /* What this file computes, as rndf/layout.py's RNDFLayout.topology() writes it (its
    KERNEL_TOPOLOGY): the encoding; each part's activations and additions ("gelu*": any number
    of GELU layers); the head's feature, tapped after fc_in's GELU and summed over the heads so
@@ -698,7 +704,7 @@ enum { B_FEAT, B_TMP_A, B_TMP_B, B_HSUM, B_RES_A, B_RES_R, B_HEAD, B_TAIL_A, B_T
    backbone's activations but the last (n_backbone - 1) and each head's (2 + n_tail: res1,
    res2, H_l, the tail's GELU layers). Without training the activations share the B_
    buffers above. */
-enum { MODE_VALUES, MODE_JACOBIAN, MODE_TRAIN };
+enum { MODE_VALUES, MODE_JACOBIAN, MODE_TRAIN, MODE_CLOSEST };
 struct layout {
     size_t size; /* floats per buffer */
     int bb_dg, head_dg, per_head, g_h, g_f, count;
@@ -717,7 +723,8 @@ static struct layout make_layout(const struct rndf_net *net, int block, int ld, 
     o.act_head = o.act_bb + net->n_backbone - 1;
     o.train = mode == MODE_TRAIN, o.n_backbone = net->n_backbone, o.n_tail = net->n_tail;
     o.count = mode == MODE_TRAIN ? o.act_head + net->n_links * o.per_head
-              : mode == MODE_JACOBIAN ? o.g_f + net->n_links : B_SAVED;
+              : mode == MODE_JACOBIAN ? o.g_f + net->n_links
+              : mode == MODE_CLOSEST ? o.g_f + 1 : B_SAVED; /* closest: one g_h and one g_f */
     return o;
 }
 
@@ -803,6 +810,27 @@ static void forward_block(const struct rndf_net *net, const float *q, long q_str
 #undef LAYER
 }
 
+/* The encoding's reverse for one cotangent per row: dd/dx = g[x] + g[sin x] cos x - g[cos x] sin x,
+   g the cotangent at f's encoding columns (skip, from the heads) plus the backbone's (g_enc);
+   row r's dd/dq at dq[r * dq_row], dd/dp at dp[r * dp_row] (either may be NULL). */
+static void encoding_reverse(const struct rndf_net *net, int rows, const float *g_enc, const float *g_f,
+                             const float *feat, int ld, float *dq, long dq_row, float *dp, long dp_row) {
+    const int m = net->n_joints, n = m + 3, k_bb = net->k - ENCODING_TERMS * n;
+    for (int r = 0; r < rows; r++) {
+        const float *ge = g_enc + (size_t)r * ld, *skip = g_f + (size_t)r * ld + k_bb;
+        const float *e = feat + (size_t)r * ld + k_bb; /* [x, sin x, cos x] */
+        for (int j = 0; j < n; j++) {
+            float dx = (ge[j] + skip[j]) + (ge[n + j] + skip[n + j]) * e[2 * n + j]
+                       - (ge[2 * n + j] + skip[2 * n + j]) * e[n + j];
+            if (j < m) {
+                if (dq) dq[(size_t)r * dq_row + j] = dx;
+            } else if (dp) {
+                dp[(size_t)r * dp_row + (j - m)] = dx;
+            }
+        }
+    }
+}
+
 /* The reverse pass of a block after forward_block(save = 1): dq (rows, L, m) and dp
    (rows, L, 3), either may be NULL. */
 static void reverse_block(const struct rndf_net *net, int rows, float *dq, float *dp, float *work,
@@ -817,8 +845,7 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
 #define REV(d, l, g_out, add, in_grad, ep, dg) layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg)
     (void)amx;
 #endif
-    const int m = net->n_joints, n = m + 3, k = net->k, n_links = net->n_links;
-    const int n_enc = ENCODING_TERMS * n, k_bb = k - n_enc, nt = net->n_tail, nb = net->n_backbone;
+    const int m = net->n_joints, k = net->k, n_links = net->n_links, nt = net->n_tail, nb = net->n_backbone;
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
 
     /* each head's tail: dd_l / dH_l (H_l the summed feature) */
@@ -865,20 +892,82 @@ static void reverse_block(const struct rndf_net *net, int rows, float *dq, float
             REV(&net->backbone[i], 0, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
         float *g_enc = BUF(B_REV_C);
         REV(&net->backbone[0], 0, rev[cur], NULL, g_enc, EP_LINEAR, NULL);
-        for (int r = 0; r < rows; r++) {
-            const float *ge = g_enc + (size_t)r * ld, *skip = g_f + (size_t)r * ld + k_bb;
-            const float *e = feat + (size_t)r * ld + k_bb; /* [x, sin x, cos x] */
-            for (int j = 0; j < n; j++) {
-                float dx = (ge[j] + skip[j]) + (ge[n + j] + skip[n + j]) * e[2 * n + j]
-                           - (ge[2 * n + j] + skip[2 * n + j]) * e[n + j];
-                if (j < m) {
-                    if (dq) dq[((size_t)r * n_links + l) * m + j] = dx;
-                } else if (dp) {
-                    dp[((size_t)r * n_links + l) * 3 + (j - m)] = dx;
-                }
-            }
-        }
+        encoding_reverse(net, rows, g_enc, g_f, feat, ld, dq ? dq + (size_t)l * m : NULL, (long)n_links * m,
+                         dp ? dp + (size_t)l * 3 : NULL, (long)n_links * 3);
     }
+#undef REV
+}
+
+/* The first link of the smallest distance of each row of d (rows, L), as torch.min gives it
+   (NaN never compares smaller) */
+static void closest_links(const float *d, int rows, int n_links, int64_t *link) {
+    for (int r = 0; r < rows; r++) {
+        const float *row = d + (size_t)r * n_links;
+        int best = 0;
+        for (int l = 1; l < n_links; l++)
+            if (row[l] < row[best]) best = l;
+        link[r] = best;
+    }
+}
+
+/* The reverse pass of a block after forward_block(save = 1), seeded at one link per row:
+   dq (rows, m) = dd_link[r] / dq and dp (rows, 3) likewise, either may be NULL; link[r] in
+   [0, L). The cotangent at H_j (the summed feature) of a row is dd_link/dH_link for every
+   j <= link (feature passing: h_j feeds H_j .. H_(L-1), and only d_link is seeded), zero
+   beyond: g_H keeps it while j runs down from the block's highest link, each head j pushes
+   it back once to g_f (the cotangent at the feature f), and the backbone takes g_f once. */
+static void closest_reverse_block(const struct rndf_net *net, int rows, const int64_t *link, float *dq, float *dp,
+                                  float *work, int ld, const struct layout *lay, const struct amx_scratch *amx) {
+#ifdef HAVE_AMX
+#define REV(d, l, g_out, add, in_grad, ep, dg)                                                    \
+    do {                                                                                          \
+        if (amx && (d)->wtb) layer_rev_amx(d, l, g_out, rows, ld, add, in_grad, ep, dg, amx);     \
+        else layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg);                              \
+    } while (0)
+#else
+#define REV(d, l, g_out, add, in_grad, ep, dg) layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg)
+    (void)amx;
+#endif
+    const int m = net->n_joints, k = net->k, nt = net->n_tail, nb = net->n_backbone;
+    const int h = net->fc_in.n_pad, kp = pad(k);
+    float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
+    float *g_tail = BUF(B_REV_C), *g_H = BUF(lay->g_h), *g_f = BUF(lay->g_f);
+    int top = 0;
+    for (int r = 0; r < rows; r++) top = link[r] > top ? (int)link[r] : top;
+    memset(g_H, 0, (size_t)rows * ld * sizeof(float));
+    memset(g_f, 0, (size_t)rows * ld * sizeof(float));
+    for (int j = top; j >= 0; j--) {
+        int saved = lay->head_dg + j * lay->per_head, closest_here = 0;
+        for (int r = 0; r < rows && !closest_here; r++) closest_here = link[r] == j;
+        if (closest_here) { /* link j's tail: dd_j / dH_j, kept for the rows closest to link j */
+            const struct rndf_dense *last = &net->tail[nt - 1];
+            const float *w_last = last->wt + (size_t)j * last->n_out * last->n_in_pad; /* (1, n_in_pad) */
+            if (nt == 1) {
+                for (int r = 0; r < rows; r++) memcpy(g_tail + (size_t)r * ld, w_last, last->n_in_pad * sizeof(float));
+            } else {
+                mul_rows(w_last, 1, BUF(saved + 3 + nt - 2), rows, ld, last->n_in_pad, rev[0]);
+                int cur = 0;
+                for (int t = nt - 2; t >= 1; t--, cur ^= 1)
+                    REV(&net->tail[t], j, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(saved + 3 + t - 1));
+                REV(&net->tail[0], j, rev[cur], NULL, g_tail, EP_LINEAR, NULL);
+            }
+            for (int r = 0; r < rows; r++)
+                if (link[r] == j) memcpy(g_H + (size_t)r * ld, g_tail + (size_t)r * ld, h * sizeof(float));
+        }
+        /* head j: fc_in, then the residual block, into g_f */
+        mul_rows(g_H, 0, BUF(saved + 2), rows, ld, h, rev[0]);
+        REV(&net->fc_in, j, rev[0], NULL, rev[1], EP_MUL, BUF(saved + 1)); /* at z2 */
+        add_rows(g_f, rev[1], rows, ld, kp);                                /* the residual's identity path */
+        REV(&net->res2, j, rev[1], NULL, g_tail, EP_MUL, BUF(saved));       /* at z1 */
+        REV(&net->res1, j, g_tail, g_f, g_f, EP_LINEAR, NULL);
+    }
+    /* the backbone (its output is f's first k_bb columns), then the encoding */
+    mul_rows(g_f, 0, BUF(lay->bb_dg + nb - 1), rows, ld, net->backbone[nb - 1].n_pad, rev[0]);
+    int cur = 0;
+    for (int i = nb - 1; i >= 1; i--, cur ^= 1)
+        REV(&net->backbone[i], 0, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
+    REV(&net->backbone[0], 0, rev[cur], NULL, g_tail, EP_LINEAR, NULL);
+    encoding_reverse(net, rows, g_tail, g_f, BUF(B_FEAT), ld, dq, m, dp, 3);
 #undef REV
 }
 
@@ -1145,8 +1234,10 @@ struct job {
     const float *q, *p;
     long q_stride;               /* floats between q's rows: m, or 0 (one row for all) */
     float *d, *dq, *dp;
+    int64_t *link;               /* MODE_CLOSEST: each row's link, chosen (choose) or given */
+    int choose;
     long rows;
-    int mode;                    /* MODE_VALUES, MODE_JACOBIAN or MODE_TRAIN */
+    int mode;                    /* MODE_VALUES, MODE_JACOBIAN, MODE_TRAIN or MODE_CLOSEST */
     int block;                   /* rows per block */
     long n_blocks;
     atomic_long next_block;      /* the next block to take */
@@ -1261,6 +1352,19 @@ static void run_blocks(struct job *job) {
         if (job->mode == MODE_JACOBIAN)
             reverse_block(net, br, job->dq ? job->dq + r0 * n_links * m : NULL,
                           job->dp ? job->dp + r0 * n_links * 3 : NULL, work, ld, &layout, amx);
+        else if (job->mode == MODE_CLOSEST) {
+            int64_t *link = job->link + r0;
+            if (job->choose) closest_links(d, br, n_links, link);
+            int valid = 1;
+            for (int r = 0; r < br; r++) valid &= link[r] >= 0 && link[r] < n_links;
+            if (!valid) {
+                int none = 0;
+                atomic_compare_exchange_strong(&job->status, &none, -1);
+                continue;
+            }
+            closest_reverse_block(net, br, link, job->dq ? job->dq + r0 * m : NULL, job->dp ? job->dp + r0 * 3 : NULL,
+                                  work, ld, &layout, amx);
+        }
         else if (job->mode == MODE_TRAIN)
             sse += train_reverse_block(net, br, d, job->y + r0 * n_links, job->w ? job->w + r0 * n_links : NULL,
                                        &mine, work, ld, &layout);
@@ -1379,6 +1483,19 @@ int rndf_jacobian(const struct rndf_net *net, const float *q, long q_stride, con
     if (q_stride < 0) return -1;
     struct job job = {.net = net, .q = q, .q_stride = q_stride, .p = p, .d = d, .dq = dq, .dp = dp, .rows = rows,
                       .mode = MODE_JACOBIAN};
+    return post(&job, n_threads);
+}
+
+/* d (rows, L) and one link's derivatives per row: link (rows,) the first link of each row's
+   smallest distance when choose (written), else the links to take (read, each in [0, L));
+   dq (rows, m) = dd_link/dq and dp (rows, 3) = dd_link/dp, either may be NULL. q_stride and
+   threads as rndf_forward; returns 0, -1 as rndf_forward or for a given link out of range,
+   -2 if out of memory. */
+int rndf_closest_gradient(const struct rndf_net *net, const float *q, long q_stride, const float *p, long rows,
+                          float *d, int64_t *link, int choose, float *dq, float *dp, int n_threads) {
+    if (q_stride < 0 || !link) return -1;
+    struct job job = {.net = net, .q = q, .q_stride = q_stride, .p = p, .d = d, .dq = dq, .dp = dp, .link = link,
+                      .choose = choose, .rows = rows, .mode = MODE_CLOSEST};
     return post(&job, n_threads);
 }
 

@@ -34,6 +34,7 @@ from rndf_server.errors import NonFiniteOutput
 
 __all__ = [
     "COMPUTE_PATHS",
+    "ClosestOutputs",
     "CollisionResult",
     "CollisionWork",
     "DistanceResult",
@@ -50,6 +51,9 @@ class Kind(NamedTuple):
 
     wrt_q: bool = False  # dd/dq (K, L, m)
     wrt_p: bool = False  # dd/dp (K, L, 3)
+    # the derivatives of each sample's closest link only: dd/dq (K, m), dd/dp (K, 3), from
+    # one reverse pass seeded at that link (min_over_links with derivatives)
+    closest_only: bool = False
 
 
 class Outputs(NamedTuple):
@@ -62,6 +66,21 @@ class Outputs(NamedTuple):
     def rows(self, start: int, stop: int) -> Outputs:
         """Rows [start, stop) of every output."""
         return Outputs(*(None if t is None else t[start:stop] for t in self))
+
+
+class ClosestOutputs(NamedTuple):
+    """A ``closest_only`` pass's outputs for K samples: d (K, L) every link's distance, link
+    (K,) int64 each sample's closest link (the first minimum of its row of d), and that
+    link's dd_dq (K, m) | None and dd_dp (K, 3) | None."""
+
+    d: Tensor
+    link: Tensor
+    dd_dq: Tensor | None
+    dd_dp: Tensor | None
+
+    def rows(self, start: int, stop: int) -> ClosestOutputs:
+        """Rows [start, stop) of every output."""
+        return ClosestOutputs(*(None if t is None else t[start:stop] for t in self))
 
 
 def _numpy(t: Tensor) -> np.ndarray:
@@ -84,7 +103,9 @@ class Evaluator:
     0 = as many as torch has intra-op threads when the evaluator is built) and the
     baselines eagerly; "eager" evaluates every network eagerly: values under
     ``torch.inference_mode``, derivatives through ``rndf.networks.distance_and_jacobian``
-    (one forward, L reverse passes).
+    (one forward, L reverse passes). A ``closest_only`` kind (min_over_links with
+    derivatives) takes each sample's closest link's derivatives alone, from one reverse pass
+    seeded at that link (``min_distance_and_gradient`` of either path).
     Chunk sizes: rows per network call for values (``chunk_samples``) and for derivatives
     (``jacobian_chunk_samples``); 0 picks the defaults for the path and the device
     (``rndf.fast``'s defaults for each path).
@@ -134,7 +155,7 @@ class Evaluator:
         own_threads = isinstance(self.impl, FastRNDF) and self.device.type == "cpu" and self.workers > 1
         self.caller_intra_op_threads = 1 if own_threads else torch.get_num_threads()
 
-    def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
+    def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
         outputs = self._bounded_outputs(kind, q, p)
         if not _all_finite(outputs):
             bad = _nonfinite_samples(outputs)
@@ -146,33 +167,73 @@ class Evaluator:
             )
         return outputs
 
-    def _bounded_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
+    def _bounded_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
         if self.domain is not None:
             c, outside = self.domain.project(p)  # (K, 3), (K,)
             if bool(outside.any()):
                 if self.on_beyond_box is not None:
                     self.on_beyond_box(int(outside.sum()))
+                if kind.closest_only:
+                    return self._bounded_closest(kind, q, p, c, outside)
                 return Outputs(*self.domain.extend(p, c, outside, *self._network_outputs(kind, q, c)))
         return self._network_outputs(kind, q, p)
 
-    def _network_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs:
+    def _bounded_closest(
+        self, kind: Kind, q: Tensor, p: Tensor, c: Tensor, outside: Tensor
+    ) -> ClosestOutputs:
+        """A closest_only pass with samples beyond the box: the link is the first minimum of
+        the bounded distances (what the full per-link path picks), its derivatives the
+        bound's chain rule applied to the network's at c for that link."""
+        assert self.domain is not None
+        at_c = self._closest_outputs(kind, q, c)
+        d, _, _ = self.domain.extend(p, c, outside, at_c.d)  # (K, L)
+        # (K,): the bound keeps the order of the links' distances, but rounding may make two
+        # of them equal far beyond the box, where the first one wins, as in the full path
+        link = d.min(dim=1).indices
+        dd_dq, dd_dp = at_c.dd_dq, at_c.dd_dp
+        moved = (link != at_c.link).nonzero().squeeze(1)
+        if moved.numel():  # those samples' derivatives for the bounded minimum's link
+            again = self.impl.min_distance_and_gradient(
+                q[moved], c[moved], wrt_q=kind.wrt_q, wrt_p=kind.wrt_p, link=link[moved])
+            if dd_dq is not None and again.dd_dq is not None:
+                dd_dq = dd_dq.index_copy(0, moved, again.dd_dq)
+            if dd_dp is not None and again.dd_dp is not None:
+                dd_dp = dd_dp.index_copy(0, moved, again.dd_dp)
+        # the bound on the chosen link's column only: (K, 1), (K, 1, m), (K, 1, 3)
+        _, dd_dq, dd_dp = self.domain.extend(p, c, outside, at_c.d.gather(1, link[:, None]),
+                                             None if dd_dq is None else dd_dq[:, None],
+                                             None if dd_dp is None else dd_dp[:, None])
+        dd_dq, dd_dp = (None if t is None else t[:, 0] for t in (dd_dq, dd_dp))  # (K, m), (K, 3)
+        return ClosestOutputs(d, link, dd_dq, dd_dp)
+
+    def _network_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
+        if kind.closest_only:
+            return self._closest_outputs(kind, q, p)
         if not (kind.wrt_q or kind.wrt_p):
             return Outputs(self.impl.distance(q, p), None, None)
         return Outputs(*self.impl.distance_and_jacobian(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
 
+    def _closest_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> ClosestOutputs:
+        return ClosestOutputs(*self.impl.min_distance_and_gradient(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
 
-def _all_finite(outputs: Outputs) -> bool:
+
+def _all_finite(outputs: Outputs | ClosestOutputs) -> bool:
     """Whether every output value is finite: one reduction (and one device sync) per pass.
     A sum is non-finite iff some term is (NaN, +-inf) or the finite terms overflow, which
     needs values near 1e38 m: refused too, rightly."""
-    total = sum(t.sum(dtype=torch.float32) for t in outputs if t is not None)
+    total = sum(t.sum(dtype=torch.float32) for t in _floats(outputs) if t is not None)
     return bool(torch.isfinite(total))
 
 
-def _nonfinite_samples(outputs: Outputs) -> int:
+def _floats(outputs: Outputs | ClosestOutputs) -> tuple[Tensor | None, ...]:
+    """The outputs that can be non-finite (a closest link is an integer)."""
+    return (outputs.d, outputs.dd_dq, outputs.dd_dp)
+
+
+def _nonfinite_samples(outputs: Outputs | ClosestOutputs) -> int:
     """How many rows (samples) hold a non-finite value in any output (the failure path only)."""
     bad = torch.zeros(outputs.d.shape[0], dtype=torch.bool, device=outputs.d.device)
-    for t in outputs:
+    for t in _floats(outputs):
         if t is not None:
             bad |= ~torch.isfinite(t).reshape(t.shape[0], -1).all(dim=1)
     return int(bad.sum())
@@ -225,7 +286,8 @@ class DistanceWork:
         n_links: L, the network's outputs.
         cloud: every point at every configuration (B * N samples) instead of paired (B).
         jacobian, point_gradient: also compute dd/dq, dd/dp.
-        min_over_links: keep only the minimum over links, its link and its derivatives.
+        min_over_links: keep only the minimum over links, its link and its derivatives (with
+            derivatives, a ``closest_only`` kind: those of the closest link alone are computed).
     """
 
     def __init__(
@@ -246,7 +308,7 @@ class DistanceWork:
         self.n_points = points.shape[0]
         self.batch_shape = (n_configs, self.n_points) if cloud else (n_configs,)
         self.n_samples = math.prod(self.batch_shape)
-        self.kind = Kind(jacobian, point_gradient)
+        self.kind = Kind(jacobian, point_gradient, min_over_links and (jacobian or point_gradient))
         self.min_over_links = min_over_links
         self._sizes = (n_links, n_joints)
         # the results, (n_samples, ...): allocated by the first accept of a part, or taken
@@ -270,8 +332,9 @@ class DistanceWork:
             return self.q[start:stop], self.points[start:stop]
         return grid_inputs(self.q, self.points, start, stop)
 
-    def accept(self, start: int, stop: int, out: Outputs) -> None:
-        """Store the outputs of samples [start, stop): d (k, L), dd_dq (k, L, m), dd_dp (k, L, 3)."""
+    def accept(self, start: int, stop: int, out: Outputs | ClosestOutputs) -> None:
+        """Store the outputs of samples [start, stop): d (k, L), dd_dq (k, L, m), dd_dp (k, L, 3),
+        or for a closest_only kind ClosestOutputs (link (k,), dd_dq (k, m), dd_dp (k, 3))."""
         if self._distance is None:
             if start == 0 and stop == self.n_samples and not self.min_over_links:  # all at once
                 self._distance = _numpy(out.d)
@@ -279,6 +342,14 @@ class DistanceWork:
                 self._gradient = _numpy(out.dd_dp) if self.kind.wrt_p else None
                 return
             self._allocate()
+        if isinstance(out, ClosestOutputs):  # closest_only: the derivatives are the closest link's already
+            self._distance[start:stop] = _numpy(out.d.gather(1, out.link[:, None])[:, 0])  # (k,)
+            self._closest[start:stop] = _numpy(out.link)
+            if self._jacobian is not None:
+                self._jacobian[start:stop] = _numpy(out.dd_dq)  # (k, m)
+            if self._gradient is not None:
+                self._gradient[start:stop] = _numpy(out.dd_dp)  # (k, 3)
+            return
         if self.min_over_links:
             d, link = out.d.min(dim=1)  # (k,), (k,): the first link on ties
             rows = torch.arange(d.shape[0], device=d.device)

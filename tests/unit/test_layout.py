@@ -211,7 +211,7 @@ class _NetWithoutAmx(ctypes.Structure):  # rndf.native's struct rndf_net less it
 @pytest.mark.parametrize(("patch", "match"), [
     (("_MAX_WIDTH", 2048), "max_width: 1024 in the kernel, 2048 in rndf.native"),
     (("_MAX_LAYERS", 9), "max_layers: 8 in the kernel, 9 in rndf.native"),
-    (("_ABI_VERSION", 9), "abi_version: 10 in the kernel, 9 in rndf.native"),
+    (("_ABI_VERSION", 9), "abi_version: 11 in the kernel, 9 in rndf.native"),
     (("_PAD", 32), "pad: 16 in the kernel, 32 in rndf.native"),
     (("KERNEL_TOPOLOGY", KERNEL_TOPOLOGY.replace("res2=+input,gelu", "res2=gelu")), "topology"),
     (("RNDF_PARTS", ("backbone", "res1", "res2", "fc_in", "mid", "tail")), "struct rndf_net holds the parts"),

@@ -204,3 +204,106 @@ def test_points_outside_the_domain_get_the_bound_from_their_projection(network, 
                                               point_gradient=True, min_over_links=False),
                          guarded, max_samples=13)
     np.testing.assert_allclose(result.distance, got.d.numpy(), rtol=0, atol=1e-6)  # other pass sizes
+
+
+def test_min_over_links_with_derivatives_is_a_closest_only_kind(network, inputs):
+    """min_over_links with derivatives asks for the closest link's alone (its own kind, so
+    that the batcher passes such works together); without derivatives, or without the
+    minimum, the kinds are as before."""
+    q, points = inputs
+
+    def kind(**options):
+        return compute.DistanceWork(q, points, n_links=L, cloud=True, **options).kind
+
+    assert kind(jacobian=True, min_over_links=True) == compute.Kind(True, False, closest_only=True)
+    assert kind(point_gradient=True, min_over_links=True) == compute.Kind(False, True, closest_only=True)
+    assert kind(jacobian=True, point_gradient=True) == compute.Kind(True, True)
+    assert kind(min_over_links=True) == compute.Kind()
+    assert compute.Kind(True, True, closest_only=True) != compute.Kind(True, True)
+    evaluator = compute.Evaluator(network, **EVALUATOR_ARGS)
+    out = evaluator(compute.Kind(True, True, closest_only=True), q, points[:B])
+    assert isinstance(out, compute.ClosestOutputs)
+    assert out.d.shape == (B, L) and out.link.shape == (B,) and out.dd_dq.shape == (B, M)
+    assert out.dd_dp.shape == (B, 3)
+    piece = out.rows(1, 3)  # what the batcher hands each work of a merged pass
+    assert all(t.shape[0] == 2 for t in piece) and torch.equal(piece.link, out.link[1:3])
+
+
+def _full_then_min(evaluator, q, p):
+    """The full per-link path as DistanceWork took it before closest_only: every link's
+    derivatives (bounded beyond the box), then the first minimum's row."""
+    full = evaluator(compute.Kind(True, True), q, p)
+    d, link = full.d.min(dim=1)
+    rows = torch.arange(len(d))
+    return d, link, full.dd_dq[rows, link], full.dd_dp[rows, link]
+
+
+@pytest.mark.parametrize("compute_path", compute.COMPUTE_PATHS)
+def test_closest_only_beyond_the_box_matches_the_full_path(network, compute_path):
+    """Points beyond a checkpoint's box, near it and a hundred kilometres away: the closest
+    link is the first minimum of the bounded distances (far away they all round to the
+    same, and link 0 wins), its derivatives the bound's, as the full per-link path gives."""
+    import copy
+
+    from rndf.domain import Domain
+
+    network = copy.deepcopy(network)
+    with torch.no_grad():  # every distance positive: on the bound sqrt(a^2 + b^2), where far ones tie
+        for head in network.heads:
+            head.rest[-1].bias += 10.0
+    box = Domain((-0.5, -0.5, -0.2), (0.5, 0.5, 0.8))
+    g = torch.Generator().manual_seed(5)
+    q = (torch.rand(60, M, generator=g) * 2 - 1) * 2.5
+    p = (torch.rand(60, 3, generator=g) * 2 - 1) * 0.7  # some of them outside
+    p[:6] = torch.tensor([[1e5, 0.0, 0.0], [0.0, -1e5, 0.3], [3e4, 2e4, -5e4]] * 2)  # far beyond
+    c, outside = box.project(p)
+    assert 10 < int(outside.sum()) < 50
+    guarded = compute.Evaluator(network, **EVALUATOR_ARGS, compute_path=compute_path, domain=box)
+    plain = compute.Evaluator(network, **EVALUATOR_ARGS, compute_path=compute_path)
+    raw_link = plain(compute.Kind(True, True, closest_only=True), q, c).link
+    want_d, want_link, want_q, want_p = _full_then_min(guarded, q, p)
+    assert (want_link[:6] == 0).all() and (raw_link[:6] != 0).any()  # the ties far away move the link
+    got = guarded(compute.Kind(True, True, closest_only=True), q, p)
+    assert torch.equal(got.link, want_link)
+    torch.testing.assert_close(got.d.gather(1, got.link[:, None])[:, 0], want_d, rtol=0, atol=0)
+    torch.testing.assert_close(got.dd_dq, want_q, rtol=1e-4, atol=2e-5)
+    torch.testing.assert_close(got.dd_dp, want_p, rtol=1e-4, atol=2e-5)
+    work = compute.DistanceWork(q, p, n_links=L, cloud=False, jacobian=True, point_gradient=True,
+                                min_over_links=True)
+    result = compute.run(work, guarded, max_samples=13)
+    np.testing.assert_array_equal(result.closest_link, want_link.numpy())
+    np.testing.assert_allclose(result.distance, want_d.numpy(), rtol=1e-6, atol=1e-6)  # other pass sizes
+    np.testing.assert_allclose(result.jacobian, want_q.numpy(), rtol=1e-4, atol=2e-5)
+
+
+@pytest.mark.parametrize("compute_path", compute.COMPUTE_PATHS)
+def test_closest_only_matches_the_full_path_within_the_box(network, inputs, compute_path):
+    q, points = inputs
+    qq, pp = q.repeat_interleave(N, 0), points.repeat(B, 1)  # (B * N, m), (B * N, 3)
+    evaluator = compute.Evaluator(network, **EVALUATOR_ARGS, compute_path=compute_path)
+    want_d, want_link, want_q, want_p = _full_then_min(evaluator, qq, pp)
+    got = evaluator(compute.Kind(True, True, closest_only=True), qq, pp)
+    assert torch.equal(got.link, want_link) and len(set(want_link.tolist())) >= 2
+    torch.testing.assert_close(got.d.gather(1, got.link[:, None])[:, 0], want_d, rtol=0, atol=1e-6)
+    torch.testing.assert_close(got.dd_dq, want_q, rtol=1e-4, atol=2e-5)
+    torch.testing.assert_close(got.dd_dp, want_p, rtol=1e-4, atol=2e-5)
+
+
+@pytest.mark.parametrize("where", ["d", "dd_dq", "dd_dp"])
+def test_a_non_finite_closest_output_fails_the_pass(network, inputs, monkeypatch, where):
+    from rndf_server.errors import NonFiniteOutput
+
+    q, points = inputs
+    counted = []
+    evaluator = compute.Evaluator(network, **EVALUATOR_ARGS, on_nonfinite=counted.append)
+    closest = evaluator.impl.min_distance_and_gradient
+
+    def corrupt(*args, **kwargs):
+        out = closest(*args, **kwargs)
+        getattr(out, where)[1] = float("nan")
+        return out
+
+    monkeypatch.setattr(evaluator.impl, "min_distance_and_gradient", corrupt)
+    with pytest.raises(NonFiniteOutput):
+        evaluator(compute.Kind(True, True, closest_only=True), q, points[:B])
+    assert counted == [1]
