@@ -131,6 +131,10 @@ def test_a_tiny_run_writes_table_json_and_plot(tiny_data, models, tmp_path):
     ):
         assert f"## {heading}" in markdown
     assert "python-fcl (convex hull, GJK)" in markdown
+    # the accuracy table names its sample and each RMSE; these checkpoints record no evaluation
+    assert f"On this run's 64 (q, p) samples, drawn with seed 0 from `{tiny_data}`" in markdown
+    assert "| RMSE all (mm) | close RMSE, pooled (mm) | far RMSE, pooled (mm) |" in markdown
+    assert "recorded evaluation" not in markdown
     assert "the server's handler (`rndf_request_seconds`" in markdown
     image = imread(out / "time_per_sample.png")
     assert image.shape[0] > 100 and image.shape[1] > 100

@@ -43,6 +43,9 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                         "k": config.k,
                         "n_joints": config.n_joints,
                         "n_links": config.n_links,
+                        # the checkpoint's own figures (rndf-train eval --record, its whole
+                        # evaluation set): what GetModel, rndf-query models and the README give
+                        "recorded_evaluation": recorded_figures(checkpoint.evaluation),
                     }
                 )
             q_all = torch.from_numpy(samples["q"]).to(device)
@@ -71,9 +74,32 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
                         **accuracy(d, samples["sdf"]),
                     }
                 )
+            record(_accuracy_line(name, device_name, acc[-1], checkpoint.evaluation, settings))
             agreement.append(_agreement(path, checkpoint.network, fast, q_all, p_all, d_eager, d_fast,
                                         name, device_name))
     return {"timing": timing, "accuracy": acc, "agreement": agreement, "models": models}
+
+
+def recorded_figures(evaluation: dict[str, Any]) -> dict[str, Any] | None:
+    """The RMSEs of a checkpoint's evaluation record (metres), or None where it has none."""
+    if evaluation.get("rmse_m") is None:
+        return None
+    keys = ("rmse_m", "rmse_close_m", "rmse_far_m", "num_samples", "dataset")
+    return {key: evaluation.get(key) for key in keys}
+
+
+def _accuracy_line(name: str, device_name: str, acc: dict, evaluation: dict[str, Any],
+                   settings: Settings) -> str:
+    """The fast path's RMSEs on the benchmark's samples, each named, beside the checkpoint's own."""
+    mm = lambda x: "-" if x is None else f"{x * 1e3:.2f}"  # noqa: E731
+    line = (f"{name} {device_name} fast: RMSE on the {acc['samples']:,} samples drawn from {settings.data}: "
+            f"all {mm(acc['rmse_m'])} mm, close {mm(acc['rmse_close_m'])} mm (pooled over links)")
+    recorded = recorded_figures(evaluation)
+    if recorded:
+        n = recorded["num_samples"]
+        line += (f"; its evaluation record ({f'{n:,}' if n else 'all'} samples of its set): "
+                 f"all {mm(recorded['rmse_m'])} mm, close {mm(recorded['rmse_close_m'])} mm (mean of links)")
+    return line
 
 
 def _time_methods(settings: Settings, checkpoint: Any, name: str, device_name: str, fast: Any,

@@ -138,11 +138,17 @@ def _accuracy_section(results: dict) -> list[str]:
     acc = list(results.get("models", {}).get("accuracy", []))
     exact = results.get("exact", {}).get("methods", [])
     if acc or exact:
+        meta = results.get("meta", {})
         lines += [
             "## Accuracy against the exact labels",
             "",
-            "| method | model / geometry | samples | us/sample | RMSE (mm) | close RMSE (mm) | far RMSE (mm) "
-            "| max error (mm) | sign errors |",
+            f"On this run's {meta.get('n_samples', 0):,} (q, p) samples, drawn with seed {meta.get('seed')} "
+            f"from `{meta.get('data')}`, every link of each: *all* is the RMSE over every (sample, link) "
+            "pair, *close* / *far* over the pairs with |d| <= 100 mm / > 100 mm (pooled over links). "
+            "A subset's figures: each checkpoint's own, over its whole evaluation set, follow the table.",
+            "",
+            "| method | model / geometry | samples | us/sample | RMSE all (mm) | close RMSE, pooled (mm) "
+            "| far RMSE, pooled (mm) | max error (mm) | sign errors |",
             "|---|---|---|---|---|---|---|---|---|",
         ]
         for a in acc:
@@ -169,6 +175,7 @@ def _accuracy_section(results: dict) -> list[str]:
         for e in exact:
             lines.append(_acc_row(e["method"], f"all {e['links']} links, exact", e, e["us_per_sample"]))
         lines.append("")
+        lines += _recorded_lines(results)
         if exact:
             lines += [
                 "Exact methods: one point (a sphere of radius 1e-9 m) against each link in a Python loop, "
@@ -176,6 +183,32 @@ def _accuracy_section(results: dict) -> list[str]:
                 "(its sign errors are the inside points), the convex hull overstates the link.",
                 "",
             ]
+    return lines
+
+
+def _recorded_lines(results: dict) -> list[str]:
+    """Each checkpoint's recorded evaluation (rndf-train eval --record, its whole evaluation
+    set): the figures that GetModel, rndf-query models and the README give."""
+    models = [m for m in results.get("models", {}).get("models", []) if m.get("recorded_evaluation")]
+    if not models:
+        return []
+    mm = lambda x: "-" if x is None else f"{x * 1e3:.2f}"  # noqa: E731
+    lines = [
+        "Each checkpoint's recorded evaluation (`rndf-train eval --record` on its whole evaluation set; "
+        "what `rndf-query models` lists as rmse_all_mm / rmse_close_mm / rmse_far_mm): *all* over every "
+        "(sample, link) pair, *close* / *far* the mean over links of each link's RMSE.",
+        "",
+        "| model | samples | evaluation set | RMSE all (mm) | close RMSE, mean of links (mm) "
+        "| far RMSE, mean of links (mm) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m in models:
+        r = m["recorded_evaluation"]
+        same = r.get("dataset") == results.get("meta", {}).get("dataset_manifest_sha256")
+        dataset = (r.get("dataset") or "-")[:12] + (" (this run's data set)" if same else "")
+        lines.append(f"| {m['model_id']} | {r.get('num_samples') or 0:,} | {dataset} | {mm(r['rmse_m'])} | "
+                     f"{mm(r.get('rmse_close_m'))} | {mm(r.get('rmse_far_m'))} |")
+    lines.append("")
     return lines
 
 
