@@ -17,7 +17,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-__all__ = ["plot_error_per_link", "plot_isosurfaces"]
+__all__ = ["error_per_link_figure", "plot_error_per_link", "plot_isosurfaces"]
 
 logger = logging.getLogger(__name__)
 
@@ -36,8 +36,23 @@ def _num(x: Any) -> float:
 
 
 def plot_error_per_link(results: dict[str, Any], path: str | os.PathLike) -> None:
-    """Grouped bars of close and far RMSE (mm) per link, and below them the collided
-    accuracy per link with the mean and min-over-links accuracy as lines.
+    """Write :func:`error_per_link_figure` to ``path``."""
+    error_per_link_figure(results).savefig(path)
+    logger.info("wrote %s", path)
+
+
+def _top(*values: Any) -> float:
+    """The top of a bar axis from 0: the largest finite value and 15 % for the figures above
+    the bars (1 where there is nothing to draw)."""
+    finite = [float(v) for x in values if x is not None for v in np.ravel(x) if np.isfinite(v)]
+    top = max(finite, default=0.0)
+    return top * 1.15 if top > 0 else 1.0
+
+
+def error_per_link_figure(results: dict[str, Any]) -> Figure:
+    """Grouped bars of close and far RMSE (mm) per link, and below them the share of samples
+    each link misclassifies as collided or free (1 - accuracy, %), with the min over links as
+    a line. Both panels' bars start at 0; the legends sit beside the panels, never on a bar.
 
     results: the dict of :func:`rndf_training.evaluate.evaluate_checkpoint` (uses
     results["distance"] and results["model"]["model_id"]).
@@ -47,11 +62,12 @@ def plot_error_per_link(results: dict[str, Any], path: str | os.PathLike) -> Non
     names = [r["link"] for r in rows]
     close = np.array([_num(r["rmse_close_mm"]) for r in rows])
     far = np.array([_num(r["rmse_far_mm"]) for r in rows])
-    acc = np.array([_num(r["accuracy"]) for r in rows])
+    wrong = 100.0 * (1.0 - np.array([_num(r["accuracy"]) for r in rows]))  # (L,) % misclassified
     x = np.arange(len(rows))
     w = 0.38
 
-    fig = _new_figure(max(6.0, 0.8 * len(rows) + 2.5), 6.5)
+    fig = _new_figure(max(7.5, 0.8 * len(rows) + 4.5), 6.5)
+    fig.set_layout_engine("constrained")
     ax, ax_acc = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     ax.bar(x - w / 2, np.nan_to_num(close), w, label=f"close (|d| <= {dist['close_threshold_mm']:g} mm)",
            color="#1f77b4")
@@ -67,31 +83,28 @@ def plot_error_per_link(results: dict[str, Any], path: str | os.PathLike) -> Non
     if mean["rmse_far_mm"] is not None:
         ax.axhline(mean["rmse_far_mm"], color="#ff7f0e", ls="--", lw=0.8,
                    label=f"mean of links, far {mean['rmse_far_mm']:.2f}")
+    ax.set_ylim(0, _top(close, far, mean["rmse_close_mm"], mean["rmse_far_mm"]))
     ax.set_ylabel("RMSE (mm)")
     ax.set_title(f"{results['model']['model_id']}: distance error per link")
-    ax.legend(fontsize=8, loc="upper left")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.grid(axis="y", alpha=0.3)
 
-    ax_acc.bar(x, np.nan_to_num(acc), 0.6, color="#2ca02c")
-    for xi, v in zip(x, acc):
+    ax_acc.bar(x, np.nan_to_num(wrong), 0.6, color="#2ca02c")
+    for xi, v in zip(x, wrong):
         if np.isfinite(v):
-            ax_acc.annotate(f"{v:.3f}", (xi, v), ha="center", va="bottom", fontsize=7, xytext=(0, 1),
+            ax_acc.annotate(f"{v:.2f}", (xi, v), ha="center", va="bottom", fontsize=7, xytext=(0, 1),
                             textcoords="offset points")
     mn = dist["min_over_links"]["accuracy"]
-    finite = np.append(acc, _num(mn))
-    finite = finite[np.isfinite(finite)]
-    lo = min(0.9, float(finite.min()) - 0.01) if finite.size else 0.0
-    ax_acc.set_ylim(max(0.0, lo), 1.02)
     if mn is not None:
-        ax_acc.axhline(mn, color="k", ls="--", lw=0.8, label=f"min over links {mn:.3f}")
-        ax_acc.legend(fontsize=8, loc="lower left")
-    ax_acc.set_ylabel(f"accuracy\n(d < {dist['collision_threshold_mm']:g} mm)")
+        ax_acc.axhline(100.0 * (1.0 - mn), color="k", ls="--", lw=0.8,
+                       label=f"min over links {100.0 * (1.0 - mn):.2f} %\n(accuracy {mn:.3f})")
+        ax_acc.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
+    ax_acc.set_ylim(0, _top(wrong, None if mn is None else 100.0 * (1.0 - mn)))
+    ax_acc.set_ylabel(f"misclassified (%)\ncollided: d < {dist['collision_threshold_mm']:g} mm")
     ax_acc.set_xticks(x)
     ax_acc.set_xticklabels(names, rotation=30, ha="right", fontsize=8)
     ax_acc.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    logger.info("wrote %s", path)
+    return fig
 
 
 def _shade(triangles: np.ndarray, colors: np.ndarray) -> np.ndarray:
