@@ -59,7 +59,9 @@ def test_async_client_round_trip(served):
     async def run():
         async with AsyncDistanceClient(server.address, token="t0k", timeout=30) as client:
             q = np.zeros((2, 7), np.float32)
-            results = await asyncio.gather(*(client.distance(q, np.full((2, 3), 0.1 * i), mode="paired") for i in range(8)))
+            results = await asyncio.gather(
+                *(client.distance(q, np.full((2, 3), 0.1 * i), mode="paired") for i in range(8))
+            )
             return [r.d.shape for r in results]
 
     assert asyncio.run(run()) == [(2, 8)] * 8

@@ -193,7 +193,7 @@ def test_mode_is_inferred_only_where_the_shapes_allow_one_reading(client, servic
     assert client.distance(q, points[:1]).d.shape == (3, 1, 4)  # one point: cloud
     # several of each, equal counts or not: refused before anything is sent
     for some_points in (points, points[:2], np.vstack([points, points])):
-        with pytest.raises(ValueError, match=r"pass mode='paired' \(point b at configuration b.*mode='cloud'"):
+        with pytest.raises(ValueError, match=r"pass mode='paired' \(point b at configuration b.*'cloud'"):
             client.distance(q, some_points)
     with pytest.raises(ValueError, match=r"q of shape \(2, 3\) and points of shape \(3, 3\)"):
         client.distance(q[:2], points)
