@@ -28,9 +28,10 @@
  *
  * One link's derivatives per row (rndf_closest_gradient): the same forward pass, then the
  * closest link of each row (or one given per row) and one reverse pass with a single
- * cotangent per row, seeded at that link only: the tail of each link that some row of the
- * block is closest to, heads 0 .. the block's highest such link once each, the backbone
- * once (see closest_reverse_block).
+ * cotangent per row, seeded at that link only: a row goes back through its link's tail,
+ * heads 0 .. its link (the rows taken in the order of their links, so that each head
+ * reverses the rows that reach it and no others), and the backbone once (see
+ * closest_reverse_block).
  *
  * Training (rndf_train_gradients): the forward pass also keeps every layer's input, then
  * one reverse pass with the single cotangent d - y gives every weight's and bias's
@@ -699,7 +700,8 @@ static int row_stride(const struct rndf_net *net) {
 enum { B_FEAT, B_TMP_A, B_TMP_B, B_HSUM, B_RES_A, B_RES_R, B_HEAD, B_TAIL_A, B_TAIL_B,
        B_REV_A, B_REV_B, B_REV_C, B_SAVED };
 /* then, only with derivatives: the backbone's GELU derivatives (n_backbone), each head's
-   (2 + n_tail: res1, res2, fc_in, the tail's GELU layers), dd_l/dH_l (L), dd_l/df (L);
+   (2 + n_tail: res1, res2, fc_in, the tail's GELU layers), dd_l/dH_l (L), dd_l/df (L)
+   (one link per row: g_H in the first of those L, one g_f, then its temporaries);
    then, only for training (the weights' gradients need every layer's input): the
    backbone's activations but the last (n_backbone - 1) and each head's (2 + n_tail: res1,
    res2, H_l, the tail's GELU layers). Without training the activations share the B_
@@ -707,7 +709,7 @@ enum { B_FEAT, B_TMP_A, B_TMP_B, B_HSUM, B_RES_A, B_RES_R, B_HEAD, B_TAIL_A, B_T
 enum { MODE_VALUES, MODE_JACOBIAN, MODE_TRAIN, MODE_CLOSEST };
 struct layout {
     size_t size; /* floats per buffer */
-    int bb_dg, head_dg, per_head, g_h, g_f, count;
+    int bb_dg, head_dg, per_head, g_h, g_f, temps, count; /* temps: MODE_CLOSEST's, after g_f */
     int train, n_backbone, n_tail, act_bb, act_head; /* act_head: per_head buffers a head */
 };
 
@@ -722,9 +724,11 @@ static struct layout make_layout(const struct rndf_net *net, int block, int ld, 
     o.act_bb = o.g_f + net->n_links;
     o.act_head = o.act_bb + net->n_backbone - 1;
     o.train = mode == MODE_TRAIN, o.n_backbone = net->n_backbone, o.n_tail = net->n_tail;
+    o.temps = net->n_tail - 1 > 3 ? net->n_tail - 1 : 3; /* a tail's GELU derivatives, or a head's three */
     o.count = mode == MODE_TRAIN ? o.act_head + net->n_links * o.per_head
               : mode == MODE_JACOBIAN ? o.g_f + net->n_links
-              : mode == MODE_CLOSEST ? o.g_f + 1 : B_SAVED; /* closest: one g_h and one g_f */
+              : mode == MODE_CLOSEST ? o.g_f + 1 + o.temps /* one g_h, one g_f, the temporaries */
+              : B_SAVED;
     return o;
 }
 
@@ -910,65 +914,88 @@ static void closest_links(const float *d, int rows, int n_links, int64_t *link) 
     }
 }
 
+/* rows perm[0 .. n) of src (row stride ld) into dst's rows 0 .. n: `width` floats each */
+static void gather_rows(const float *src, const int *perm, int n, int ld, int width, float *dst) {
+    for (int i = 0; i < n; i++) memcpy(dst + (size_t)i * ld, src + (size_t)perm[i] * ld, width * sizeof(float));
+}
+
 /* The reverse pass of a block after forward_block(save = 1), seeded at one link per row:
    dq (rows, m) = dd_link[r] / dq and dp (rows, 3) likewise, either may be NULL; link[r] in
    [0, L). The cotangent at H_j (the summed feature) of a row is dd_link/dH_link for every
    j <= link (feature passing: h_j feeds H_j .. H_(L-1), and only d_link is seeded), zero
-   beyond: g_H keeps it while j runs down from the block's highest link, each head j pushes
-   it back once to g_f (the cotangent at the feature f), and the backbone takes g_f once. */
+   beyond. So the rows are taken in the order of their links, highest first (perm): the
+   rows of link j are one run, whose tail alone is reversed, and head j takes the rows of
+   links >= j, a prefix, with its saved GELU derivatives gathered into that order. g_H and
+   g_f (the cotangents at H and at the feature f) are kept in that order; g_f goes back to
+   the rows' own order for the backbone, which takes it once. */
 static void closest_reverse_block(const struct rndf_net *net, int rows, const int64_t *link, float *dq, float *dp,
                                   float *work, int ld, const struct layout *lay, const struct amx_scratch *amx) {
 #ifdef HAVE_AMX
-#define REV(d, l, g_out, add, in_grad, ep, dg)                                                    \
+#define REV_N(n, d, l, g_out, add, in_grad, ep, dg)                                               \
     do {                                                                                          \
-        if (amx && (d)->wtb) layer_rev_amx(d, l, g_out, rows, ld, add, in_grad, ep, dg, amx);     \
-        else layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg);                              \
+        if (amx && (d)->wtb) layer_rev_amx(d, l, g_out, n, ld, add, in_grad, ep, dg, amx);        \
+        else layer_rev(d, l, g_out, n, ld, add, in_grad, ep, dg);                                 \
     } while (0)
 #else
-#define REV(d, l, g_out, add, in_grad, ep, dg) layer_rev(d, l, g_out, rows, ld, add, in_grad, ep, dg)
+#define REV_N(n, d, l, g_out, add, in_grad, ep, dg) layer_rev(d, l, g_out, n, ld, add, in_grad, ep, dg)
     (void)amx;
 #endif
     const int m = net->n_joints, k = net->k, nt = net->n_tail, nb = net->n_backbone;
     const int h = net->fc_in.n_pad, kp = pad(k);
     float *rev[2] = {BUF(B_REV_A), BUF(B_REV_B)};
     float *g_tail = BUF(B_REV_C), *g_H = BUF(lay->g_h), *g_f = BUF(lay->g_f);
-    int top = 0;
-    for (int r = 0; r < rows; r++) top = link[r] > top ? (int)link[r] : top;
-    memset(g_H, 0, (size_t)rows * ld * sizeof(float));
+    float *tmp[MAX_LAYERS > 3 ? MAX_LAYERS : 3]; /* gathered GELU derivatives */
+    for (int i = 0; i < lay->temps; i++) tmp[i] = BUF(lay->g_f + 1 + i);
+
+    int perm[BLOCK_ROWS]; /* rows by link, highest first, in row order within a link */
+    for (int r = 0; r < rows; r++) {
+        int i = r;
+        for (; i > 0 && link[perm[i - 1]] < link[r]; i--) perm[i] = perm[i - 1];
+        perm[i] = r;
+    }
     memset(g_f, 0, (size_t)rows * ld * sizeof(float));
-    for (int j = top; j >= 0; j--) {
-        int saved = lay->head_dg + j * lay->per_head, closest_here = 0;
-        for (int r = 0; r < rows && !closest_here; r++) closest_here = link[r] == j;
-        if (closest_here) { /* link j's tail: dd_j / dH_j, kept for the rows closest to link j */
+    int n = 0; /* the rows perm[0 .. n) have links >= j */
+    for (int j = (int)link[perm[0]]; j >= 0; j--) {
+        int saved = lay->head_dg + j * lay->per_head, run = n;
+        while (n < rows && link[perm[n]] == j) n++;
+        if (n > run) { /* link j's tail for its rows perm[run .. n): dd_j / dH_j into g_H */
+            const int c = n - run;
             const struct rndf_dense *last = &net->tail[nt - 1];
             const float *w_last = last->wt + (size_t)j * last->n_out * last->n_in_pad; /* (1, n_in_pad) */
+            float *g_run = g_H + (size_t)run * ld;
             if (nt == 1) {
-                for (int r = 0; r < rows; r++) memcpy(g_tail + (size_t)r * ld, w_last, last->n_in_pad * sizeof(float));
+                for (int r = 0; r < c; r++) memcpy(g_run + (size_t)r * ld, w_last, last->n_in_pad * sizeof(float));
             } else {
-                mul_rows(w_last, 1, BUF(saved + 3 + nt - 2), rows, ld, last->n_in_pad, rev[0]);
+                for (int t = 0; t < nt - 1; t++)
+                    gather_rows(BUF(saved + 3 + t), perm + run, c, ld, net->tail[t].n_pad, tmp[t]);
+                mul_rows(w_last, 1, tmp[nt - 2], c, ld, last->n_in_pad, rev[0]);
                 int cur = 0;
                 for (int t = nt - 2; t >= 1; t--, cur ^= 1)
-                    REV(&net->tail[t], j, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(saved + 3 + t - 1));
-                REV(&net->tail[0], j, rev[cur], NULL, g_tail, EP_LINEAR, NULL);
+                    REV_N(c, &net->tail[t], j, rev[cur], NULL, rev[cur ^ 1], EP_MUL, tmp[t - 1]);
+                REV_N(c, &net->tail[0], j, rev[cur], NULL, g_run, EP_LINEAR, NULL);
             }
-            for (int r = 0; r < rows; r++)
-                if (link[r] == j) memcpy(g_H + (size_t)r * ld, g_tail + (size_t)r * ld, h * sizeof(float));
         }
-        /* head j: fc_in, then the residual block, into g_f */
-        mul_rows(g_H, 0, BUF(saved + 2), rows, ld, h, rev[0]);
-        REV(&net->fc_in, j, rev[0], NULL, rev[1], EP_MUL, BUF(saved + 1)); /* at z2 */
-        add_rows(g_f, rev[1], rows, ld, kp);                                /* the residual's identity path */
-        REV(&net->res2, j, rev[1], NULL, g_tail, EP_MUL, BUF(saved));       /* at z1 */
-        REV(&net->res1, j, g_tail, g_f, g_f, EP_LINEAR, NULL);
+        /* head j for the rows of links >= j: fc_in, then the residual block, into g_f */
+        gather_rows(BUF(saved + 2), perm, n, ld, net->fc_in.n_pad, tmp[0]);
+        gather_rows(BUF(saved + 1), perm, n, ld, net->res2.n_pad, tmp[1]);
+        gather_rows(BUF(saved), perm, n, ld, net->res1.n_pad, tmp[2]);
+        mul_rows(g_H, 0, tmp[0], n, ld, h, rev[0]);
+        REV_N(n, &net->fc_in, j, rev[0], NULL, rev[1], EP_MUL, tmp[1]); /* at z2 */
+        add_rows(g_f, rev[1], n, ld, kp);                                /* the residual's identity path */
+        REV_N(n, &net->res2, j, rev[1], NULL, g_tail, EP_MUL, tmp[2]);   /* at z1 */
+        REV_N(n, &net->res1, j, g_tail, g_f, g_f, EP_LINEAR, NULL);
     }
-    /* the backbone (its output is f's first k_bb columns), then the encoding */
-    mul_rows(g_f, 0, BUF(lay->bb_dg + nb - 1), rows, ld, net->backbone[nb - 1].n_pad, rev[0]);
+    /* g_f back in the rows' order; the backbone (its output is f's first k_bb columns), then the encoding */
+    float *g_feat = tmp[0];
+    for (int i = 0; i < rows; i++)
+        memcpy(g_feat + (size_t)perm[i] * ld, g_f + (size_t)i * ld, kp * sizeof(float));
+    mul_rows(g_feat, 0, BUF(lay->bb_dg + nb - 1), rows, ld, net->backbone[nb - 1].n_pad, rev[0]);
     int cur = 0;
     for (int i = nb - 1; i >= 1; i--, cur ^= 1)
-        REV(&net->backbone[i], 0, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
-    REV(&net->backbone[0], 0, rev[cur], NULL, g_tail, EP_LINEAR, NULL);
-    encoding_reverse(net, rows, g_tail, g_f, BUF(B_FEAT), ld, dq, m, dp, 3);
-#undef REV
+        REV_N(rows, &net->backbone[i], 0, rev[cur], NULL, rev[cur ^ 1], EP_MUL, BUF(lay->bb_dg + i - 1));
+    REV_N(rows, &net->backbone[0], 0, rev[cur], NULL, g_tail, EP_LINEAR, NULL);
+    encoding_reverse(net, rows, g_tail, g_feat, BUF(B_FEAT), ld, dq, m, dp, 3);
+#undef REV_N
 }
 
 /* ---------------------------------------------------------------- training gradients
