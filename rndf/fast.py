@@ -515,14 +515,13 @@ class FastRNDF(_Evaluator):
             link = d.min(dim=1).indices  # (b,): the first link on ties, as DistanceWork takes it
         # heads beyond the chunk's highest link feed no seeded output: left out
         top = int(link.max()) + 1
-        links = torch.arange(top, device=f.device)
-        one_hot = (links[:, None] == link[None, :]).to(f.dtype)[..., None]  # (top, b, 1)
         w1_t, w2_t, w_in_t, *_ = self._heads_t
-        g_h = self._tails_reverse(saved, self._seed[:top] * one_hot, top)  # (top, b, 64), zero but at link
-        # feature passing: h_j feeds H_j .. H_(L-1), so its cotangent is the sum of theirs
-        # (one term per row is not zero: the sum is exact)
-        g_h = g_h.flip(0).cumsum(0).flip(0)
-        c = g_h * saved.dg_in[:top]  # (top, b, 64)
+        rows = torch.arange(f.shape[0], device=f.device)
+        g_link = self._tails_reverse(saved, self._seed[:top], top)[link, rows]  # (b, 64): dd_link / dH_link
+        # feature passing: h_j feeds H_j .. H_(L-1), of which only d_link is seeded, so its
+        # cotangent is dd_link / dH_link for the heads j <= link and zero beyond
+        reaches = torch.arange(top, device=f.device)[:, None] <= link[None, :]  # (top, b)
+        c = (g_link * reaches[..., None]).mul_(saved.dg_in[:top])  # (top, b, 64)
         c = torch.bmm(c, w_in_t[:top]).mul_(saved.dg2[:top])  # (top, b, K): at the residual sums
         u = torch.bmm(c, w2_t[:top]).mul_(saved.dg1[:top])  # (top, b, K/2)
         g_f = torch.baddbmm(c, u, w1_t[:top]).sum(0, keepdim=True)  # (1, b, K): summed over the heads
