@@ -135,7 +135,7 @@ def tiny_data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def runs(tiny_data, tmp_path_factory):
     """Three epochs (45 steps each) by 1 process and by 2, with the C kernel and with autograd;
-    and 2 processes stopped after the first epoch, then resumed under torchrun."""
+    and a run stopped after its first epoch, then resumed by 2 processes under torchrun."""
     root = tmp_path_factory.mktemp("runs")
     data = ["--data", str(tiny_data), "--epochs", "3", *FIT]
     done = {}
@@ -144,8 +144,9 @@ def runs(tiny_data, tmp_path_factory):
         done[f"two-{native}"] = _torchrun(["-m", "rndf_training.cli", "fit", *data, "--native", native,
                                            "--out", str(root / f"two-{native}")])
     resumed = str(root / "two-resumed")
-    # a time budget spent after the first epoch (checked before each), then the rest with --resume
-    _torchrun(["-m", "rndf_training.cli", "fit", *data, "--max-minutes", "1e-6", "--out", resumed])
+    # a time budget spent after the first epoch (checked before each), by one process; then the
+    # rest with --resume under torchrun, by two
+    assert main(["fit", *data, "--max-minutes", "1e-6", "--out", resumed]) == 0
     first = _rows(root / "two-resumed" / "log.csv")
     _torchrun(["-m", "rndf_training.cli", "fit", *data, "--max-minutes", "0", "--resume", "--out", resumed])
     return root, done, first
@@ -204,7 +205,8 @@ def test_a_run_resumes_under_torchrun(runs):
     root, _, first = runs
     assert [r["epoch"] for r in first] == ["1"]
     assert [r["epoch"] for r in _rows(root / "two-resumed" / "log.csv")] == ["1", "2", "3"]
-    # every rank continued from the saved state: the weights of the uninterrupted runs
+    # every rank continued from the saved state (rank 0 read it, every rank loaded it), with
+    # another number of processes than it was saved by: the weights of the uninterrupted runs
     assert _max_difference(root / "one-on", root / "two-resumed") < WEIGHT_TOLERANCE
     summary = json.loads((root / "two-resumed" / "summary.json").read_text())
     assert summary["epochs_done"] == 3 and summary["processes"] == 2
