@@ -228,3 +228,27 @@ def test_a_cloud_row_broadcast_and_threads_give_the_same_answer():
     for other in outputs[1:]:
         for a, b in zip(outputs[0], other, strict=True):
             assert torch.equal(a, b)
+
+
+def test_the_benchmark_times_every_mode_of_every_path(tmp_path):
+    """rndf_training.bench.closest_link on the bundled K=64 model, tiny: a row per path and
+    batch, every mode timed in every repeat, the ratios to the values alone; and its CLI's
+    table and JSON."""
+    import json
+
+    from rndf.bundled import bundled_model_dir
+    from rndf_training.bench import closest_link
+
+    model = bundled_model_dir() / closest_link.DEFAULT_MODEL
+    rows = closest_link.measure_closest_link(model, [64, 96], repeats=2, min_time_s=0.0)
+    assert [(row["path"], row["batch"]) for row in rows] == [
+        (path, batch) for path in ("fast", "eager", "compute") for batch in (64, 96)]
+    for row in rows:
+        assert set(row["us_per_sample"]) == set(closest_link.MODES)
+        assert all(len(times) == 2 and min(times) > 0 for times in row["per_repeat_us"].values())
+        assert row["ratio_to_values"]["values"] == 1.0
+        assert len(row["closest_over_values_per_repeat"]) == 2
+    out = tmp_path / "closest.json"
+    closest_link.main(["--batches", "32", "--repeats", "1", "--min-time", "0", "--paths", "fast",
+                       "--json", str(out)])
+    assert [row["batch"] for row in json.loads(out.read_text())] == [32]
