@@ -426,9 +426,11 @@ class FastRNDF(_Evaluator):
         """q (B, m), p (B, 3) -> (d (B, L), link (B,) int64, dd_dq (B, m) or None, dd_dp (B, 3)
         or None): every link's distance, and the derivatives of one link per sample, the
         closest (the first of its smallest distances, as ``torch.min`` picks it) or
-        ``link`` where given. One forward pass and one reverse pass seeded at that link only
-        (heads past a chunk's highest link skipped): about twice the values' time, where
-        ``distance_and_jacobian`` does the reverse pass of every link."""
+        ``link`` where given. One forward pass and one reverse pass seeded at that link only,
+        where ``distance_and_jacobian`` does the reverse pass of every link: the kernel takes
+        each row back through its own link's tail and the heads up to it (a block's rows in
+        the order of their links), the torch path through every head up to the chunk's
+        highest link (the other rows' cotangents zero there)."""
         self._check(q, p)
         if link is not None:
             check_links(link, q.shape[0], self.n_links, q.device)

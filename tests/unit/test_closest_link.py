@@ -249,6 +249,7 @@ def test_the_benchmark_times_every_mode_of_every_path(tmp_path):
         assert row["ratio_to_values"]["values"] == 1.0
         assert len(row["closest_over_values_per_repeat"]) == 2
     out = tmp_path / "closest.json"
-    closest_link.main(["--batches", "32", "--repeats", "1", "--min-time", "0", "--paths", "fast",
+    closest_link.main(["--batches", "32", "--repeats", "1", "--min-time", "0", "--paths", "torch",
                        "--json", str(out)])
-    assert [row["batch"] for row in json.loads(out.read_text())] == [32]
+    written = json.loads(out.read_text())
+    assert [(row["path"], row["kernel"], row["batch"]) for row in written] == [("torch", "torch", 32)]

@@ -67,13 +67,14 @@ def _calls(
     }
 
 
-def _compute_calls(checkpoint: Any, q: torch.Tensor, p: torch.Tensor) -> dict[str, Callable[[], Any]]:
-    """The server's compute layer (rndf_server.compute, the fast path, the checkpoint's box):
-    a paired Distance query with min_over_links, values only, then with dd/dq by the full
-    per-link Jacobian (the kind it had before closest_only), then by the closest link alone."""
+def _compute_calls(
+    checkpoint: Any, evaluator: Any, q: torch.Tensor, p: torch.Tensor
+) -> dict[str, Callable[[], Any]]:
+    """The server's compute layer (an rndf_server.compute.Evaluator): a paired Distance query
+    with min_over_links, values only, then with dd/dq by the full per-link Jacobian (the kind
+    it had before closest_only), then by the closest link alone."""
     from rndf_server import compute
 
-    evaluator = compute.Evaluator(checkpoint.network, domain=checkpoint.domain)
     n_links = checkpoint.network.n_links
 
     def query(jacobian: bool, closest_only: bool) -> Callable[[], Any]:
@@ -101,23 +102,37 @@ def measure_closest_link(
 ) -> list[dict[str, Any]]:
     """One row per (path, batch): us/sample of each mode (median over ``repeats``), every
     repeat's figures, and each mode's ratio to the values alone. Paths: "fast" (FastRNDF:
-    the C kernel where it builds), "eager" (the eager network), "compute" (the server's
-    compute layer on the fast path: a Distance query's work, the trained box's bound)."""
+    the C kernel where it builds), "torch" (FastRNDF's torch path, as on CUDA), "eager" (the
+    eager network), "compute" (the server's compute layer on the fast path: a Distance
+    query's work, the trained box's bound)."""
     checkpoint = load_checkpoint(model)
     network = checkpoint.network
     rows = []
     for path in paths:
-        evaluator = EagerEvaluator(network) if path == "eager" else fast_evaluator(network)
+        evaluator = (EagerEvaluator(network) if path == "eager"
+                     else fast_evaluator(network, native=False if path == "torch" else None))
         kernel = getattr(evaluator, "values_kernel", "torch")
+        threads = torch.get_num_threads()
+        if path == "compute":
+            from rndf_server import compute
+
+            served = compute.Evaluator(network, domain=checkpoint.domain)
+            threads = served.caller_intra_op_threads  # as the server's batcher thread runs it
         for batch in batches:
             q, p = _inputs(checkpoint, batch, seed)
-            calls = _compute_calls(checkpoint, q, p) if path == "compute" else _calls(evaluator, q, p)
+            calls = _compute_calls(checkpoint, served, q, p) if path == "compute" else _calls(evaluator, q, p)
             per_repeat: dict[str, list[float]] = {mode: [] for mode in MODES}
-            with torch.inference_mode():
-                for _ in range(repeats):
-                    timed = measure_side_by_side({mode: (fn, min_time_s, 2) for mode, fn in calls.items()})
-                    for mode in MODES:
-                        per_repeat[mode].append(timed[mode]["median_s"] / batch * 1e6)
+            previous = torch.get_num_threads()
+            torch.set_num_threads(threads)
+            try:
+                with torch.inference_mode():
+                    for _ in range(repeats):
+                        plans = {mode: (fn, min_time_s, 2) for mode, fn in calls.items()}
+                        timed = measure_side_by_side(plans)
+                        for mode in MODES:
+                            per_repeat[mode].append(timed[mode]["median_s"] / batch * 1e6)
+            finally:
+                torch.set_num_threads(previous)
             us = {mode: statistics.median(values) for mode, values in per_repeat.items()}
             ratios = [c / v for c, v in zip(per_repeat["closest_link"], per_repeat["values"], strict=True)]
             rows.append({
@@ -125,7 +140,7 @@ def measure_closest_link(
                 "per_repeat_us": per_repeat,
                 "ratio_to_values": {mode: us[mode] / us["values"] for mode in MODES},
                 "closest_over_values_per_repeat": ratios,
-                "threads": torch.get_num_threads(), "load_average": load_average(),
+                "intra_op_threads": threads, "load_average": load_average(),
             })
             logger.info("%s batch %d: %s", path, batch, us)
     return rows
@@ -149,7 +164,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--model", type=Path, default=bundled_model_dir() / DEFAULT_MODEL)
     parser.add_argument("--batches", type=int, nargs="+", default=[4096, 65536])
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--paths", nargs="+", choices=("fast", "eager", "compute"),
+    parser.add_argument("--paths", nargs="+", choices=("fast", "torch", "eager", "compute"),
                         default=["fast", "eager", "compute"])
     parser.add_argument("--min-time", type=float, default=0.3, help="seconds per mode and repeat, at least")
     parser.add_argument("--json", type=Path, help="also write the rows here")
