@@ -87,7 +87,7 @@ def probe(model: ServedModel, evaluator: compute.Evaluator, n_configs: int = 6) 
     pt = torch.as_tensor(p_rows, dtype=torch.float32, device=model.device)
     diagonal = float(np.linalg.norm(np.subtract(box.upper, box.lower)))
     bound = diagonal if model.checkpoint.domain is not None else _UNBOXED_BOUND_M
-    for kind in (compute.Kind(False, False), compute.Kind(True, True)):
+    for kind in (compute.Kind(False, False), compute.Kind(True, True), compute.Kind(True, True, True)):
         outputs = evaluator(kind, qt, pt)  # raises NonFiniteOutput on any NaN or inf
         worst = float(outputs.d.abs().max())
         if worst > bound:

@@ -32,7 +32,8 @@ def tiny_run(tmp_path_factory):
                        "--seed", "3", "--out", str(data), "--workers", "1", "--quiet"]) == 0
     assert rndf_train(["fit", "--data", str(data), "--out", str(run), "--epochs", "2",
                        "--batch-size", "64", "--warmup-steps", "2", "--val-fraction", "0.2",
-                       "--quiet", "--threads", "1"]) == 0
+                       "--quiet", "--threads", "1",
+                       "--model-id", "iiwa-rndf-k64"]) == 0  # as scripts/train_bundled_models.sh names it
     return data, run
 
 

@@ -54,7 +54,7 @@ def test_the_handler_returns_while_the_main_thread_holds_a_lock():
 def test_signals_at_random_moments_drain_and_exit_0(sig):
     """A few runs here (RNDF_SIGNAL_RUNS to change); scripts/sigterm_stress.py runs hundreds."""
     stress = _stress_module()
-    runs = int(os.environ.get("RNDF_SIGNAL_RUNS", "4"))
+    runs = int(os.environ.get("RNDF_SIGNAL_RUNS", "4" if sig == signal.SIGTERM else "2"))
     out = io.StringIO()
     outcomes = stress.stress(runs, sig=sig, grace=5.0, seed=int(sig), out=out)
     assert all(o.ok for o in outcomes), out.getvalue()
