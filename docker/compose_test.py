@@ -5,7 +5,7 @@
 1. Brings the stack up (two rndf-server replicas, HAProxy, Prometheus) and waits until the
    proxy answers.
 2. Latency, one request at a time: --latency-requests Distance calls straight to replica b,
-   then as many through the proxy (p50 / p99 of each).
+   then as many through the proxy (p50 / p99 of each; 50 warm-up calls before each).
 3. --requests Distance calls through the proxy from --threads threads sharing one
    rndf_client.DistanceClient (one HTTP/2 connection to the proxy: the proxy balances its
    streams), with the SDK's retry policy (UNAVAILABLE retried by gRPC); once --kill-at of them
@@ -216,7 +216,7 @@ def main() -> int:
         run = failover_run(args.requests, args.threads, args.kill_at, q, points)
         time.sleep(4)  # two scrapes after the end
         scraped = {r["metric"].get("instance", "?"): float(r["value"][1]) for r in prometheus_query(
-            'sum by (instance) (rndf_requests_total{method="Distance",code="OK"})')}
+            'sum by (instance) (last_over_time(rndf_requests_total{method="Distance",code="OK"}[10m]))')}
         up = {r["metric"].get("instance", "?"): r["value"][1] for r in prometheus_query('up{job="rndf"}')}
     finally:
         if not args.keep:
@@ -237,10 +237,10 @@ def main() -> int:
         print(f"    {failure}")
     for name, count in counts.items():
         print(f"  {name}: {count:.0f} Distance calls answered OK (its rndf_requests_total)")
-    print(f"  sum over replicas: {sum(counts.values()):.0f} (calls answered by a replica that died before "
-          "its answer left it are counted there and retried)")
-    print(f"  Prometheus, rndf_requests_total{{method=\"Distance\",code=\"OK\"}} by instance (whole run): "
-          f"{scraped}; up: {up}")
+    print(f"  sum over replicas: {sum(counts.values()):.0f} (rndf-a's last reading is up to 0.1 s older "
+          "than its death: what it answered after that is missing here)")
+    print(f"  Prometheus, last scraped rndf_requests_total{{method=\"Distance\",code=\"OK\"}} by instance "
+          f"(the latency calls included): {scraped}; up now: {up}")
     return 0 if not run["failures"] else 1
 
 

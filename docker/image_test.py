@@ -90,7 +90,8 @@ def main() -> int:
                     healthy_s, port, user)
         loaded = [line for line in logs(name) if "loaded model" in line]
         for line in loaded:
-            logger.info("server log: %s", line[:160])
+            model_id = line.split("loaded model ", 1)[1].split(" ", 1)[0]
+            logger.info("server log: %s ... %s", model_id, line[line.find(" on cpu: "):][:70])
         if not loaded or not all("kernel: native" in line for line in loaded):
             raise AssertionError("the server did not load its models on the native kernel")
 

@@ -32,20 +32,19 @@ RUN apt-get update \
  && rm -rf /tmp/wheels
 COPY . /src
 # rndf[server] (not editable: the sources stay behind), the kernel compiled where the runtime
-# stage looks for it (docker/prebuild_kernel.py), the probe and the stand-in compiler; then pip
-# itself leaves the environment
+# stage looks for it (docker/prebuild_kernel.py), the probe and the stand-in compiler, all
+# readable by every user (rndf.native writes the kernel owner-only); then pip leaves
 RUN pip install "/src[server]" \
  && python /src/docker/prebuild_kernel.py /opt/rndf/cc-version.txt \
  && install -D -m 0755 /src/docker/kernel-cc.sh /opt/rndf/bin/cc \
  && install -m 0644 /src/docker/healthcheck.py /opt/rndf/healthcheck.py \
  && pip uninstall -y pip \
- && find /opt/rndf -name __pycache__ -path '*/pip/*' -prune -exec rm -rf {} +
+ && chmod -R a+rX /opt/rndf
 
 # ---- runtime: the environment, the kernel, a non-root user; no compiler, no pip, no tests -----
 FROM ${BASE} AS runtime
 RUN groupadd --system --gid 10001 rndf \
  && useradd --system --uid 10001 --gid rndf --create-home --home-dir /home/rndf --shell /usr/sbin/nologin rndf
-COPY --from=builder /opt/rndf /opt/rndf
 # RNDF_NATIVE_CACHE and CC: the kernel built in the builder stage, found through the stand-in
 # compiler (docker/kernel-cc.sh). The server listens on every interface of the container.
 ENV PATH=/opt/rndf/venv/bin:$PATH \
@@ -62,3 +61,5 @@ HEALTHCHECK --interval=5s --timeout=4s --start-period=60s --retries=3 \
   CMD ["/opt/rndf/venv/bin/python", "/opt/rndf/healthcheck.py"]
 # exec form: rndf-server is PID 1 and receives SIGTERM itself (drain, then exit 0)
 ENTRYPOINT ["/opt/rndf/venv/bin/rndf-server"]
+# the environment last: with the vfs storage driver every instruction after it would copy it again
+COPY --from=builder /opt/rndf /opt/rndf
