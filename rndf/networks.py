@@ -22,9 +22,10 @@ This module knows nothing of gRPC, files or robots: it is pure torch.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -487,20 +488,7 @@ def distance_and_jacobian(
     if not (wrt_q or wrt_p):
         return DistanceJacobian(model(q, p), None, None)
 
-    # Inference tensors cannot take part in autograd: step out of inference mode, copy the
-    # inputs, and keep the caller's grad mode (torch.func computes its derivatives anyway).
-    grad_enabled = torch.is_grad_enabled()
-    with torch.inference_mode(False), torch.set_grad_enabled(grad_enabled):
-        if q.is_inference():
-            q = q.clone()
-        if p.is_inference():
-            p = p.clone()
-        if wrt_q and wrt_p:
-            d, vjp_fn = _vjp(model, q, p)
-        elif wrt_q:
-            d, vjp_fn = _vjp(lambda q_: model(q_, p), q)
-        else:
-            d, vjp_fn = _vjp(lambda p_: model(q, p_), p)
+    with _forward_for_vjp(model, q, p, wrt_q, wrt_p) as (d, vjp_fn):
         n_batch, n_links = d.shape
         # one one-hot cotangent per link: (L, B, L), row l selects output l
         eye = torch.eye(n_links, dtype=d.dtype, device=d.device)
@@ -564,7 +552,22 @@ def min_distance_and_gradient(
     if not (wrt_q or wrt_p):
         d = model(q, p)
         return MinDistanceGradient(d, d.min(dim=1).indices if link is None else link, None, None)
-    # as distance_and_jacobian: out of inference mode, on copies of inference tensors
+    with _forward_for_vjp(model, q, p, wrt_q, wrt_p) as (d, vjp_fn):
+        if link is None:
+            link = d.detach().min(dim=1).indices  # (B,): the first link on ties
+        cotangent = F.one_hot(link, d.shape[1]).to(d.dtype)  # (B, L): 1 at each sample's link
+        grads = vjp_fn(cotangent)  # (B, m) and/or (B, 3)
+    return MinDistanceGradient(d, link, grads[0] if wrt_q else None, grads[-1] if wrt_p else None)
+
+
+@contextlib.contextmanager
+def _forward_for_vjp(
+    model: Callable[[Tensor, Tensor], Tensor], q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool
+) -> Iterator[tuple[Tensor, Callable[..., tuple[Tensor, ...]]]]:
+    """d = model(q, p) (B, L) and its vjp function over the inputs asked for ((q, p), q or p),
+    usable inside the block. Inference tensors cannot take part in autograd: the block steps
+    out of inference mode, copies such inputs, and keeps the caller's grad mode (torch.func
+    computes its derivatives anyway)."""
     grad_enabled = torch.is_grad_enabled()
     with torch.inference_mode(False), torch.set_grad_enabled(grad_enabled):
         if q.is_inference():
@@ -572,16 +575,11 @@ def min_distance_and_gradient(
         if p.is_inference():
             p = p.clone()
         if wrt_q and wrt_p:
-            d, vjp_fn = _vjp(model, q, p)
+            yield _vjp(model, q, p)
         elif wrt_q:
-            d, vjp_fn = _vjp(lambda q_: model(q_, p), q)
+            yield _vjp(lambda q_: model(q_, p), q)
         else:
-            d, vjp_fn = _vjp(lambda p_: model(q, p_), p)
-        if link is None:
-            link = d.detach().min(dim=1).indices  # (B,): the first link on ties
-        cotangent = F.one_hot(link, d.shape[1]).to(d.dtype)  # (B, L): 1 at each sample's link
-        grads = vjp_fn(cotangent)  # (B, m) and/or (B, 3)
-    return MinDistanceGradient(d, link, grads[0] if wrt_q else None, grads[-1] if wrt_p else None)
+            yield _vjp(lambda p_: model(q, p_), p)
 
 
 def _vjp(fn: Callable[..., Tensor], *primals: Tensor) -> tuple[Tensor, Callable[..., tuple[Tensor, ...]]]:
