@@ -1,4 +1,5 @@
 from rndf_client._gen.rndf.v1 import model_pb2 as _model_pb2
+from rndf_client._gen.rndf.v1 import scene_pb2 as _scene_pb2
 from rndf_client._gen.rndf.v1 import tensor_pb2 as _tensor_pb2
 from google.protobuf.internal import containers as _containers
 from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
@@ -43,7 +44,7 @@ class GetModelResponse(_message.Message):
     def __init__(self, model: _Optional[_Union[_model_pb2.Model, _Mapping]] = ...) -> None: ...
 
 class DistanceRequest(_message.Message):
-    __slots__ = ("model_id", "q", "points", "point_mode", "return_jacobian", "return_point_gradient", "min_over_links", "strict_joint_limits")
+    __slots__ = ("model_id", "q", "points", "point_mode", "return_jacobian", "return_point_gradient", "min_over_links", "strict_joint_limits", "scene_id")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     Q_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
@@ -52,6 +53,7 @@ class DistanceRequest(_message.Message):
     RETURN_POINT_GRADIENT_FIELD_NUMBER: _ClassVar[int]
     MIN_OVER_LINKS_FIELD_NUMBER: _ClassVar[int]
     STRICT_JOINT_LIMITS_FIELD_NUMBER: _ClassVar[int]
+    SCENE_ID_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     q: _tensor_pb2.Tensor
     points: _tensor_pb2.Tensor
@@ -60,7 +62,8 @@ class DistanceRequest(_message.Message):
     return_point_gradient: bool
     min_over_links: bool
     strict_joint_limits: bool
-    def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_mode: _Optional[_Union[PointMode, str]] = ..., return_jacobian: _Optional[bool] = ..., return_point_gradient: _Optional[bool] = ..., min_over_links: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ...) -> None: ...
+    scene_id: str
+    def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_mode: _Optional[_Union[PointMode, str]] = ..., return_jacobian: _Optional[bool] = ..., return_point_gradient: _Optional[bool] = ..., min_over_links: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ..., scene_id: _Optional[str] = ...) -> None: ...
 
 class DistanceResponse(_message.Message):
     __slots__ = ("model_id", "model_version", "distance", "closest_link", "jacobian", "point_gradient", "q_clamped")
@@ -81,23 +84,27 @@ class DistanceResponse(_message.Message):
     def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., jacobian: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_gradient: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., q_clamped: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionRequest(_message.Message):
-    __slots__ = ("model_id", "q", "obstacle_points", "safety_margin", "return_link_collided", "strict_joint_limits")
+    __slots__ = ("model_id", "q", "obstacle_points", "safety_margin", "return_link_collided", "strict_joint_limits", "scene_id", "stop_at_first_collision")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     Q_FIELD_NUMBER: _ClassVar[int]
     OBSTACLE_POINTS_FIELD_NUMBER: _ClassVar[int]
     SAFETY_MARGIN_FIELD_NUMBER: _ClassVar[int]
     RETURN_LINK_COLLIDED_FIELD_NUMBER: _ClassVar[int]
     STRICT_JOINT_LIMITS_FIELD_NUMBER: _ClassVar[int]
+    SCENE_ID_FIELD_NUMBER: _ClassVar[int]
+    STOP_AT_FIRST_COLLISION_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     q: _tensor_pb2.Tensor
     obstacle_points: _tensor_pb2.Tensor
     safety_margin: float
     return_link_collided: bool
     strict_joint_limits: bool
-    def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obstacle_points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., safety_margin: _Optional[float] = ..., return_link_collided: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ...) -> None: ...
+    scene_id: str
+    stop_at_first_collision: bool
+    def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obstacle_points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., safety_margin: _Optional[float] = ..., return_link_collided: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ..., scene_id: _Optional[str] = ..., stop_at_first_collision: _Optional[bool] = ...) -> None: ...
 
 class CheckCollisionResponse(_message.Message):
-    __slots__ = ("model_id", "model_version", "collided", "min_distance", "closest_link", "closest_point", "link_collided", "q_clamped")
+    __slots__ = ("model_id", "model_version", "collided", "min_distance", "closest_link", "closest_point", "link_collided", "q_clamped", "first_collision", "num_checked")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     COLLIDED_FIELD_NUMBER: _ClassVar[int]
@@ -106,6 +113,8 @@ class CheckCollisionResponse(_message.Message):
     CLOSEST_POINT_FIELD_NUMBER: _ClassVar[int]
     LINK_COLLIDED_FIELD_NUMBER: _ClassVar[int]
     Q_CLAMPED_FIELD_NUMBER: _ClassVar[int]
+    FIRST_COLLISION_FIELD_NUMBER: _ClassVar[int]
+    NUM_CHECKED_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     model_version: str
     collided: _tensor_pb2.Tensor
@@ -114,7 +123,9 @@ class CheckCollisionResponse(_message.Message):
     closest_point: _tensor_pb2.Tensor
     link_collided: _tensor_pb2.Tensor
     q_clamped: bool
-    def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., min_distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_point: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., link_collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., q_clamped: _Optional[bool] = ...) -> None: ...
+    first_collision: int
+    num_checked: int
+    def __init__(self, model_id: _Optional[str] = ..., model_version: _Optional[str] = ..., collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., min_distance: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_link: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., closest_point: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., link_collided: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., q_clamped: _Optional[bool] = ..., first_collision: _Optional[int] = ..., num_checked: _Optional[int] = ...) -> None: ...
 
 class StreamDistanceRequest(_message.Message):
     __slots__ = ("request_id", "distance", "check_collision")

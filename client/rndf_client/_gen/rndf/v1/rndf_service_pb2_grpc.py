@@ -4,6 +4,7 @@ import grpc
 import warnings
 
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as rndf_dot_v1_dot_rndf__service__pb2
+from rndf_client._gen.rndf.v1 import scene_pb2 as rndf_dot_v1_dot_scene__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
@@ -60,6 +61,21 @@ class RndfServiceStub:
                 request_serializer=rndf_dot_v1_dot_rndf__service__pb2.StreamDistanceRequest.SerializeToString,
                 response_deserializer=rndf_dot_v1_dot_rndf__service__pb2.StreamDistanceResponse.FromString,
                 _registered_method=True)
+        self.RegisterScene = channel.unary_unary(
+                '/rndf.v1.RndfService/RegisterScene',
+                request_serializer=rndf_dot_v1_dot_scene__pb2.RegisterSceneRequest.SerializeToString,
+                response_deserializer=rndf_dot_v1_dot_scene__pb2.RegisterSceneResponse.FromString,
+                _registered_method=True)
+        self.UpdateScene = channel.unary_unary(
+                '/rndf.v1.RndfService/UpdateScene',
+                request_serializer=rndf_dot_v1_dot_scene__pb2.UpdateSceneRequest.SerializeToString,
+                response_deserializer=rndf_dot_v1_dot_scene__pb2.UpdateSceneResponse.FromString,
+                _registered_method=True)
+        self.DeleteScene = channel.unary_unary(
+                '/rndf.v1.RndfService/DeleteScene',
+                request_serializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneRequest.SerializeToString,
+                response_deserializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneResponse.FromString,
+                _registered_method=True)
 
 
 class RndfServiceServicer:
@@ -111,6 +127,28 @@ class RndfServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def RegisterScene(self, request, context):
+        """Stores an obstacle set for one model and returns its scene_id
+        (scene.proto). RESOURCE_EXHAUSTED beyond the server's scene limits.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def UpdateScene(self, request, context):
+        """Adds points to a scene or replaces them, and renews its lifetime.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def DeleteScene(self, request, context):
+        """Forgets a scene. NOT_FOUND if it is unknown or expired.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RndfServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -138,6 +176,21 @@ def add_RndfServiceServicer_to_server(servicer, server):
                     servicer.StreamDistance,
                     request_deserializer=rndf_dot_v1_dot_rndf__service__pb2.StreamDistanceRequest.FromString,
                     response_serializer=rndf_dot_v1_dot_rndf__service__pb2.StreamDistanceResponse.SerializeToString,
+            ),
+            'RegisterScene': grpc.unary_unary_rpc_method_handler(
+                    servicer.RegisterScene,
+                    request_deserializer=rndf_dot_v1_dot_scene__pb2.RegisterSceneRequest.FromString,
+                    response_serializer=rndf_dot_v1_dot_scene__pb2.RegisterSceneResponse.SerializeToString,
+            ),
+            'UpdateScene': grpc.unary_unary_rpc_method_handler(
+                    servicer.UpdateScene,
+                    request_deserializer=rndf_dot_v1_dot_scene__pb2.UpdateSceneRequest.FromString,
+                    response_serializer=rndf_dot_v1_dot_scene__pb2.UpdateSceneResponse.SerializeToString,
+            ),
+            'DeleteScene': grpc.unary_unary_rpc_method_handler(
+                    servicer.DeleteScene,
+                    request_deserializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneRequest.FromString,
+                    response_serializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -276,6 +329,87 @@ class RndfService:
             '/rndf.v1.RndfService/StreamDistance',
             rndf_dot_v1_dot_rndf__service__pb2.StreamDistanceRequest.SerializeToString,
             rndf_dot_v1_dot_rndf__service__pb2.StreamDistanceResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def RegisterScene(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/rndf.v1.RndfService/RegisterScene',
+            rndf_dot_v1_dot_scene__pb2.RegisterSceneRequest.SerializeToString,
+            rndf_dot_v1_dot_scene__pb2.RegisterSceneResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def UpdateScene(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/rndf.v1.RndfService/UpdateScene',
+            rndf_dot_v1_dot_scene__pb2.UpdateSceneRequest.SerializeToString,
+            rndf_dot_v1_dot_scene__pb2.UpdateSceneResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def DeleteScene(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/rndf.v1.RndfService/DeleteScene',
+            rndf_dot_v1_dot_scene__pb2.DeleteSceneRequest.SerializeToString,
+            rndf_dot_v1_dot_scene__pb2.DeleteSceneResponse.FromString,
             options,
             channel_credentials,
             insecure,
