@@ -43,6 +43,7 @@ from rndf_client._results import (
     ModelList,
     PointMode,
 )
+from rndf_client.kinematics import KinematicsResult
 
 __all__ = [
     "Aborted",
@@ -62,6 +63,7 @@ __all__ = [
     "InvalidArgument",
     "JointInfo",
     "Keepalive",
+    "KinematicsResult",
     "ModelInfo",
     "ModelList",
     "NotFound",

@@ -23,6 +23,7 @@ from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._messages import StreamQuery
 from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
+from rndf_client.kinematics import KinematicsResult, build_forward_kinematics, parse_forward_kinematics
 
 __all__ = ["AsyncDistanceClient", "AsyncDistanceStream"]
 
@@ -123,6 +124,18 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
         )
         query = self._collision_query(q, obstacle_points, options)
         return query.parse(await self._call("CheckCollision", query.request, timeout))
+
+    async def forward_kinematics(
+        self,
+        q: npt.ArrayLike,
+        *,
+        jacobian: bool = False,
+        model_id: str | None = None,
+        timeout: float | None = None,
+    ) -> KinematicsResult:
+        """As `DistanceClient.forward_kinematics`."""
+        request, plan = build_forward_kinematics(q, jacobian=jacobian, model_id=model_id or self.model_id)
+        return parse_forward_kinematics(await self._call("ForwardKinematics", request, timeout), plan)
 
     def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> AsyncDistanceStream:
         """Open an `AsyncDistanceStream` (call from a coroutine); arguments as `DistanceClient.stream`."""

@@ -20,6 +20,7 @@ from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
 from rndf_client._messages import StreamQuery
 from rndf_client._requests import CollisionOptions, DistanceOptions
 from rndf_client._results import CollisionResult, DistanceResult, ModelInfo, ModelList, PointMode
+from rndf_client.kinematics import KinematicsResult, build_forward_kinematics, parse_forward_kinematics
 
 __all__ = ["DistanceClient", "DistanceStream"]
 
@@ -177,6 +178,28 @@ class DistanceClient(BaseClient[grpc.Channel]):
         )
         query = self._collision_query(q, obstacle_points, options)
         return query.parse(self._call("CheckCollision", query.request, timeout))
+
+    def forward_kinematics(
+        self,
+        q: npt.ArrayLike,
+        *,
+        jacobian: bool = False,
+        model_id: str | None = None,
+        timeout: float | None = None,
+    ) -> KinematicsResult:
+        """Poses of every link of the model's robot at ``q``, and their geometric Jacobians.
+
+        Args:
+            q: ``(B, m)`` configurations, or ``(m,)`` for one (the B axis is then dropped).
+            jacobian: also return the geometric Jacobians ``(B, L, 6, m)``.
+            model_id, timeout: as for `distance`.
+
+        Returns:
+            A `KinematicsResult`: ``link_poses (B, L, 4, 4)`` (link frame -> base frame),
+            ``jacobian (B, L, 6, m)`` (linear rows, then angular, base frame) when asked.
+        """
+        request, plan = build_forward_kinematics(q, jacobian=jacobian, model_id=model_id or self.model_id)
+        return parse_forward_kinematics(self._call("ForwardKinematics", request, timeout), plan)
 
     def stream(self, *, model_id: str | None = None, timeout: float | None = None) -> DistanceStream:
         """Open a `DistanceStream`: many queries over one long-lived call.

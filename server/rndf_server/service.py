@@ -20,9 +20,10 @@ from typing import Any, TypeVar
 import grpc
 from google.protobuf.message import DecodeError
 
+from rndf_client._gen.rndf.v1 import kinematics_pb2 as kpb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc
-from rndf_server import codec
+from rndf_server import codec, kinematics
 from rndf_server.batcher import Batcher
 from rndf_server.errors import (
     Cancelled,
@@ -90,6 +91,11 @@ def add_to_server(servicer: RndfServicer, server: grpc.Server) -> None:
         "GetModel": unary(servicer.GetModel, pb.GetModelRequest, pb.GetModelResponse),
         "Distance": unary(servicer.Distance, pb.DistanceRequest, pb.DistanceResponse),
         "CheckCollision": unary(servicer.CheckCollision, pb.CheckCollisionRequest, pb.CheckCollisionResponse),
+        "ForwardKinematics": unary(
+            servicer.ForwardKinematics,
+            kpb.ForwardKinematicsRequest,
+            kpb.ForwardKinematicsResponse,
+        ),
         "StreamDistance": grpc.stream_stream_rpc_method_handler(
             servicer.StreamDistance,
             _lenient(pb.StreamDistanceRequest),
@@ -267,6 +273,16 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
             return codec.encode_collision(query, self._compute(models, query.model.id, query.work, context))
 
         return self._handle("CheckCollision", context, request, handle)
+
+    def ForwardKinematics(
+        self, request: kpb.ForwardKinematicsRequest, context: grpc.ServicerContext
+    ) -> kpb.ForwardKinematicsResponse:
+        return self._handle(
+            "ForwardKinematics",
+            context,
+            request,
+            lambda: kinematics.forward_kinematics(request, self._registry, self._limits),
+        )
 
     # ------------------------------------------------------------------ streaming
     def StreamDistance(

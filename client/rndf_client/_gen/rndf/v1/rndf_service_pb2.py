@@ -22,42 +22,43 @@ _runtime_version.ValidateProtobufRuntimeVersion(
 _sym_db = _symbol_database.Default()
 
 
+from rndf_client._gen.rndf.v1 import kinematics_pb2 as rndf_dot_v1_dot_kinematics__pb2
 from rndf_client._gen.rndf.v1 import model_pb2 as rndf_dot_v1_dot_model__pb2
 from rndf_client._gen.rndf.v1 import scene_pb2 as rndf_dot_v1_dot_scene__pb2
 from rndf_client._gen.rndf.v1 import tensor_pb2 as rndf_dot_v1_dot_tensor__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1arndf/v1/rndf_service.proto\x12\x07rndf.v1\x1a\x13rndf/v1/model.proto\x1a\x13rndf/v1/scene.proto\x1a\x14rndf/v1/tensor.proto\"\x13\n\x11ListModelsRequest\"N\n\x12ListModelsResponse\x12\x1e\n\x06models\x18\x01 \x03(\x0b\x32\x0e.rndf.v1.Model\x12\x18\n\x10\x64\x65\x66\x61ult_model_id\x18\x02 \x01(\t\"#\n\x0fGetModelRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\"1\n\x10GetModelResponse\x12\x1d\n\x05model\x18\x01 \x01(\x0b\x32\x0e.rndf.v1.Model\"\x87\x02\n\x0f\x44istanceRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x1a\n\x01q\x18\x02 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x1f\n\x06points\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12&\n\npoint_mode\x18\x04 \x01(\x0e\x32\x12.rndf.v1.PointMode\x12\x17\n\x0freturn_jacobian\x18\x05 \x01(\x08\x12\x1d\n\x15return_point_gradient\x18\x06 \x01(\x08\x12\x16\n\x0emin_over_links\x18\x07 \x01(\x08\x12\x1b\n\x13strict_joint_limits\x18\x08 \x01(\x08\x12\x10\n\x08scene_id\x18\t \x01(\t\"\xe4\x01\n\x10\x44istanceResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x15\n\rmodel_version\x18\x02 \x01(\t\x12!\n\x08\x64istance\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12%\n\x0c\x63losest_link\x18\x04 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12!\n\x08jacobian\x18\x05 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\'\n\x0epoint_gradient\x18\x06 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x11\n\tq_clamped\x18\x07 \x01(\x08\"\xf4\x01\n\x15\x43heckCollisionRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x1a\n\x01q\x18\x02 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12(\n\x0fobstacle_points\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x15\n\rsafety_margin\x18\x04 \x01(\x01\x12\x1c\n\x14return_link_collided\x18\x05 \x01(\x08\x12\x1b\n\x13strict_joint_limits\x18\x06 \x01(\x08\x12\x10\n\x08scene_id\x18\x07 \x01(\t\x12\x1f\n\x17stop_at_first_collision\x18\x08 \x01(\x08\"\xc3\x02\n\x16\x43heckCollisionResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x15\n\rmodel_version\x18\x02 \x01(\t\x12!\n\x08\x63ollided\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12%\n\x0cmin_distance\x18\x04 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12%\n\x0c\x63losest_link\x18\x05 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12&\n\rclosest_point\x18\x06 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12&\n\rlink_collided\x18\x07 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x11\n\tq_clamped\x18\x08 \x01(\x08\x12\x17\n\x0f\x66irst_collision\x18\t \x01(\x05\x12\x13\n\x0bnum_checked\x18\n \x01(\x05\"\x9d\x01\n\x15StreamDistanceRequest\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12,\n\x08\x64istance\x18\x02 \x01(\x0b\x32\x18.rndf.v1.DistanceRequestH\x00\x12\x39\n\x0f\x63heck_collision\x18\x03 \x01(\x0b\x32\x1e.rndf.v1.CheckCollisionRequestH\x00\x42\x07\n\x05query\"\xc7\x01\n\x16StreamDistanceResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12-\n\x08\x64istance\x18\x02 \x01(\x0b\x32\x19.rndf.v1.DistanceResponseH\x00\x12:\n\x0f\x63heck_collision\x18\x03 \x01(\x0b\x32\x1f.rndf.v1.CheckCollisionResponseH\x00\x12$\n\x05\x65rror\x18\x04 \x01(\x0b\x32\x13.rndf.v1.QueryErrorH\x00\x42\x08\n\x06result\"+\n\nQueryError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t*T\n\tPointMode\x12\x1a\n\x16POINT_MODE_UNSPECIFIED\x10\x00\x12\x15\n\x11POINT_MODE_PAIRED\x10\x01\x12\x14\n\x10POINT_MODE_CLOUD\x10\x02\x32\xe4\x04\n\x0bRndfService\x12\x45\n\nListModels\x12\x1a.rndf.v1.ListModelsRequest\x1a\x1b.rndf.v1.ListModelsResponse\x12?\n\x08GetModel\x12\x18.rndf.v1.GetModelRequest\x1a\x19.rndf.v1.GetModelResponse\x12?\n\x08\x44istance\x12\x18.rndf.v1.DistanceRequest\x1a\x19.rndf.v1.DistanceResponse\x12Q\n\x0e\x43heckCollision\x12\x1e.rndf.v1.CheckCollisionRequest\x1a\x1f.rndf.v1.CheckCollisionResponse\x12U\n\x0eStreamDistance\x12\x1e.rndf.v1.StreamDistanceRequest\x1a\x1f.rndf.v1.StreamDistanceResponse(\x01\x30\x01\x12N\n\rRegisterScene\x12\x1d.rndf.v1.RegisterSceneRequest\x1a\x1e.rndf.v1.RegisterSceneResponse\x12H\n\x0bUpdateScene\x12\x1b.rndf.v1.UpdateSceneRequest\x1a\x1c.rndf.v1.UpdateSceneResponse\x12H\n\x0b\x44\x65leteScene\x12\x1b.rndf.v1.DeleteSceneRequest\x1a\x1c.rndf.v1.DeleteSceneResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1arndf/v1/rndf_service.proto\x12\x07rndf.v1\x1a\x18rndf/v1/kinematics.proto\x1a\x13rndf/v1/model.proto\x1a\x13rndf/v1/scene.proto\x1a\x14rndf/v1/tensor.proto\"\x13\n\x11ListModelsRequest\"N\n\x12ListModelsResponse\x12\x1e\n\x06models\x18\x01 \x03(\x0b\x32\x0e.rndf.v1.Model\x12\x18\n\x10\x64\x65\x66\x61ult_model_id\x18\x02 \x01(\t\"#\n\x0fGetModelRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\"1\n\x10GetModelResponse\x12\x1d\n\x05model\x18\x01 \x01(\x0b\x32\x0e.rndf.v1.Model\"\x87\x02\n\x0f\x44istanceRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x1a\n\x01q\x18\x02 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x1f\n\x06points\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12&\n\npoint_mode\x18\x04 \x01(\x0e\x32\x12.rndf.v1.PointMode\x12\x17\n\x0freturn_jacobian\x18\x05 \x01(\x08\x12\x1d\n\x15return_point_gradient\x18\x06 \x01(\x08\x12\x16\n\x0emin_over_links\x18\x07 \x01(\x08\x12\x1b\n\x13strict_joint_limits\x18\x08 \x01(\x08\x12\x10\n\x08scene_id\x18\t \x01(\t\"\xe4\x01\n\x10\x44istanceResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x15\n\rmodel_version\x18\x02 \x01(\t\x12!\n\x08\x64istance\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12%\n\x0c\x63losest_link\x18\x04 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12!\n\x08jacobian\x18\x05 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\'\n\x0epoint_gradient\x18\x06 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x11\n\tq_clamped\x18\x07 \x01(\x08\"\xf4\x01\n\x15\x43heckCollisionRequest\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x1a\n\x01q\x18\x02 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12(\n\x0fobstacle_points\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x15\n\rsafety_margin\x18\x04 \x01(\x01\x12\x1c\n\x14return_link_collided\x18\x05 \x01(\x08\x12\x1b\n\x13strict_joint_limits\x18\x06 \x01(\x08\x12\x10\n\x08scene_id\x18\x07 \x01(\t\x12\x1f\n\x17stop_at_first_collision\x18\x08 \x01(\x08\"\xc3\x02\n\x16\x43heckCollisionResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x15\n\rmodel_version\x18\x02 \x01(\t\x12!\n\x08\x63ollided\x18\x03 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12%\n\x0cmin_distance\x18\x04 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12%\n\x0c\x63losest_link\x18\x05 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12&\n\rclosest_point\x18\x06 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12&\n\rlink_collided\x18\x07 \x01(\x0b\x32\x0f.rndf.v1.Tensor\x12\x11\n\tq_clamped\x18\x08 \x01(\x08\x12\x17\n\x0f\x66irst_collision\x18\t \x01(\x05\x12\x13\n\x0bnum_checked\x18\n \x01(\x05\"\x9d\x01\n\x15StreamDistanceRequest\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12,\n\x08\x64istance\x18\x02 \x01(\x0b\x32\x18.rndf.v1.DistanceRequestH\x00\x12\x39\n\x0f\x63heck_collision\x18\x03 \x01(\x0b\x32\x1e.rndf.v1.CheckCollisionRequestH\x00\x42\x07\n\x05query\"\xc7\x01\n\x16StreamDistanceResponse\x12\x12\n\nrequest_id\x18\x01 \x01(\t\x12-\n\x08\x64istance\x18\x02 \x01(\x0b\x32\x19.rndf.v1.DistanceResponseH\x00\x12:\n\x0f\x63heck_collision\x18\x03 \x01(\x0b\x32\x1f.rndf.v1.CheckCollisionResponseH\x00\x12$\n\x05\x65rror\x18\x04 \x01(\x0b\x32\x13.rndf.v1.QueryErrorH\x00\x42\x08\n\x06result\"+\n\nQueryError\x12\x0c\n\x04\x63ode\x18\x01 \x01(\x05\x12\x0f\n\x07message\x18\x02 \x01(\t*T\n\tPointMode\x12\x1a\n\x16POINT_MODE_UNSPECIFIED\x10\x00\x12\x15\n\x11POINT_MODE_PAIRED\x10\x01\x12\x14\n\x10POINT_MODE_CLOUD\x10\x02\x32\xc0\x05\n\x0bRndfService\x12\x45\n\nListModels\x12\x1a.rndf.v1.ListModelsRequest\x1a\x1b.rndf.v1.ListModelsResponse\x12?\n\x08GetModel\x12\x18.rndf.v1.GetModelRequest\x1a\x19.rndf.v1.GetModelResponse\x12?\n\x08\x44istance\x12\x18.rndf.v1.DistanceRequest\x1a\x19.rndf.v1.DistanceResponse\x12Q\n\x0e\x43heckCollision\x12\x1e.rndf.v1.CheckCollisionRequest\x1a\x1f.rndf.v1.CheckCollisionResponse\x12U\n\x0eStreamDistance\x12\x1e.rndf.v1.StreamDistanceRequest\x1a\x1f.rndf.v1.StreamDistanceResponse(\x01\x30\x01\x12N\n\rRegisterScene\x12\x1d.rndf.v1.RegisterSceneRequest\x1a\x1e.rndf.v1.RegisterSceneResponse\x12H\n\x0bUpdateScene\x12\x1b.rndf.v1.UpdateSceneRequest\x1a\x1c.rndf.v1.UpdateSceneResponse\x12H\n\x0b\x44\x65leteScene\x12\x1b.rndf.v1.DeleteSceneRequest\x1a\x1c.rndf.v1.DeleteSceneResponse\x12Z\n\x11\x46orwardKinematics\x12!.rndf.v1.ForwardKinematicsRequest\x1a\".rndf.v1.ForwardKinematicsResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'rndf.v1.rndf_service_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_POINTMODE']._serialized_start=1769
-  _globals['_POINTMODE']._serialized_end=1853
-  _globals['_LISTMODELSREQUEST']._serialized_start=103
-  _globals['_LISTMODELSREQUEST']._serialized_end=122
-  _globals['_LISTMODELSRESPONSE']._serialized_start=124
-  _globals['_LISTMODELSRESPONSE']._serialized_end=202
-  _globals['_GETMODELREQUEST']._serialized_start=204
-  _globals['_GETMODELREQUEST']._serialized_end=239
-  _globals['_GETMODELRESPONSE']._serialized_start=241
-  _globals['_GETMODELRESPONSE']._serialized_end=290
-  _globals['_DISTANCEREQUEST']._serialized_start=293
-  _globals['_DISTANCEREQUEST']._serialized_end=556
-  _globals['_DISTANCERESPONSE']._serialized_start=559
-  _globals['_DISTANCERESPONSE']._serialized_end=787
-  _globals['_CHECKCOLLISIONREQUEST']._serialized_start=790
-  _globals['_CHECKCOLLISIONREQUEST']._serialized_end=1034
-  _globals['_CHECKCOLLISIONRESPONSE']._serialized_start=1037
-  _globals['_CHECKCOLLISIONRESPONSE']._serialized_end=1360
-  _globals['_STREAMDISTANCEREQUEST']._serialized_start=1363
-  _globals['_STREAMDISTANCEREQUEST']._serialized_end=1520
-  _globals['_STREAMDISTANCERESPONSE']._serialized_start=1523
-  _globals['_STREAMDISTANCERESPONSE']._serialized_end=1722
-  _globals['_QUERYERROR']._serialized_start=1724
-  _globals['_QUERYERROR']._serialized_end=1767
-  _globals['_RNDFSERVICE']._serialized_start=1856
-  _globals['_RNDFSERVICE']._serialized_end=2468
+  _globals['_POINTMODE']._serialized_start=1795
+  _globals['_POINTMODE']._serialized_end=1879
+  _globals['_LISTMODELSREQUEST']._serialized_start=129
+  _globals['_LISTMODELSREQUEST']._serialized_end=148
+  _globals['_LISTMODELSRESPONSE']._serialized_start=150
+  _globals['_LISTMODELSRESPONSE']._serialized_end=228
+  _globals['_GETMODELREQUEST']._serialized_start=230
+  _globals['_GETMODELREQUEST']._serialized_end=265
+  _globals['_GETMODELRESPONSE']._serialized_start=267
+  _globals['_GETMODELRESPONSE']._serialized_end=316
+  _globals['_DISTANCEREQUEST']._serialized_start=319
+  _globals['_DISTANCEREQUEST']._serialized_end=582
+  _globals['_DISTANCERESPONSE']._serialized_start=585
+  _globals['_DISTANCERESPONSE']._serialized_end=813
+  _globals['_CHECKCOLLISIONREQUEST']._serialized_start=816
+  _globals['_CHECKCOLLISIONREQUEST']._serialized_end=1060
+  _globals['_CHECKCOLLISIONRESPONSE']._serialized_start=1063
+  _globals['_CHECKCOLLISIONRESPONSE']._serialized_end=1386
+  _globals['_STREAMDISTANCEREQUEST']._serialized_start=1389
+  _globals['_STREAMDISTANCEREQUEST']._serialized_end=1546
+  _globals['_STREAMDISTANCERESPONSE']._serialized_start=1549
+  _globals['_STREAMDISTANCERESPONSE']._serialized_end=1748
+  _globals['_QUERYERROR']._serialized_start=1750
+  _globals['_QUERYERROR']._serialized_end=1793
+  _globals['_RNDFSERVICE']._serialized_start=1882
+  _globals['_RNDFSERVICE']._serialized_end=2586
 # @@protoc_insertion_point(module_scope)

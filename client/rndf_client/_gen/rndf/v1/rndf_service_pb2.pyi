@@ -1,3 +1,4 @@
+from rndf_client._gen.rndf.v1 import kinematics_pb2 as _kinematics_pb2
 from rndf_client._gen.rndf.v1 import model_pb2 as _model_pb2
 from rndf_client._gen.rndf.v1 import scene_pb2 as _scene_pb2
 from rndf_client._gen.rndf.v1 import tensor_pb2 as _tensor_pb2

@@ -3,6 +3,7 @@
 import grpc
 import warnings
 
+from rndf_client._gen.rndf.v1 import kinematics_pb2 as rndf_dot_v1_dot_kinematics__pb2
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as rndf_dot_v1_dot_rndf__service__pb2
 from rndf_client._gen.rndf.v1 import scene_pb2 as rndf_dot_v1_dot_scene__pb2
 
@@ -75,6 +76,11 @@ class RndfServiceStub:
                 '/rndf.v1.RndfService/DeleteScene',
                 request_serializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneRequest.SerializeToString,
                 response_deserializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneResponse.FromString,
+                _registered_method=True)
+        self.ForwardKinematics = channel.unary_unary(
+                '/rndf.v1.RndfService/ForwardKinematics',
+                request_serializer=rndf_dot_v1_dot_kinematics__pb2.ForwardKinematicsRequest.SerializeToString,
+                response_deserializer=rndf_dot_v1_dot_kinematics__pb2.ForwardKinematicsResponse.FromString,
                 _registered_method=True)
 
 
@@ -149,6 +155,14 @@ class RndfServiceServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def ForwardKinematics(self, request, context):
+        """Poses of every link of the model's robot at configurations q, and
+        optionally their geometric Jacobians (rndf/v1/kinematics.proto).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_RndfServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -191,6 +205,11 @@ def add_RndfServiceServicer_to_server(servicer, server):
                     servicer.DeleteScene,
                     request_deserializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneRequest.FromString,
                     response_serializer=rndf_dot_v1_dot_scene__pb2.DeleteSceneResponse.SerializeToString,
+            ),
+            'ForwardKinematics': grpc.unary_unary_rpc_method_handler(
+                    servicer.ForwardKinematics,
+                    request_deserializer=rndf_dot_v1_dot_kinematics__pb2.ForwardKinematicsRequest.FromString,
+                    response_serializer=rndf_dot_v1_dot_kinematics__pb2.ForwardKinematicsResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -410,6 +429,33 @@ class RndfService:
             '/rndf.v1.RndfService/DeleteScene',
             rndf_dot_v1_dot_scene__pb2.DeleteSceneRequest.SerializeToString,
             rndf_dot_v1_dot_scene__pb2.DeleteSceneResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ForwardKinematics(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/rndf.v1.RndfService/ForwardKinematics',
+            rndf_dot_v1_dot_kinematics__pb2.ForwardKinematicsRequest.SerializeToString,
+            rndf_dot_v1_dot_kinematics__pb2.ForwardKinematicsResponse.FromString,
             options,
             channel_credentials,
             insecure,
