@@ -14,6 +14,8 @@ Metadata (``metadata["rndf"]``, a JSON object):
     domain                   optional: the box of the training points, {"frame": "base",
                              "lower": [x, y, z], "upper": [x, y, z]} (rndf.domain), outside
                              which the server answers a bound instead of the extrapolation
+    link_bounds              optional: per-link bounding spheres in the link frames and the
+                             culling slack (rndf.bounds), which the server culls points by
     training, evaluation     free-form records (settings, time, hardware; figures)
     created, rndf_version
     integrity                {"algorithm": "sha256", "tensors": {name: digest},
@@ -42,6 +44,7 @@ from typing import TYPE_CHECKING, Any
 
 import torch
 
+from rndf.bounds import LinkBounds
 from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, NetworkConfig, build_network, count_parameters
 
@@ -56,6 +59,7 @@ __all__ = [
     "load_checkpoint",
     "record_domain",
     "record_evaluation",
+    "record_link_bounds",
     "save_checkpoint",
     "seal_checkpoint",
 ]
@@ -140,6 +144,7 @@ class Checkpoint:
     training: dict[str, Any] = field(default_factory=dict)
     evaluation: dict[str, Any] = field(default_factory=dict)
     domain: Domain | None = None  # the training points' box; None: not recorded (older checkpoints)
+    link_bounds: LinkBounds | None = None  # per-link bounding spheres; None: not recorded
     created: str = ""
     path: Path | None = None
 
@@ -162,6 +167,7 @@ class Checkpoint:
             "parameters": count_parameters(self.network),
             "dataset": self.dataset,
             **({} if self.domain is None else {"domain": self.domain.to_dict()}),
+            **({} if self.link_bounds is None else {"link_bounds": self.link_bounds.to_dict()}),
             "training": self.training,
             "evaluation": self.evaluation,
             "created": self.created or _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
@@ -308,6 +314,14 @@ def load_checkpoint(
         domain = None if metadata.get("domain") is None else Domain.from_dict(metadata["domain"])
     except ValueError as exc:
         raise CheckpointError(f"{path}: bad domain: {exc}") from exc
+    try:
+        raw_bounds = metadata.get("link_bounds")
+        link_bounds = None if raw_bounds is None else LinkBounds.from_dict(raw_bounds)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise CheckpointError(f"{path}: bad link_bounds: {exc}") from exc
+    if link_bounds is not None and set(link_bounds.links) != set(robot.link_names):
+        raise CheckpointError(f"{path}: link_bounds name links {sorted(link_bounds.links)}, the robot "
+                              f"has {list(robot.link_names)}")
     if len(robot.joint_names) != config.n_joints or len(robot.link_names) != config.n_links:
         raise CheckpointError(
             f"{path}: the network takes {config.n_joints} joints and gives {config.n_links} links, "
@@ -351,6 +365,7 @@ def load_checkpoint(
         training=dict(metadata.get("training") or {}),
         evaluation=dict(metadata.get("evaluation") or {}),
         domain=domain,
+        link_bounds=link_bounds,
         created=str(metadata.get("created", "")),
         path=path,
     )
@@ -370,6 +385,12 @@ def record_domain(path: str | os.PathLike[str], domain: Domain) -> None:
     """Set a checkpoint's ``domain`` (the box of its training points; see rndf.domain),
     atomically, for checkpoints trained before the trainer recorded it."""
     _replace_metadata(path, "domain", domain.to_dict())
+
+
+def record_link_bounds(path: str | os.PathLike[str], bounds: LinkBounds) -> None:
+    """Set a checkpoint's ``link_bounds`` (rndf.bounds), atomically; the weights are copied
+    as they are."""
+    _replace_metadata(path, "link_bounds", bounds.to_dict())
 
 
 def seal_checkpoint(path: str | os.PathLike[str]) -> None:

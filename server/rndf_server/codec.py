@@ -151,6 +151,9 @@ def encode_collision(
     )
     if result.link_collided is not None:
         response.link_collided.CopyFrom(encode(result.link_collided))
+    hits = np.flatnonzero(result.collided)
+    response.first_collision = int(hits[0]) if hits.size else -1
+    response.num_checked = len(result.collided) if result.num_checked is None else result.num_checked
     return response
 
 

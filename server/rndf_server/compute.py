@@ -390,6 +390,8 @@ class CollisionResult:
     min_distance: float32 (B,), metres; +inf without obstacle points.
     closest_link, closest_point: int32 (B,); -1 without obstacle points.
     link_collided: bool (B, L) or None (unless asked).
+    num_checked: configurations evaluated, None for all (stop_at_first_collision stops early;
+        the entries after those are collided False, min_distance NaN, closest -1).
     """
 
     collided: np.ndarray
@@ -397,6 +399,7 @@ class CollisionResult:
     closest_link: np.ndarray
     closest_point: np.ndarray
     link_collided: np.ndarray | None
+    num_checked: int | None = None
 
 
 class CollisionWork:

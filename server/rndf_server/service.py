@@ -20,9 +20,11 @@ from typing import Any, TypeVar
 import grpc
 from google.protobuf.message import DecodeError
 
+import rndf_server.scene_service as scene_service
 from rndf_client._gen.rndf.v1 import kinematics_pb2 as kpb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2 as pb
 from rndf_client._gen.rndf.v1 import rndf_service_pb2_grpc
+from rndf_client._gen.rndf.v1 import scene_pb2 as spb
 from rndf_server import codec, kinematics
 from rndf_server.batcher import Batcher
 from rndf_server.errors import (
@@ -35,6 +37,7 @@ from rndf_server.errors import (
 )
 from rndf_server.metrics import Metrics
 from rndf_server.registry import ModelRegistry
+from rndf_server.scenes import SceneLimits, SceneStore, owner_of
 
 __all__ = ["MalformedMessage", "RndfServicer", "ServingSet", "add_to_server"]
 
@@ -91,6 +94,9 @@ def add_to_server(servicer: RndfServicer, server: grpc.Server) -> None:
         "GetModel": unary(servicer.GetModel, pb.GetModelRequest, pb.GetModelResponse),
         "Distance": unary(servicer.Distance, pb.DistanceRequest, pb.DistanceResponse),
         "CheckCollision": unary(servicer.CheckCollision, pb.CheckCollisionRequest, pb.CheckCollisionResponse),
+        "RegisterScene": unary(servicer.RegisterScene, spb.RegisterSceneRequest, spb.RegisterSceneResponse),
+        "UpdateScene": unary(servicer.UpdateScene, spb.UpdateSceneRequest, spb.UpdateSceneResponse),
+        "DeleteScene": unary(servicer.DeleteScene, spb.DeleteSceneRequest, spb.DeleteSceneResponse),
         "ForwardKinematics": unary(
             servicer.ForwardKinematics,
             kpb.ForwardKinematicsRequest,
@@ -118,6 +124,11 @@ class ServingSet:
     batchers: Mapping[str, Batcher]
 
 
+def _owner(context: grpc.ServicerContext) -> str:
+    """Whose scenes a call sees: its bearer token's (scenes.owner_of)."""
+    return owner_of(context.invocation_metadata())
+
+
 def _time_remaining(context: grpc.ServicerContext) -> float | None:
     remaining = context.time_remaining()
     return None if remaining is None or remaining > _NO_DEADLINE_S else remaining
@@ -134,8 +145,10 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
         metrics: Metrics,
         *,
         max_streams: int = 32,
+        scene_limits: SceneLimits | None = None,
     ) -> None:
         self._models = ServingSet(registry, batchers)
+        self.scenes = SceneStore(scene_limits)  # planning scenes, in this process's memory only
         self._limits = limits
         self._metrics = metrics
         self._ready = threading.Event()  # models warmed up
@@ -258,7 +271,12 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
         def handle() -> pb.DistanceResponse:
             self._check_serving()
             models = self._models
-            query = codec.decode_distance(request, models.registry, self._limits)
+            if request.scene_id:
+                model, work, clamped = scene_service.decode_scene_distance(
+                    request, models.registry, self._limits, self.scenes, _owner(context))
+                query = codec.DistanceQuery(model, work, clamped)
+            else:
+                query = codec.decode_distance(request, models.registry, self._limits)
             return codec.encode_distance(query, self._compute(models, query.model.id, query.work, context))
 
         return self._handle("Distance", context, request, handle)
@@ -269,10 +287,44 @@ class RndfServicer(rndf_service_pb2_grpc.RndfServiceServicer):
         def handle() -> pb.CheckCollisionResponse:
             self._check_serving()
             models = self._models
+            if request.scene_id or request.stop_at_first_collision:
+                scene_query = scene_service.decode_scene_collision(
+                    request, models.registry, self._limits, self.scenes, _owner(context))
+                result = scene_service.check_collision(
+                    scene_query, lambda work: self._compute(models, scene_query.model.id, work, context))
+                return codec.encode_collision(scene_query, result)
             query = codec.decode_collision(request, models.registry, self._limits)
             return codec.encode_collision(query, self._compute(models, query.model.id, query.work, context))
 
         return self._handle("CheckCollision", context, request, handle)
+
+    def RegisterScene(
+        self, request: spb.RegisterSceneRequest, context: grpc.ServicerContext
+    ) -> spb.RegisterSceneResponse:
+        def handle() -> spb.RegisterSceneResponse:
+            self._check_serving()
+            owner = _owner(context)
+            return scene_service.register_scene(request, self._registry, self.scenes, owner)
+
+        return self._handle("RegisterScene", context, request, handle)
+
+    def UpdateScene(
+        self, request: spb.UpdateSceneRequest, context: grpc.ServicerContext
+    ) -> spb.UpdateSceneResponse:
+        def handle() -> spb.UpdateSceneResponse:
+            self._check_serving()
+            owner = _owner(context)
+            return scene_service.update_scene(request, self._registry, self.scenes, owner)
+
+        return self._handle("UpdateScene", context, request, handle)
+
+    def DeleteScene(
+        self, request: spb.DeleteSceneRequest, context: grpc.ServicerContext
+    ) -> spb.DeleteSceneResponse:
+        return self._handle(
+            "DeleteScene", context, request,
+            lambda: scene_service.delete_scene(request, self.scenes, _owner(context)),
+        )
 
     def ForwardKinematics(
         self, request: kpb.ForwardKinematicsRequest, context: grpc.ServicerContext
@@ -358,10 +410,21 @@ class _Stream:
             return
         kind, models = request.WhichOneof("query"), servicer.models
         try:
-            if kind == "distance":
-                query: Any = codec.decode_distance(
+            owner = _owner(self._context)
+            if kind == "distance" and request.distance.scene_id:
+                model, work, clamped = scene_service.decode_scene_distance(
+                    request.distance, models.registry, servicer._limits, servicer.scenes, owner, "distance.")
+                query: Any = codec.DistanceQuery(model, work, clamped)
+            elif kind == "distance":
+                query = codec.decode_distance(
                     request.distance, models.registry, servicer._limits, "distance."
                 )
+            elif kind == "check_collision" and (
+                request.check_collision.scene_id or request.check_collision.stop_at_first_collision
+            ):
+                query = scene_service.decode_scene_collision(
+                    request.check_collision, models.registry, servicer._limits, servicer.scenes, owner,
+                    "check_collision.")
             elif kind == "check_collision":
                 query = codec.decode_collision(
                     request.check_collision, models.registry, servicer._limits, "check_collision."

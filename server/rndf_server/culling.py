@@ -1,0 +1,219 @@
+"""Culling a scene's points by the model's link bounding volumes (``rndf.bounds``).
+
+For configuration b, FK (``chain_poses``) puts every link's spheres in the base frame; the
+scene's KD-tree gives the points within r_s + threshold of each sphere centre, with
+
+    threshold = safety_margin + slack_m      (slack_m: the checkpoint's allowance for model error)
+
+and only those (configuration, point) pairs, the *candidates*, go through the network. A
+point outside every such ball is farther than the threshold from the spheres of every link,
+so farther than the threshold from the robot (the spheres hold each link's solid): its true
+distance exceeds margin + slack, and for a model whose error is below the slack the
+network's answer for it is above the margin too. Hence, for such a model:
+
+- ``collided`` and ``link_collided`` are exactly those of the unculled path, and
+- ``min_distance`` equals the unculled one wherever that is below the margin: the point
+  and link attaining it are candidates, whose outputs are the same network rows.
+
+Above the margin ``min_distance`` is a lower bound: the smallest of the candidates'
+network distances and the culled points' bound (at least the threshold; with no
+candidates, the exact distance from the nearest point to the nearest sphere, from the tree).
+``closest_point`` and ``closest_link`` are those of whichever attains it.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import Tensor
+
+from rndf.bounds import LinkBounds
+from rndf_server.chain_poses import ChainPoses
+from rndf_server.compute import CollisionResult, Kind, Outputs
+from rndf_server.errors import ResourceExhausted
+from rndf_server.registry import ServedModel
+from rndf_server.scenes import Scene
+
+__all__ = ["Candidates", "CulledCollisionWork", "LinkCuller", "culler_for"]
+
+_cullers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_NONE = object()  # cached: the model has no bounds
+_lock = threading.Lock()
+
+
+def culler_for(model: ServedModel) -> LinkCuller | None:
+    """The model's culler, None where its checkpoint records no link bounds (or they do
+    not fit its robot, e.g. a composite model). Built once per served model."""
+    with _lock:
+        culler = _cullers.get(model)
+    if culler is None:
+        bounds = getattr(model.checkpoint, "link_bounds", None)
+        try:
+            culler = _NONE if bounds is None else LinkCuller(model, bounds)
+        except ValueError:
+            culler = _NONE
+        with _lock:
+            _cullers[model] = culler
+    return None if culler is _NONE else culler
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Which samples of B configurations against N points are evaluated.
+
+    config_index, point_index: (K,) int64, sorted by configuration then point.
+    starts: (B + 1,) int64, configuration b's candidates are [starts[b], starts[b + 1]).
+    bound: (B,) float64 exact distance from the nearest point to the nearest sphere (+inf
+        without points); bound_point, bound_link: (B,) int32 its point and link (-1 without).
+    """
+
+    config_index: np.ndarray
+    point_index: np.ndarray
+    starts: np.ndarray
+    bound: np.ndarray
+    bound_point: np.ndarray
+    bound_link: np.ndarray
+
+
+def _joined(parts: list[np.ndarray]) -> np.ndarray:
+    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+
+
+class LinkCuller:
+    """One model's spheres and FK. Raises ValueError if the bounds do not fit the model."""
+
+    def __init__(self, model: ServedModel, bounds: LinkBounds) -> None:
+        names = tuple(model.robot.link_names)
+        missing = [n for n in names if n not in bounds.links]
+        if missing:
+            raise ValueError(f"link_bounds lack links {missing}")
+        self.slack_m = bounds.slack_m
+        self.poses = ChainPoses(model.robot.urdf_text, model.robot.joint_names, names)
+        self.centers = np.concatenate([bounds.links[n].centers for n in names])  # (S, 3) link frames
+        self.radii = np.concatenate([bounds.links[n].radii for n in names])  # (S,)
+        self.sphere_link = np.concatenate(
+            [np.full(bounds.links[n].radii.size, i) for i, n in enumerate(names)])  # (S,)
+
+    def world_spheres(self, q: np.ndarray) -> np.ndarray:
+        """q (B, m) -> sphere centres in the base frame (B, S, 3)."""
+        T = self.poses(q)[:, self.sphere_link]  # (B, S, 4, 4)
+        return np.einsum("bsij,sj->bsi", T[..., :3, :3], self.centers) + T[..., :3, 3]
+
+    def candidates(self, q: np.ndarray, tree: cKDTree | None, n_points: int, threshold: float) -> Candidates:
+        """The pairs of q (B, m) and the tree's points that culling keeps at ``threshold``."""
+        n_configs, n_spheres = q.shape[0], self.radii.size
+        if n_points == 0 or tree is None or n_configs == 0:
+            empty = np.zeros(0, np.int64)
+            return Candidates(empty, empty, np.zeros(n_configs + 1, np.int64), np.full(n_configs, np.inf),
+                              np.full(n_configs, -1, np.int32), np.full(n_configs, -1, np.int32))
+        centers = self.world_spheres(q).reshape(-1, 3)  # (B * S, 3)
+        radii = np.tile(self.radii, n_configs)  # (B * S,)
+        near = tree.query_ball_point(centers, radii + threshold)  # (B * S,) lists of point indices
+        configs, points, counts = [], [], np.zeros(n_configs, np.int64)
+        for b in range(n_configs):
+            lists = near[b * n_spheres:(b + 1) * n_spheres]
+            if any(len(x) for x in lists):
+                idx = np.unique(np.concatenate([np.asarray(x, np.int64) for x in lists]))
+                configs.append(np.full(idx.size, b, np.int64))
+                points.append(idx)
+                counts[b] = idx.size
+        gap, nearest = tree.query(centers, k=1)  # (B * S,)
+        gap = (gap - radii).reshape(n_configs, n_spheres)
+        which = gap.argmin(axis=1)  # (B,) the sphere nearest to any point
+        rows = np.arange(n_configs)
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        return Candidates(
+            _joined(configs), _joined(points), starts, gap[rows, which],
+            nearest.reshape(n_configs, n_spheres)[rows, which].astype(np.int32),
+            self.sphere_link[which].astype(np.int32),
+        )
+
+    def collision_work(self, q: Tensor, scene: Scene, safety_margin: float, n_links: int, *,
+                       link_collided: bool, max_samples: int) -> CulledCollisionWork:
+        """The CulledCollisionWork of q (B, m) against ``scene``."""
+        threshold = safety_margin + self.slack_m
+        tree = scene.tree if scene.tree is not None or scene.n_points == 0 else cKDTree(scene.points)
+        q_host = q.detach().cpu().numpy()
+        candidates = self.candidates(q_host, tree, scene.n_points, threshold)
+        if candidates.config_index.size > max_samples:
+            raise ResourceExhausted(
+                f"q: {candidates.config_index.size} (configuration, point) pairs within reach of the "
+                f"robot, over the server's limit of {max_samples} per request; split the request")
+        points = torch.from_numpy(scene.points)
+        if q.device.type != "cpu":
+            points = points.to(q.device)
+        return CulledCollisionWork(q, points, candidates, safety_margin, threshold, n_links, link_collided)
+
+
+class CulledCollisionWork:
+    """A CheckCollision over the candidates only (the ``compute`` Work protocol; it shares
+    passes with other collision works). Shapes as in ``compute.CollisionResult``."""
+
+    kind = Kind(False, False)
+
+    def __init__(self, q: Tensor, points: Tensor, candidates: Candidates, safety_margin: float,
+                 threshold: float, n_links: int, link_collided: bool) -> None:
+        self.q, self.points, self.candidates = q, points, candidates
+        self.safety_margin, self.threshold = float(safety_margin), float(threshold)
+        self.n_samples = int(candidates.config_index.size)
+        self._config = torch.from_numpy(candidates.config_index).to(q.device)
+        self._point = torch.from_numpy(candidates.point_index).to(q.device)
+        n_configs = q.shape[0]
+        self._min = np.full(n_configs, np.inf, np.float32)
+        self._link = np.full(n_configs, -1, np.int32)
+        self._closest = np.full(n_configs, -1, np.int32)
+        self._link_min = np.full((n_configs, n_links), np.inf, np.float32) if link_collided else None
+
+    def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
+        """q (k, m), p (k, 3) of candidates [start, stop)."""
+        return self.q[self._config[start:stop]], self.points[self._point[start:stop]]
+
+    def accept(self, start: int, stop: int, out: Outputs) -> None:
+        """Fold d (k, L) of candidates [start, stop) into their configurations' minima."""
+        d = out.d.detach().cpu().numpy() if out.d.device.type != "cpu" else out.d.detach().numpy()
+        configs = self.candidates.config_index[start:stop]
+        d_point, link = d.min(axis=1), d.argmin(axis=1)  # (k,): the first link on ties
+        # the candidates are sorted by configuration: segments of equal configs
+        seg = np.flatnonzero(np.diff(configs, prepend=-1))  # first row of each segment
+        seg_config = configs[seg]
+        best = np.minimum.reduceat(d_point, seg)  # (segments,)
+        # the first row of each segment attaining its minimum (the lowest point index)
+        is_best = d_point == np.repeat(best, np.diff(np.append(seg, configs.size)))
+        hit_rows = np.flatnonzero(is_best)
+        _, first = np.unique(np.searchsorted(seg, hit_rows, side="right") - 1, return_index=True)
+        rows = hit_rows[first]
+        better = best < self._min[seg_config]  # strict: earlier samples win ties
+        c = seg_config[better]
+        self._min[c] = best[better]
+        self._link[c] = link[rows[better]]
+        self._closest[c] = self.candidates.point_index[rows[better]]
+        if self._link_min is not None:
+            per_link = np.minimum.reduceat(d, seg, axis=0)  # (segments, L)
+            self._link_min[seg_config] = np.minimum(self._link_min[seg_config], per_link)
+
+    def result(self) -> CollisionResult:
+        cand, margin = self.candidates, self.safety_margin
+        n_configs = self._min.shape[0]
+        n_points = self.points.shape[0]
+        culled_some = np.diff(cand.starts) < n_points  # (B,)
+        # what the culled points are known to be beyond: the threshold (their spheres are
+        # farther), or the exact sphere distance of the nearest point when it is farther still
+        culled_bound = np.where(culled_some, np.maximum(cand.bound, self.threshold), np.inf)
+        use_bound = culled_bound < self._min
+        min_distance = np.where(use_bound, culled_bound, self._min).astype(np.float32)
+        link = np.where(use_bound, cand.bound_link, self._link).astype(np.int32)
+        point = np.where(use_bound, cand.bound_point, self._closest).astype(np.int32)
+        link_min = self._link_min
+        return CollisionResult(
+            collided=min_distance < margin,
+            min_distance=min_distance,
+            closest_link=link,
+            closest_point=point,
+            link_collided=None if link_min is None else link_min[:n_configs] < margin,
+        )
+
