@@ -20,8 +20,9 @@ Checkpoint record (metadata key ``link_bounds``)::
      "links": {"<link name>": {"centers": [[x, y, z], ...], "radii": [r, ...]}, ...}}
 
 ``slack_m`` is the model error the server allows for when culling: a point is skipped only
-where its bound exceeds the query's threshold plus ``slack_m`` (``default_slack``: 1.5 times
-the checkpoint's recorded largest absolute error, at least 2 cm).
+where its bound exceeds the query's threshold plus the slack, the larger of ``slack_m`` and
+``default_slack`` of the checkpoint's evaluation record as served (1.5 times its largest
+absolute error, at least 2 cm; 6 cm while none is recorded).
 """
 
 from __future__ import annotations
@@ -137,7 +138,12 @@ def fit_spheres(vertices: np.ndarray, max_spheres: int = 6) -> LinkSpheres:
     """Spheres (at most ``max_spheres``) whose union holds the convex hull of ``vertices``
     (V, 3), metres: the fewest-volume choice of k slabs."""
     vertices = np.asarray(vertices, dtype=np.float64)
-    hull_v, edges = _hull(vertices)
+    try:
+        hull_v, edges = _hull(vertices)
+    except Exception:  # a flat or degenerate mesh (Qhull refuses it): one sphere holds its vertices
+        middle = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
+        radius = float(np.linalg.norm(vertices - middle, axis=1).max()) + _ROUNDING_M
+        return LinkSpheres(middle[None], np.array([radius]))
     centered = hull_v - hull_v.mean(axis=0)
     _, _, axes = np.linalg.svd(centered, full_matrices=False)  # rows: principal axes
     best: tuple[float, np.ndarray, np.ndarray] | None = None

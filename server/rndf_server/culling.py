@@ -3,7 +3,7 @@
 For configuration b, FK (``chain_poses``) puts every link's spheres in the base frame; the
 scene's KD-tree gives the points within r_s + threshold of each sphere centre, with
 
-    threshold = safety_margin + slack_m      (slack_m: the checkpoint's allowance for model error)
+    threshold = safety_margin + slack      (slack: the allowance for model error, rndf.bounds)
 
 and only those (configuration, point) pairs, the *candidates*, go through the network. A
 point outside every such ball is farther than the threshold from the spheres of every link,
@@ -32,7 +32,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from rndf.bounds import LinkBounds
+from rndf.bounds import LinkBounds, default_slack
 from rndf_server.chain_poses import ChainPoses
 from rndf_server.compute import CollisionResult, Kind, Outputs
 from rndf_server.errors import ResourceExhausted
@@ -92,7 +92,8 @@ class LinkCuller:
         missing = [n for n in names if n not in bounds.links]
         if missing:
             raise ValueError(f"link_bounds lack links {missing}")
-        self.slack_m = bounds.slack_m
+        # the recorded slack, or more where the evaluation recorded since asks for more
+        self.slack_m = max(bounds.slack_m, default_slack(model.evaluation))
         self.poses = ChainPoses(model.robot.urdf_text, model.robot.joint_names, names)
         self.centers = np.concatenate([bounds.links[n].centers for n in names])  # (S, 3) link frames
         self.radii = np.concatenate([bounds.links[n].radii for n in names])  # (S,)
@@ -191,7 +192,7 @@ class CulledCollisionWork:
         c = seg_config[better]
         self._min[c] = best[better]
         self._link[c] = link[rows[better]]
-        self._closest[c] = self.candidates.point_index[rows[better]]
+        self._closest[c] = self.candidates.point_index[start + rows[better]]
         if self._link_min is not None:
             per_link = np.minimum.reduceat(d, seg, axis=0)  # (segments, L)
             self._link_min[seg_config] = np.minimum(self._link_min[seg_config], per_link)

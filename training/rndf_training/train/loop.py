@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from rndf.bounds import bounds_from_robot, default_slack
 from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
 from rndf.domain import Domain
 from rndf.networks import DistanceNetwork, build_network, count_parameters
@@ -64,6 +65,7 @@ def _fit(data_dir: str | os.PathLike, out: Path, config: TrainConfig, *, resume:
     torch.manual_seed(config.seed)
     data = TrainingData(dataset, config.val_fraction, config.seed, device)
     domain = Domain.from_points(data.points)  # the box the model is trained in (rndf.domain)
+    link_bounds = bounds_from_robot(robot, default_slack({}))  # spheres for culling (rndf.bounds)
     train_index = data.sample_indices(data.train_configs)
     val_index = _validation_index(data, config)
 
@@ -118,7 +120,7 @@ def _fit(data_dir: str | os.PathLike, out: Path, config: TrainConfig, *, resume:
             save_checkpoint(Checkpoint(
                 network=network, model_id=model_id, model_version=config.model_version,
                 robot=RobotInfo.from_description(robot), dataset=dataset_record, domain=domain,
-                training={**training_record, "validation": val},
+                link_bounds=link_bounds, training={**training_record, "validation": val},
             ), out / "best.safetensors")
         if distributed.is_main:
             save_state(state_path, training_state(config, network, opt, run, dataset))

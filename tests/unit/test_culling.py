@@ -1,0 +1,118 @@
+"""Culling by link bounding spheres against the unculled path, on the bundled K=64 model with
+its recorded bounds: the same collided flags (per configuration and per link) on random
+scenes, the same minimum wherever it is below the margin, and a lower bound elsewhere."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rndf.bounds import LinkBounds, bounds_from_robot, default_slack
+from rndf.bundled import bundled_model_dir
+from rndf.checkpoint import load_checkpoint
+from rndf_server.chain_poses import ChainPoses
+from rndf_server.compute import CollisionWork, Evaluator, run
+from rndf_server.culling import culler_for
+from rndf_server.registry import ServedModel
+from rndf_server.scenes import SceneStore
+
+
+@pytest.fixture(scope="module")
+def served():
+    path = bundled_model_dir() / "iiwa-rndf-k64.safetensors"
+    checkpoint = load_checkpoint(path)
+    if checkpoint.link_bounds is None:
+        pytest.fail(f"{path} records no link_bounds (scripts/record_link_bounds.py)")
+    model = ServedModel.from_checkpoint(checkpoint, torch.device("cpu"))
+    return model, Evaluator(checkpoint.network, domain=checkpoint.domain)
+
+
+def test_chain_poses_match_the_robots_fk(iiwa):
+    poses = ChainPoses(iiwa.urdf_text, iiwa.joint_names, iiwa.link_names)
+    q = iiwa.sample_q(32, np.random.default_rng(0))
+    np.testing.assert_allclose(poses(q), iiwa.forward_kinematics(q).numpy(), atol=1e-6, rtol=0)
+
+
+def test_spheres_hold_every_vertex_and_the_hull(iiwa):
+    bounds = bounds_from_robot(iiwa, 0.05)
+    rng = np.random.default_rng(0)
+    for name, mesh in zip(iiwa.link_names, iiwa.meshes, strict=True):
+        spheres = bounds.links[name]
+        assert (spheres.distance(mesh.vertices) <= 0).all(), name
+        # points of the convex hull: random convex combinations of vertices
+        weights = rng.dirichlet(np.ones(4), size=2000)
+        picks = rng.integers(0, len(mesh.vertices), (2000, 4))
+        inside = np.einsum("nk,nkj->nj", weights, mesh.vertices[picks])
+        assert (spheres.distance(inside) <= 0).all(), name
+    assert LinkBounds.from_dict(bounds.to_dict()).to_dict() == bounds.to_dict()
+
+
+def test_sphere_distance_is_a_lower_bound_of_the_mesh_distance(iiwa):
+    import trimesh
+
+    bounds = bounds_from_robot(iiwa, 0.05)
+    rng = np.random.default_rng(1)
+    for name, mesh in zip(iiwa.link_names, iiwa.meshes, strict=True):
+        points = rng.uniform(-0.6, 0.6, (400, 3))
+        exact = trimesh.proximity.ProximityQuery(mesh.to_trimesh()).on_surface(points)[1]
+        outside = bounds.links[name].distance(points) > 0
+        assert (bounds.links[name].distance(points)[outside] <= exact[outside] + 1e-9).all(), name
+
+
+def test_default_slack():
+    assert default_slack({"max_abs_error_m": 0.05}) == pytest.approx(0.075)
+    assert default_slack({"max_abs_error_m": 0.001}) == 0.02
+    assert default_slack({}) == 0.06
+
+
+@pytest.mark.parametrize("n_points", [60, 400])
+def test_culled_answers_equal_the_unculled_ones(served, n_points):
+    model, evaluator = served
+    culler = culler_for(model)
+    assert culler is not None and culler.slack_m >= default_slack(model.evaluation)
+    store, rng = SceneStore(), np.random.default_rng(n_points)
+    collided, answers = 0, 0
+    for _ in range(3):
+        points = rng.uniform([-1.0, -1.0, -0.3], [1.0, 1.0, 1.4], (n_points, 3)).astype(np.float32)
+        points = points[np.linalg.norm(points - [0.0, 0.0, 0.1], axis=1) > 0.35]  # off the fixed base
+        scene = store.register("", model.id, points, 60)
+        q = torch.from_numpy(rng.uniform(model.lower, model.upper, (48, 7)).astype(np.float32))
+        for margin in (0.0, 0.02, 0.1):
+            unculled = run(CollisionWork(q, torch.from_numpy(points), safety_margin=margin, n_links=8,
+                                         link_collided=True), evaluator)
+            work = culler.collision_work(q, scene, margin, 8, link_collided=True, max_samples=2**22)
+            culled = run(work, evaluator, max_samples=700)  # several passes, split configurations
+            assert work.n_samples < 48 * len(points)
+            np.testing.assert_array_equal(culled.collided, unculled.collided)
+            np.testing.assert_array_equal(culled.link_collided, unculled.link_collided)
+            below = unculled.min_distance < margin
+            np.testing.assert_allclose(culled.min_distance[below], unculled.min_distance[below], atol=1e-6)
+            np.testing.assert_array_equal(culled.closest_point[below], unculled.closest_point[below])
+            np.testing.assert_array_equal(culled.closest_link[below], unculled.closest_link[below])
+            assert (culled.min_distance[~below] >= margin).all()
+            assert (culled.min_distance[~below] <= unculled.min_distance[~below] + 1e-6).all()
+            collided, answers = collided + int(below.sum()), answers + below.size
+    assert 0 < collided < answers  # the scenes are neither empty nor full
+
+
+def test_no_candidates_reports_the_exact_sphere_distance(served):
+    model, evaluator = served
+    culler = culler_for(model)
+    points = np.array([[3.0, 0.0, 0.5], [0.0, -4.0, 0.2]], np.float32)
+    scene = SceneStore().register("", model.id, points, 60)
+    q = torch.zeros(2, 7)
+    result = run(culler.collision_work(q, scene, 0.02, 8, link_collided=False, max_samples=100), evaluator)
+    centers = culler.world_spheres(q.numpy().astype(np.float64))[0]
+    gaps = np.linalg.norm(points[:, None] - centers[None], axis=2) - culler.radii[None]
+    np.testing.assert_allclose(result.min_distance, gaps.min(), rtol=1e-6)
+    assert not result.collided.any()
+    assert result.closest_point[0] == np.unravel_index(gaps.argmin(), gaps.shape)[0]
+
+
+def test_models_without_bounds_are_not_culled(tmp_path):
+    from rndf_server.testing import make_checkpoint
+
+    checkpoint = load_checkpoint(make_checkpoint(tmp_path / "m.safetensors", model_id="m"))
+    assert checkpoint.link_bounds is None
+    assert culler_for(ServedModel.from_checkpoint(checkpoint, torch.device("cpu"))) is None
