@@ -80,7 +80,8 @@ def test_service_shape():
     service = rndf_service_pb2.DESCRIPTOR.services_by_name["RndfService"]
     assert service.full_name == "rndf.v1.RndfService"
     methods = {m.name: m for m in service.methods}
-    unary = ("ListModels", "GetModel", "Distance", "CheckCollision")
+    unary = ("ListModels", "GetModel", "Distance", "CheckCollision", "RegisterScene", "UpdateScene",
+             "DeleteScene", "ForwardKinematics")
     assert set(methods) == {*unary, "StreamDistance"}
     assert methods["StreamDistance"].client_streaming and methods["StreamDistance"].server_streaming
     assert not any(methods[n].client_streaming or methods[n].server_streaming for n in unary)
