@@ -36,6 +36,7 @@ from rndf_server.errors import StartupError
 from rndf_server.hosting import ModelHost
 from rndf_server.metrics import Metrics
 from rndf_server.registry import ModelRegistry, resolve_device
+from rndf_server.scenes import SceneLimits
 from rndf_server.service import RndfServicer, ServingSet, add_to_server
 
 __all__ = ["SERVICE_NAME", "DrainingHealthServicer", "RunningServer", "run_server"]
@@ -154,7 +155,13 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
     limits = Limits(
         config.max_request_samples, config.max_message_bytes, config.strict_joint_limits, config.joint_domain
     )
-    servicer = RndfServicer(ModelRegistry({}), {}, limits, metrics, max_streams=config.resolved_max_streams)
+    try:
+        scene_limits = SceneLimits(config.max_scenes, config.max_scene_points, config.scene_ttl_s,
+                                   config.max_scene_ttl_s)
+    except ValueError as exc:
+        raise StartupError(f"scene settings: {exc}") from None
+    servicer = RndfServicer(ModelRegistry({}), {}, limits, metrics, max_streams=config.resolved_max_streams,
+                            scene_limits=scene_limits)
     health_servicer = DrainingHealthServicer()
     ready = threading.Event()
 

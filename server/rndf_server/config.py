@@ -134,6 +134,14 @@ class ServerConfig:
         "that streams never hold the threads that unary calls and health checks need; "
         "0 = grpc_threads / 2",
     )
+    max_scenes: int = _opt(
+        64,
+        "planning scenes (RegisterScene) held at most, every token's together; one more is "
+        "refused with RESOURCE_EXHAUSTED. Scenes live in this process's memory only",
+    )
+    max_scene_points: int = _opt(200_000, "points per planning scene at most (with primitives' points)")
+    scene_ttl_s: float = _opt(600.0, "a planning scene's lifetime when RegisterScene leaves ttl_s 0")
+    max_scene_ttl_s: float = _opt(86_400.0, "the longest lifetime a planning scene may ask for")
     # --- lifecycle
     grace_s: float = _opt(
         10.0,
@@ -211,6 +219,10 @@ class ServerConfig:
             "grace_s",
             "max_connection_age_s",
             "max_streams",
+            "max_scenes",
+            "max_scene_points",
+            "scene_ttl_s",
+            "max_scene_ttl_s",
             "drain_notice_s",
             "model_poll_s",
         ):

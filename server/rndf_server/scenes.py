@@ -51,9 +51,9 @@ class SceneLimits:
 
     def __post_init__(self) -> None:
         if self.max_scenes < 1 or self.max_points < 1:
-            raise ValueError("max_scenes and max_points must be >= 1")
+            raise ValueError("max_scenes and max_scene_points must be >= 1")
         if not 0 < self.default_ttl_s <= self.max_ttl_s:
-            raise ValueError("default_ttl_s must be > 0 and <= max_ttl_s")
+            raise ValueError("scene_ttl_s must be > 0 and at most max_scene_ttl_s")
 
 
 @dataclass(frozen=True, eq=False)
