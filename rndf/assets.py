@@ -95,7 +95,48 @@ def _allegro() -> Preset:
     )
 
 
-PRESETS: dict[str, Callable[[], Preset]] = {"iiwa": _iiwa, "allegro": _allegro}
+# Robots generated from the two above (rndf.arm_hand; scripts/generate_robot_urdfs.py writes
+# them): the Allegro hand's chain models and the iiwa carrying the hand.
+ROBOTS_DIR = Path(__file__).parent / "robots"
+
+
+def _hand_package_map() -> dict[str, Path]:
+    return dict(_allegro().package_map)
+
+
+def _generated(name: str, file_name: str, description: str, *, arm: bool) -> Callable[[], Preset]:
+    def make() -> Preset:
+        package_map = _hand_package_map()
+        if arm:
+            # package://pybullet_data/kuka_iiwa/... -> site-packages/pybullet_data/kuka_iiwa/...
+            package_map["pybullet_data"] = _package_dir("pybullet_data", "pybullet").parent
+        return Preset(
+            name=name,
+            urdf_path=ROBOTS_DIR / file_name,
+            package_map=package_map,
+            # the hand's chain URDFs keep the Allegro's boxes as collision geometry; the system
+            # URDF's hand collision geometry is its visual meshes, and the iiwa's is its meshes
+            geometry="collision" if arm else "visual",
+            description=description,
+        )
+
+    return make
+
+
+PRESETS: dict[str, Callable[[], Preset]] = {
+    "iiwa": _iiwa,
+    "allegro": _allegro,
+    "allegro-palm": _generated(
+        "allegro-palm", "allegro_palm.urdf", "Allegro palm chain, no joints, 1 link", arm=False),
+    "allegro-finger": _generated(
+        "allegro-finger", "allegro_finger.urdf",
+        "Allegro finger chain (index; middle and ring are the same), 4 joints, 5 links", arm=False),
+    "allegro-thumb": _generated(
+        "allegro-thumb", "allegro_thumb.urdf", "Allegro thumb chain, 4 joints, 5 links", arm=False),
+    "iiwa-allegro": _generated(
+        "iiwa-allegro", "iiwa_allegro.urdf",
+        "KUKA iiwa with the Allegro hand on its flange, 23 joints, 29 links", arm=True),
+}
 
 
 def resolve_preset(name: str) -> Preset:

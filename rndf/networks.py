@@ -92,7 +92,8 @@ def check_inputs(q: Any, p: Any, n_joints: int | None) -> None:
             raise ValueError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
     if q.ndim != 2 or (n_joints is not None and q.shape[1] != n_joints):
         raise ValueError(
-            f"q must have shape (B, {n_joints or 'm'}) (joint angles in rad), got {tuple(q.shape)}"
+            f"q must have shape (B, {'m' if n_joints is None else n_joints}) (joint angles in rad), "
+            f"got {tuple(q.shape)}"
         )
     if p.ndim != 2 or p.shape[1] != 3:
         raise ValueError(f"p must have shape (B, 3) (points in m), got {tuple(p.shape)}")
@@ -126,10 +127,11 @@ class NetworkConfig:
     def __post_init__(self) -> None:
         if self.arch not in ARCHS:
             raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
-        for name in ("n_joints", "n_links", "k"):
+        # n_joints may be 0: a chain with no joints (the Allegro palm) is a field of p alone
+        for name, least in (("n_joints", 0), ("n_links", 1), ("k", 1)):
             value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                raise ValueError(f"{name} must be an int >= {least}, got {value!r}")
         if not isinstance(self.dropout, (int, float)) or isinstance(self.dropout, bool):
             raise ValueError(f"dropout must be a float in [0, 1), got {self.dropout!r}")
         if not 0.0 <= self.dropout < 1.0:

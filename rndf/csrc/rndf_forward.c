@@ -1149,7 +1149,7 @@ static int check(const struct rndf_net *net) {
     if (net->n_backbone < 1 || net->n_backbone > MAX_LAYERS || net->n_tail < 1 || net->n_tail > MAX_LAYERS)
         return -1;
     const int k = net->k, n_enc = ENCODING_TERMS * (net->n_joints + 3);
-    if (net->n_joints < 1 || net->n_links < 1 || k <= n_enc) return -1;
+    if (net->n_joints < 0 || net->n_links < 1 || k <= n_enc) return -1; /* m = 0: a chain with no joints */
     int width = n_enc;
     for (int i = 0; i < net->n_backbone; i++) {
         if (check_dense(&net->backbone[i], width)) return -1;

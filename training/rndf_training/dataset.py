@@ -473,7 +473,7 @@ def dataset_statistics(dataset: Dataset, bins: int = 10) -> dict:
     L = sdf.shape[-1]
     d_min = sdf.min(axis=-1).reshape(-1)
     link_names = dataset.link_names
-    limits = np.asarray(dataset.manifest["robot"]["joint_limits"])
+    limits = np.asarray(dataset.manifest["robot"]["joint_limits"], dtype=np.float64).reshape(-1, 2)
     expansion = dataset.manifest["sampler"]["limit_expansion"]
     pad = 0.5 * expansion * (limits[:, 1] - limits[:, 0])
     lo, hi = limits[:, 0] - pad, limits[:, 1] + pad

@@ -67,7 +67,8 @@ def evaluate_checkpoint(model: str | os.PathLike, data: str | os.PathLike, *,
         field = RobotDistanceField(description)
 
     jacobian = None
-    if config.jacobian_samples:
+    # a chain without joints (the Allegro palm) has no dd/dq to check
+    if config.jacobian_samples and len(dataset.joint_names):
         t0 = time.perf_counter()
         jacobian = _jacobian_check(network, field, dataset, config, torch_device)
         timing["jacobian_seconds"] = time.perf_counter() - t0

@@ -216,7 +216,11 @@ def _train_epoch(train_forward: Callable, data: TrainingData, pool: torch.Tensor
     each global batch, with the global batch's RMSE gradient (all ranks the same)."""
     from tqdm import tqdm
 
-    order = pool[torch.randperm(len(pool), generator=opt.generator)[:epoch_samples]]
+    # an epoch longer than the pool (a small dataset) draws several permutations in a row;
+    # one permutation, the same draws as before, when the pool holds the epoch
+    draws = -(-epoch_samples // len(pool))
+    order = torch.cat([pool[torch.randperm(len(pool), generator=opt.generator)]
+                       for _ in range(draws)])[:epoch_samples]
     sq_sum, n_seen = 0.0, 0
     bar = tqdm(range(steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
                disable=not progress, leave=False, unit="step")
