@@ -384,6 +384,18 @@ def _check_joints(q: np.ndarray, model: ModelSpec, name: str, strict: bool, limi
     return True
 
 
+def _configurations(tensor: Any, name: str, model: ModelSpec) -> np.ndarray:
+    """q (B, m) for ``model``; a wrong shape's message also names the model's joints, so that
+    q for another model (the arm's 7 joints sent to an arm with a hand) says what is expected."""
+    try:
+        return _array(tensor, name, ("B", model.n_joints))
+    except RequestError as exc:
+        if exc.code != "INVALID_ARGUMENT" or "expected shape" not in exc.message:
+            raise
+        raise _invalid(f"{exc.message}; the model has {model.n_joints} joints, in this order: "
+                       f"{', '.join(model.joint_names)}") from None
+
+
 def check_distance(
     request: rndf_service_pb2.DistanceRequest, model: ModelSpec, limits: Limits, prefix: str = ""
 ) -> DistanceInputs:
@@ -391,7 +403,7 @@ def check_distance(
     RequestError. ``prefix`` is prepended to field names (e.g. "distance.")."""
     mode = _enum(request.point_mode, rndf_service_pb2.PointMode, prefix + "point_mode", (_PAIRED, _CLOUD))
     m, n_links = model.n_joints, model.n_links
-    q = _array(request.q, prefix + "q", ("B", m))
+    q = _configurations(request.q, prefix + "q", model)
     n_configs = q.shape[0]
     if mode == _PAIRED:
         points = _array(request.points, prefix + "points", ("B", 3))
@@ -425,7 +437,7 @@ def check_collision(
     request: rndf_service_pb2.CheckCollisionRequest, model: ModelSpec, limits: Limits, prefix: str = ""
 ) -> CollisionInputs:
     """Validate a CheckCollisionRequest for ``model`` (raises like check_distance)."""
-    q = _array(request.q, prefix + "q", ("B", model.n_joints))
+    q = _configurations(request.q, prefix + "q", model)
     obstacles = _array(request.obstacle_points, prefix + "obstacle_points", ("N", 3))
     margin = request.safety_margin
     if not math.isfinite(margin) or margin < 0:

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rndf.composite import CompositeModel
 from rndf.domain import Domain
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
 from rndf.networks import DistanceNetwork
@@ -120,7 +121,7 @@ class Evaluator:
 
     def __init__(
         self,
-        network: DistanceNetwork,
+        network: DistanceNetwork | CompositeModel,
         *,
         chunk_samples: int = 0,
         jacobian_chunk_samples: int = 0,
@@ -136,13 +137,22 @@ class Evaluator:
         self.domain = domain
         self.on_beyond_box = on_beyond_box
         self.on_nonfinite = on_nonfinite
-        self.device = next(network.parameters()).device
         chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
-        if compute_path == "fast":
-            self.impl: FastRNDF | EagerEvaluator = fast_evaluator(network, **chunks, workers=workers)
+        self.impl: FastRNDF | EagerEvaluator | CompositeModel
+        if isinstance(network, CompositeModel):
+            # built with its parts' evaluators (rndf.composite.load_composite: compute path,
+            # chunks and workers); each part applies its own trained box
+            self.device = network.device
+            self.impl = network
+            parts = {type(part.impl) for part in network.parts}
+            self.compute_path = "fast" if parts <= {FastRNDF} else "eager"
         else:
-            self.impl = EagerEvaluator(network, **chunks)
-        self.compute_path = "fast" if isinstance(self.impl, FastRNDF) else "eager"  # what runs
+            self.device = next(network.parameters()).device
+            if compute_path == "fast":
+                self.impl = fast_evaluator(network, **chunks, workers=workers)
+            else:
+                self.impl = EagerEvaluator(network, **chunks)
+            self.compute_path = "fast" if isinstance(self.impl, FastRNDF) else "eager"  # what runs
         # what computes values on the fast path: "native" (rndf.native's C kernel) or "torch"
         self.values_kernel = getattr(self.impl, "values_kernel", "torch")
         if getattr(self.impl, "uses_amx", False):
@@ -152,7 +162,9 @@ class Evaluator:
         self.jacobian_chunk_samples = self.impl.jacobian_chunk_samples
         # torch intra-op threads for the thread that calls this evaluator: 1 where the fast
         # path runs chunks on its own workers (see Batcher), else what torch has now
-        own_threads = isinstance(self.impl, FastRNDF) and self.device.type == "cpu" and self.workers > 1
+        fast = isinstance(self.impl, FastRNDF) or (isinstance(self.impl, CompositeModel)
+                                                   and self.compute_path == "fast")
+        own_threads = fast and self.device.type == "cpu" and self.workers > 1
         self.caller_intra_op_threads = 1 if own_threads else torch.get_num_threads()
 
     def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:

@@ -1,7 +1,10 @@
 """The models a running server hosts: load, check, warm up, batch; rescan and swap.
 
 A ``ModelHost`` owns one model directory. Each ``*.safetensors`` file in it is loaded
-(``rndf.checkpoint`` checks its format and integrity digests), wrapped in an evaluator and
+(``rndf.checkpoint`` checks its format and integrity digests), and so is each composite
+description ``*.composite.json`` (``rndf.composite``: several checkpoints joined through an
+arm's kinematics, served as one model; checkpoints it names in subfolders are not served on
+their own; a change to any file it names reloads it), wrapped in an evaluator and
 probed: a few configurations across the trained joint domain at points across the trained
 box, values and derivatives, must all be finite, or the file is refused. A model that
 passes gets its own batcher and is served.
@@ -14,7 +17,8 @@ The set of served models (``service.ServingSet``) is immutable and replaced as a
   when it changes again);
 - a removed file's model leaves the set, and its batcher is stopped once the calls that
   took the old set have had ``retire_after_s`` to submit: its queued requests are answered;
-- two files claiming one model id: the one named ``<id>.safetensors`` is served and the
+- two files claiming one model id: the one named ``<id>.safetensors`` (or
+  ``<id>.composite.json``) is served and the
   other refused; if neither is, both are refused (either could be the wrong model). The
   other models are served either way, and the log says which files were refused and why.
 
@@ -34,6 +38,7 @@ import numpy as np
 import torch
 
 from rndf.checkpoint import CheckpointError, load_checkpoint
+from rndf.composite import COMPOSITE_SUFFIX, load_composite
 from rndf.domain import Domain
 from rndf_server import compute
 from rndf_server.batcher import Batcher
@@ -47,7 +52,9 @@ __all__ = ["ModelHost", "probe"]
 
 logger = logging.getLogger(__name__)
 
-_Stamp = tuple[int, int]  # (st_mtime_ns, st_size) of a checkpoint file
+# (st_mtime_ns, st_size) of a checkpoint file; of a composite description, those of the
+# description and of every file it names
+_Stamp = tuple[int, ...]
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,12 +177,16 @@ class ModelHost:
         if not self._directory.is_dir():
             return {}
         stamps = {}
-        for path in sorted(self._directory.glob("*.safetensors")):
+        paths = [*self._directory.glob("*.safetensors"), *self._directory.glob(f"*{COMPOSITE_SUFFIX}")]
+        for path in sorted(paths):
             try:
                 stat = path.stat()
             except OSError:  # removed between glob and stat
                 continue
-            stamps[path] = (stat.st_mtime_ns, stat.st_size)
+            stamp: _Stamp = (stat.st_mtime_ns, stat.st_size)
+            if path.name.endswith(COMPOSITE_SUFFIX):
+                stamp += _named_files_stamp(path)
+            stamps[path] = stamp
         return stamps
 
     def rescan(self, *, initial: bool = False) -> bool:
@@ -220,8 +231,16 @@ class ModelHost:
     def _load(self, path: Path, stamp: _Stamp) -> _Hosted | None:
         """Load, check and warm up one file; None (logged) when it is refused."""
         try:
-            checkpoint = load_checkpoint(path, device=self._device, dtype=torch.float32)
-            model = ServedModel.from_checkpoint(checkpoint, self._device)
+            if path.name.endswith(COMPOSITE_SUFFIX):
+                config = self._config
+                composite = load_composite(
+                    path, device=self._device, dtype=torch.float32,
+                    chunk_samples=config.chunk_samples, jacobian_chunk_samples=config.jacobian_chunk_samples,
+                    workers=config.compute_workers, compute_path=config.compute_path)
+                model = ServedModel.from_composite(composite, self._device)
+            else:
+                checkpoint = load_checkpoint(path, device=self._device, dtype=torch.float32)
+                model = ServedModel.from_checkpoint(checkpoint, self._device)
             evaluator = self._evaluator(model)
             probe(model, evaluator)
         except (CheckpointError, ServiceError) as exc:
@@ -272,7 +291,8 @@ class ModelHost:
             if len(entries) == 1:
                 chosen[model_id] = entries[0]
                 continue
-            named = [e for e in entries if e.path.name == f"{model_id}.safetensors"]
+            own_names = (f"{model_id}.safetensors", f"{model_id}{COMPOSITE_SUFFIX}")
+            named = [e for e in entries if e.path.name in own_names]
             paths = ", ".join(str(e.path) for e in entries)
             if named:
                 chosen[model_id] = named[0]
@@ -314,6 +334,26 @@ class ModelHost:
         thread = threading.Thread(target=retire, name=f"retire-{entry.model.id}", daemon=True)
         thread.start()
         self._retiring = [t for t in self._retiring if t.is_alive()] + [thread]
+
+
+def _named_files_stamp(path: Path) -> _Stamp:
+    """(st_mtime_ns, st_size) of every checkpoint a composite description names, in order
+    (-1, -1 for one that is missing or unreadable; a description that does not parse: ())."""
+    import json
+
+    try:
+        data = json.loads(path.read_text())
+        names = [data["arm"]["checkpoint"], *(chain["checkpoint"] for chain in data["chains"])]
+    except (OSError, ValueError, KeyError, TypeError):
+        return ()
+    stamp: list[int] = []
+    for name in names:
+        try:
+            stat = (path.parent / str(name)).stat()
+            stamp += [stat.st_mtime_ns, stat.st_size]
+        except OSError:
+            stamp += [-1, -1]
+    return tuple(stamp)
 
 
 def _describe_box(domain: Domain | None) -> str:

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from rndf.checkpoint import Checkpoint, RobotInfo
+from rndf.composite import CompositeModel
 from rndf.networks import DistanceNetwork
 from rndf_client.wire import ModelSpec
 from rndf_server.errors import NotFound, StartupError
@@ -52,12 +53,12 @@ def _joint_types(robot: RobotInfo) -> tuple[str, ...]:
     return tuple(t if (t := types.get(name, "")) in JOINT_TYPES else "" for name in robot.joint_names)
 
 
-def _limit_expansion(checkpoint: Checkpoint) -> float:
+def _limit_expansion(source: Checkpoint | CompositeModel) -> float:
     """The training sampler's joint-limit widening (a fraction of each range), 0 if unrecorded."""
-    sampler = checkpoint.dataset.get("sampler")
+    sampler = source.dataset.get("sampler")
     value = sampler.get("limit_expansion", 0.0) if isinstance(sampler, dict) else 0.0
     if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < 1:
-        logger.warning("model %s: dataset limit_expansion %r ignored", checkpoint.model_id, value)
+        logger.warning("model %s: dataset limit_expansion %r ignored", source.model_id, value)
         return 0.0
     return float(value)
 
@@ -68,7 +69,11 @@ class ServedModel:
 
     Attributes:
         id, version: the checkpoint's model_id and model_version.
-        network: the network in eval mode on ``device``, float32.
+        network: the network in eval mode on ``device``, float32; or a composite model
+            (``rndf.composite``: several networks joined through an arm's kinematics), which
+            evaluates like one.
+        checkpoint: the loaded checkpoint, or the composite (both give ``domain``,
+            ``evaluation`` and ``dataset``).
         robot: joint names (m,), joint limits (m, 2), link names (L,).
         joint_types: (m,) "revolute" | "continuous" | "prismatic" | "" (unknown).
         lower, upper: (m,) float64 limits to check strictly; -inf/+inf where the joint has
@@ -82,11 +87,11 @@ class ServedModel:
 
     id: str
     version: str
-    network: DistanceNetwork
+    network: DistanceNetwork | CompositeModel
     robot: RobotInfo
     joint_types: tuple[str, ...]
     device: torch.device
-    checkpoint: Checkpoint = field(repr=False)
+    checkpoint: Checkpoint | CompositeModel = field(repr=False)
     lower: np.ndarray = field(repr=False)
     upper: np.ndarray = field(repr=False)
     trained_lower: np.ndarray = field(repr=False)
@@ -95,13 +100,23 @@ class ServedModel:
 
     @classmethod
     def from_checkpoint(cls, checkpoint: Checkpoint, device: torch.device) -> ServedModel:
-        robot = checkpoint.robot
-        joint_types = _joint_types(robot)
+        return cls._build(checkpoint, checkpoint.network, _joint_types(checkpoint.robot), device)
+
+    @classmethod
+    def from_composite(cls, composite: CompositeModel, device: torch.device) -> ServedModel:
+        """A composite model (``rndf.composite.load_composite``), served like a checkpoint."""
+        types = tuple(t if t in JOINT_TYPES else "" for t in composite.joint_types)
+        return cls._build(composite, composite, types, device)
+
+    @classmethod
+    def _build(cls, source: Checkpoint | CompositeModel, network: DistanceNetwork | CompositeModel,
+               joint_types: tuple[str, ...], device: torch.device) -> ServedModel:
+        robot = source.robot
         limits = np.array(robot.joint_limits, dtype=np.float64).reshape(-1, 2)
         unlimited = np.array([t == "continuous" for t in joint_types], dtype=bool)
         lower = np.where(unlimited | ~np.isfinite(limits[:, 0]), -np.inf, limits[:, 0])
         upper = np.where(unlimited | ~np.isfinite(limits[:, 1]), np.inf, limits[:, 1])
-        pad = 0.5 * _limit_expansion(checkpoint) * (upper - lower)  # inf - inf = nan where unlimited
+        pad = 0.5 * _limit_expansion(source) * (upper - lower)  # inf - inf = nan where unlimited
         pad = np.where(np.isfinite(pad), pad, 0.0)
         spec = ModelSpec(
             n_joints=len(robot.joint_names),
@@ -113,13 +128,13 @@ class ServedModel:
             trained_upper=upper + pad,
         )
         return cls(
-            id=checkpoint.model_id,
-            version=checkpoint.model_version,
-            network=checkpoint.network,
+            id=source.model_id,
+            version=source.model_version,
+            network=network,
             robot=robot,
             joint_types=joint_types,
             device=device,
-            checkpoint=checkpoint,
+            checkpoint=source,
             lower=lower,
             upper=upper,
             trained_lower=spec.trained_lower,
@@ -137,6 +152,8 @@ class ServedModel:
 
     @property
     def architecture(self) -> str:
+        if isinstance(self.network, CompositeModel):
+            return self.network.architecture
         return self.network.config.arch
 
     @property

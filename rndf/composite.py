@@ -1,0 +1,666 @@
+"""Composite models: several chain networks joined through an arm's kinematics, served as one.
+
+An arm-hand system (the iiwa carrying the Allegro hand) is an arm model and the hand's chain
+models (palm, fingers, thumb; ``rndf.arm_hand``). A *composite description*, a small JSON file
+``<id>.composite.json`` beside the checkpoints it names, says how they join:
+
+    {
+      "format": "rndf-composite", "format_version": 1,
+      "model_id": "iiwa-allegro", "model_version": "1.0.0", "description": "...",
+      "arm": {"checkpoint": "iiwa-rndf-k64.safetensors", "robot": "iiwa",
+              "urdf_sha256": "...", "mount_link": "lbr_iiwa_link_7"},
+      "hand_mount": {"xyz": [0, 0, 0.14], "rpy": [0, 0, 0]},
+      "chains": [
+        {"name": "index", "checkpoint": "chains/allegro-finger.safetensors",
+         "robot": "allegro-finger", "urdf_sha256": "...",
+         "mount": {"xyz": [...], "rpy": [...]},
+         "model_joints": ["joint_0.0", ...], "joints": ["joint_0.0", ...],
+         "model_links": ["link_0.0", ...], "links": ["link_0.0", ...]},
+        ...
+      ],
+      "evaluation": {...}
+    }
+
+- checkpoint paths are relative to the JSON file's folder;
+- ``hand_mount`` is the hand frame in the arm's ``mount_link`` frame, each chain's ``mount``
+  its base frame in the hand frame (URDF ``origin`` conventions: metres, fixed-axis roll, pitch,
+  yaw in radians);
+- ``model_joints`` / ``model_links`` are the chain checkpoint's own names (checked at load),
+  ``joints`` / ``links`` the composite's names for them (one finger model serves the index,
+  middle and ring fingers under three sets of names);
+- ``evaluation`` (optional) holds the figures ``rndf-train eval --record`` measured.
+
+The composite's joints are the arm's, then every chain's in order (the iiwa-allegro: 7 + 16 =
+23); its links the arm's, then every chain's (8 + 21 = 29). Loading checks every checkpoint
+(integrity digests, robot name and URDF hash, joint and link names) and fails naming the
+chain and what differs.
+
+Evaluation, for samples q (K, m), p (K, 3) in the arm's base frame: the arm network gives the
+arm's links; the arm's forward kinematics gives the mount link's pose T (K, 4, 4); chain c sees
+p moved into its base frame by (T M_hand M_c)^-1 and its own joints. Every part applies its own
+trained box (``rndf.domain``) in its own frame, so that a point far from the hand gets the
+bound, not the finger network's extrapolation. Derivatives: a chain's dd/dq over its own joints
+from its network; over the arm's joints through the mount: a point fixed in the world seen
+from a frame that moves with twist (v, w) of the mount link (its geometric Jacobian column for
+joint j) moves in that frame as -R^T (v + w x (p - t)), so
+
+    dd/dq_j = -g . (v_j + w_j x (p - t)),   g = R_c dd/dp_c  (the gradient in the base frame),
+
+and dd/dp = g. ``min_distance_and_gradient`` computes every link's value, then the closest
+link's derivatives only, one reverse pass per sample through that link's part.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
+from rndf.domain import Domain
+from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
+from rndf.meshes import origin_matrix
+from rndf.networks import DistanceJacobian, MinDistanceGradient, check_inputs, check_links
+
+__all__ = [
+    "COMPOSITE_FORMAT",
+    "COMPOSITE_FORMAT_VERSION",
+    "COMPOSITE_SUFFIX",
+    "ChainSpec",
+    "CompositeDescription",
+    "CompositeModel",
+    "load_composite",
+]
+
+COMPOSITE_FORMAT = "rndf-composite"
+COMPOSITE_FORMAT_VERSION = 1
+COMPOSITE_SUFFIX = ".composite.json"
+
+_TOP_KEYS = {"format", "format_version", "model_id", "model_version", "description", "arm",
+             "hand_mount", "chains", "evaluation"}
+_ARM_KEYS = {"checkpoint", "robot", "urdf_sha256", "mount_link"}
+_CHAIN_KEYS = {"name", "checkpoint", "robot", "urdf_sha256", "mount", "model_joints", "joints",
+               "model_links", "links"}
+
+
+def _fail(path: Path | None, message: str) -> CheckpointError:
+    where = f"composite {path}: " if path is not None else "composite: "
+    return CheckpointError(where + message)
+
+
+def _transform(value: Any, what: str, path: Path | None) -> np.ndarray:
+    """{"xyz": [3], "rpy": [3]} -> (4, 4) float64."""
+    if not isinstance(value, Mapping) or set(value) - {"xyz", "rpy"}:
+        raise _fail(path, f"{what} must be {{'xyz': [x, y, z], 'rpy': [r, p, y]}}, got {value!r}")
+    parts = []
+    for key in ("xyz", "rpy"):
+        numbers = value.get(key, [0.0, 0.0, 0.0])
+        if (not isinstance(numbers, Sequence) or len(numbers) != 3
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                           for x in numbers)):
+            raise _fail(path, f"{what}.{key} must be three finite numbers, got {numbers!r}")
+        parts.append([float(x) for x in numbers])
+    return origin_matrix(parts[0], parts[1])
+
+
+def _names(value: Any, what: str, path: Path | None) -> tuple[str, ...]:
+    if not isinstance(value, list) or not all(isinstance(x, str) and x for x in value):
+        raise _fail(path, f"{what} must be a list of names, got {value!r}")
+    return tuple(value)
+
+
+def _text(data: Mapping[str, Any], key: str, what: str, path: Path | None) -> str:
+    value = data.get(key)
+    if not isinstance(value, str) or not value:
+        raise _fail(path, f"{what}.{key} must be a non-empty string, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class ChainSpec:
+    """One chain of a composite as its description gives it (see the module doc)."""
+
+    name: str
+    checkpoint: str
+    robot: str
+    urdf_sha256: str
+    mount: np.ndarray  # (4, 4) the chain's base frame in the hand frame
+    model_joints: tuple[str, ...]
+    joints: tuple[str, ...]
+    model_links: tuple[str, ...]
+    links: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class CompositeDescription:
+    """A parsed, checked composite description (no checkpoint loaded yet)."""
+
+    model_id: str
+    model_version: str
+    description: str
+    arm_checkpoint: str
+    arm_robot: str
+    arm_urdf_sha256: str
+    mount_link: str
+    hand_mount: np.ndarray  # (4, 4) the hand frame in the mount link's frame
+    chains: tuple[ChainSpec, ...]
+    evaluation: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @classmethod
+    def from_dict(cls, data: Any, path: Path | None = None) -> CompositeDescription:
+        if not isinstance(data, dict):
+            raise _fail(path, "the file must hold a JSON object")
+        if data.get("format") != COMPOSITE_FORMAT:
+            raise _fail(path, f"format must be {COMPOSITE_FORMAT!r}, got {data.get('format')!r}")
+        if data.get("format_version") != COMPOSITE_FORMAT_VERSION:
+            raise _fail(path, f"format_version {data.get('format_version')!r} is not supported "
+                              f"(this rndf reads {COMPOSITE_FORMAT_VERSION})")
+        unknown = sorted(set(data) - _TOP_KEYS)
+        if unknown:
+            raise _fail(path, f"unknown keys {unknown}; known: {sorted(_TOP_KEYS)}")
+        arm = data.get("arm")
+        if not isinstance(arm, dict) or set(arm) - _ARM_KEYS:
+            raise _fail(path, f"arm must be an object with keys {sorted(_ARM_KEYS)}, got {arm!r}")
+        chains_data = data.get("chains")
+        if not isinstance(chains_data, list) or not chains_data:
+            raise _fail(path, "chains must be a non-empty list")
+        chains = []
+        for index, chain in enumerate(chains_data):
+            what = f"chains[{index}]"
+            if not isinstance(chain, dict):
+                raise _fail(path, f"{what} must be an object")
+            unknown = sorted(set(chain) - _CHAIN_KEYS)
+            if unknown:
+                raise _fail(path, f"{what}: unknown keys {unknown}; known: {sorted(_CHAIN_KEYS)}")
+            spec = ChainSpec(
+                name=_text(chain, "name", what, path),
+                checkpoint=_text(chain, "checkpoint", what, path),
+                robot=_text(chain, "robot", what, path),
+                urdf_sha256=_text(chain, "urdf_sha256", what, path),
+                mount=_transform(chain.get("mount", {}), f"{what}.mount", path),
+                model_joints=_names(chain.get("model_joints", []), f"{what}.model_joints", path),
+                joints=_names(chain.get("joints", []), f"{what}.joints", path),
+                model_links=_names(chain.get("model_links"), f"{what}.model_links", path),
+                links=_names(chain.get("links"), f"{what}.links", path),
+            )
+            if len(spec.joints) != len(spec.model_joints) or len(spec.links) != len(spec.model_links):
+                raise _fail(path, f"{what} ({spec.name}): joints and model_joints, links and "
+                                  "model_links must have one name each for the same items")
+            if not spec.links:
+                raise _fail(path, f"{what} ({spec.name}): a chain needs at least one link")
+            chains.append(spec)
+        description = cls(
+            model_id=_text(data, "model_id", "composite", path),
+            model_version=_text(data, "model_version", "composite", path),
+            description=str(data.get("description", "")),
+            arm_checkpoint=_text(arm, "checkpoint", "arm", path),
+            arm_robot=_text(arm, "robot", "arm", path),
+            arm_urdf_sha256=_text(arm, "urdf_sha256", "arm", path),
+            mount_link=_text(arm, "mount_link", "arm", path),
+            hand_mount=_transform(data.get("hand_mount", {}), "hand_mount", path),
+            chains=tuple(chains),
+            evaluation=dict(data.get("evaluation") or {}),
+            path=path,
+        )
+        for what, names in (("chain", [c.name for c in chains]),
+                            ("joint", [j for c in chains for j in c.joints]),
+                            ("link", [lk for c in chains for lk in c.links])):
+            repeated = sorted({n for n in names if names.count(n) > 1})
+            if repeated:
+                raise _fail(path, f"{what} names must be unique; repeated: {repeated}")
+        return description
+
+    @classmethod
+    def read(cls, path: str | os.PathLike[str]) -> CompositeDescription:
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except OSError as exc:
+            raise _fail(path, f"cannot read it: {exc}") from exc
+        except json.JSONDecodeError as exc:
+            raise _fail(path, f"not valid JSON: {exc}") from exc
+        return cls.from_dict(data, path)
+
+    def to_dict(self) -> dict[str, Any]:
+        from rndf.assembly import matrix_to_xyz_rpy
+
+        def transform(matrix: np.ndarray) -> dict[str, list[float]]:
+            xyz, rpy = matrix_to_xyz_rpy(matrix)
+            return {"xyz": [round(float(v), 12) for v in xyz], "rpy": [round(float(v), 12) for v in rpy]}
+
+        data: dict[str, Any] = {
+            "format": COMPOSITE_FORMAT,
+            "format_version": COMPOSITE_FORMAT_VERSION,
+            "model_id": self.model_id,
+            "model_version": self.model_version,
+            "description": self.description,
+            "arm": {"checkpoint": self.arm_checkpoint, "robot": self.arm_robot,
+                    "urdf_sha256": self.arm_urdf_sha256, "mount_link": self.mount_link},
+            "hand_mount": transform(self.hand_mount),
+            "chains": [
+                {"name": c.name, "checkpoint": c.checkpoint, "robot": c.robot,
+                 "urdf_sha256": c.urdf_sha256, "mount": transform(c.mount),
+                 "model_joints": list(c.model_joints), "joints": list(c.joints),
+                 "model_links": list(c.model_links), "links": list(c.links)}
+                for c in self.chains
+            ],
+        }
+        if self.evaluation:
+            data["evaluation"] = self.evaluation
+        return data
+
+    def write(self, path: str | os.PathLike[str]) -> None:
+        Path(path).write_text(json.dumps(self.to_dict(), indent=2) + "\n")
+
+
+# ------------------------------------------------------------------------------ evaluation
+@dataclass(eq=False)
+class _Part:
+    """One network of a composite: its evaluator, its trained box (in its own frame), and
+    where its joints and links go in the composite's."""
+
+    name: str
+    checkpoint: Checkpoint
+    impl: FastRNDF | EagerEvaluator
+    domain: Domain | None
+    joint_index: Tensor  # (m_c,) int64 columns of the composite's q
+    link_slice: slice  # the composite's links of this part
+    mount: Tensor | None  # (4, 4) base frame in the hand frame; None: the arm (base frame)
+
+    @property
+    def n_links(self) -> int:
+        return self.link_slice.stop - self.link_slice.start
+
+    def values(self, q: Tensor, p: Tensor) -> Tensor:
+        """q (K, m_c), p (K, 3) in the part's frame -> d (K, L_c), beyond the box bounded."""
+        return self.outputs(q, p, wrt_q=False, wrt_p=False).d
+
+    def outputs(self, q: Tensor, p: Tensor, *, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
+        if self.domain is None:
+            return self._network(q, p, wrt_q, wrt_p)
+        c, outside = self.domain.project(p)
+        if not bool(outside.any()):
+            return self._network(q, p, wrt_q, wrt_p)
+        return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
+
+    def _network(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
+        if not (wrt_q or wrt_p):
+            return DistanceJacobian(self.impl.distance(q, p), None, None)
+        return self.impl.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+
+    def link_gradient(self, q: Tensor, p: Tensor, link: Tensor, *, wrt_q: bool,
+                      wrt_p: bool) -> tuple[Tensor | None, Tensor | None]:
+        """The derivatives of one link per sample (link (K,) local indices), bounded beyond the
+        box: (dd_dq (K, m_c) | None, dd_dp (K, 3) | None)."""
+        if self.domain is None:
+            out = self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+            return out.dd_dq, out.dd_dp
+        c, outside = self.domain.project(p)
+        at_c = self.impl.min_distance_and_gradient(q, c, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+        if not bool(outside.any()):
+            return at_c.dd_dq, at_c.dd_dp
+        # the bound on the chosen link's column: (K, 1), (K, 1, m_c), (K, 1, 3)
+        _, dd_dq, dd_dp = self.domain.extend(
+            p, c, outside, at_c.d.gather(1, link[:, None]),
+            None if at_c.dd_dq is None else at_c.dd_dq[:, None],
+            None if at_c.dd_dp is None else at_c.dd_dp[:, None])
+        return (None if dd_dq is None else dd_dq[:, 0]), (None if dd_dp is None else dd_dp[:, 0])
+
+
+class CompositeModel:
+    """A loaded composite: evaluate it like one network (``rndf.fast``'s evaluator methods:
+    ``distance``, ``distance_and_jacobian``, ``min_distance_and_gradient``), and its link
+    poses (``link_poses``). Build it with :func:`load_composite`."""
+
+    def __init__(self, description: CompositeDescription, arm: _Part, chains: list[_Part],
+                 robot: RobotInfo, joint_types: tuple[str, ...], mount_chain: Any, system_chain: Any,
+                 device: torch.device, dtype: torch.dtype, digest: str) -> None:
+        self.description = description
+        self.model_id = description.model_id
+        self.model_version = description.model_version
+        self.arm = arm
+        self.chains = chains
+        self.parts = [arm, *chains]
+        self.robot = robot
+        self.joint_types = joint_types
+        self.device = device
+        self.dtype = dtype
+        self.digest = digest  # sha256 over the description and every checkpoint's digests
+        self.n_joints = len(robot.joint_names)
+        self.n_links = len(robot.link_names)
+        self.n_arm_joints = int(arm.joint_index.numel())
+        self._mount_chain = mount_chain  # pytorch-kinematics serial chain, base -> mount link
+        self._system_chain = system_chain  # the whole system's tree (robot.urdf_text)
+        self._hand_mount = torch.as_tensor(description.hand_mount, dtype=dtype, device=device)
+        self.chunk_samples = arm.impl.chunk_samples
+        self.jacobian_chunk_samples = arm.impl.jacobian_chunk_samples
+        self.workers = getattr(arm.impl, "workers", 1)
+        self.values_kernel = getattr(arm.impl, "values_kernel", "torch")
+        self.evaluation = description.evaluation
+        self.domain = _system_box(arm, chains, description.hand_mount)
+        # the narrowest joint-limit widening of the parts' training samplers: the composite's
+        # trained joint range (the server refuses q beyond it)
+        expansions = [float(part.checkpoint.dataset.get("sampler", {}).get("limit_expansion", 0.0))
+                      for part in self.parts]
+        self.dataset = {"sampler": {"limit_expansion": min(expansions)}}
+
+    @property
+    def architecture(self) -> str:
+        """E.g. "composite: arm rndf K=64, palm rndf K=64, ..." (what GetModel reports)."""
+        parts = ", ".join(f"{part.name} {part.checkpoint.config.arch} K={part.checkpoint.config.k}"
+                          for part in self.parts)
+        return f"composite: {parts}"
+
+    # ---------------------------------------------------------------- kinematics
+    def _chain_frames(self, q: Tensor, with_jacobian: bool) -> tuple[Tensor, list[Tensor], Tensor | None]:
+        """q (K, m) -> the hand frame's pose (K, 4, 4) in the base frame, every chain's base pose
+        (K, 4, 4), and when asked the hand frame's geometric Jacobian (K, 6, m_a) (rows v of
+        its origin, then w). A q broadcast along its rows (a cloud's samples: row stride 0) is
+        computed once and broadcast."""
+        q_arm = q[:, : self.n_arm_joints]
+        n = q_arm.shape[0]
+        shared = n > 1 and q_arm.stride(0) == 0
+        rows = q_arm[:1] if shared else q_arm
+        link = self._mount_chain.forward_kinematics(rows).get_matrix()  # (k, 4, 4) the mount link
+        hand = link @ self._hand_mount
+        frames = [hand @ c.mount for c in self.chains if c.mount is not None]
+        jacobian = None
+        if with_jacobian:
+            j_link = self._mount_chain.jacobian(rows)  # (k, 6, m_a) at the mount link's origin
+            offset = (hand[:, :3, 3] - link[:, :3, 3])[:, :, None].expand_as(j_link[:, 3:])
+            # the hand frame's origin moves with v + w x (t_hand - t_link)
+            v = j_link[:, :3] + torch.cross(j_link[:, 3:], offset, dim=1)
+            jacobian = torch.cat([v, j_link[:, 3:]], dim=1)
+        if shared:
+            hand = hand.expand(n, 4, 4)
+            frames = [f.expand(n, 4, 4) for f in frames]
+            jacobian = None if jacobian is None else jacobian.expand(n, *jacobian.shape[1:])
+        return hand, frames, jacobian
+
+    @staticmethod
+    def _into(frame: Tensor, p: Tensor) -> Tensor:
+        """p (K, 3) in the base frame -> the frame (K, 4, 4)'s coordinates: R^T (p - t)."""
+        return ((p - frame[:, :3, 3])[:, None, :] @ frame[:, :3, :3]).squeeze(1)
+
+    def link_poses(self, q: Tensor) -> Tensor:
+        """q (B, m) -> every link's pose (B, L, 4, 4) in the base frame, from the system's URDF
+        (``robot.urdf_text``: the arm's and every chain's, joined at their mounts)."""
+        self._check(q, torch.zeros(q.shape[0], 3, dtype=q.dtype, device=q.device))
+        frames = self._system_chain.forward_kinematics(q)
+        return torch.stack([frames[name].get_matrix().expand(q.shape[0], 4, 4)
+                            for name in self.robot.link_names], dim=1)
+
+    # ---------------------------------------------------------------- evaluation
+    def _check(self, q: Tensor, p: Tensor) -> None:
+        check_inputs(q, p, self.n_joints)
+        if q.dtype != self.dtype or q.device != self.device:
+            raise ValueError(f"q and p are {q.dtype} on {q.device} but the composite is {self.dtype} "
+                             f"on {self.device}; move them with .to(...)")
+
+    def distance(self, q: Tensor, p: Tensor) -> Tensor:
+        """q (K, m), p (K, 3) -> d (K, L)."""
+        self._check(q, p)
+        d = q.new_empty((q.shape[0], self.n_links))
+        if q.shape[0] == 0:
+            return d
+        d[:, self.arm.link_slice] = self.arm.values(q[:, self.arm.joint_index], p)
+        _, frames, _ = self._chain_frames(q, False)
+        for chain, frame in zip(self.chains, frames, strict=True):
+            d[:, chain.link_slice] = chain.values(q[:, chain.joint_index], self._into(frame, p))
+        return d
+
+    def __call__(self, q: Tensor, p: Tensor) -> Tensor:
+        return self.distance(q, p)
+
+    def distance_and_jacobian(self, q: Tensor, p: Tensor, *, wrt_q: bool = True,
+                              wrt_p: bool = False) -> DistanceJacobian:
+        """q (K, m), p (K, 3) -> (d (K, L), dd_dq (K, L, m) | None, dd_dp (K, L, 3) | None)."""
+        self._check(q, p)
+        if not (wrt_q or wrt_p):
+            return DistanceJacobian(self.distance(q, p), None, None)
+        n, m = q.shape[0], self.n_joints
+        d = q.new_empty((n, self.n_links))
+        dd_dq = q.new_zeros((n, self.n_links, m)) if wrt_q else None
+        dd_dp = q.new_empty((n, self.n_links, 3)) if wrt_p else None
+        if n == 0:
+            return DistanceJacobian(d, dd_dq, dd_dp)
+        arm = self.arm.outputs(q[:, self.arm.joint_index], p, wrt_q=wrt_q, wrt_p=wrt_p)
+        d[:, self.arm.link_slice] = arm.d
+        if dd_dq is not None and arm.dd_dq is not None:
+            dd_dq[:, self.arm.link_slice, : self.n_arm_joints] = arm.dd_dq
+        if dd_dp is not None and arm.dd_dp is not None:
+            dd_dp[:, self.arm.link_slice] = arm.dd_dp
+        hand, frames, jacobian = self._chain_frames(q, wrt_q)
+        for chain, frame in zip(self.chains, frames, strict=True):
+            out = chain.outputs(q[:, chain.joint_index], self._into(frame, p), wrt_q=wrt_q, wrt_p=True)
+            assert out.dd_dp is not None
+            g = out.dd_dp @ frame[:, :3, :3].transpose(1, 2)  # (K, L_c, 3): R dd/dp_c, base frame
+            d[:, chain.link_slice] = out.d
+            if dd_dp is not None:
+                dd_dp[:, chain.link_slice] = g
+            if dd_dq is not None:
+                assert out.dd_dq is not None and jacobian is not None
+                dd_dq[:, chain.link_slice, chain.joint_index] = out.dd_dq
+                dd_dq[:, chain.link_slice, : self.n_arm_joints] = _through_mount(
+                    g, p, hand[:, :3, 3], jacobian)
+        return DistanceJacobian(d, dd_dq, dd_dp)
+
+    def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
+                                  link: Tensor | None = None) -> MinDistanceGradient:
+        """q (K, m), p (K, 3) -> (d (K, L), link (K,) int64, dd_dq (K, m) | None, dd_dp (K, 3) |
+        None): every link's distance and one link's derivatives per sample, the closest (the
+        first minimum) or ``link``; one reverse pass per sample, through its link's part."""
+        self._check(q, p)
+        n = q.shape[0]
+        if link is not None:
+            check_links(link, n, self.n_links, q.device)
+        d = self.distance(q, p)
+        chosen = (d.min(dim=1).indices if n else q.new_empty(0, dtype=torch.int64)) if link is None else link
+        if not (wrt_q or wrt_p):
+            return MinDistanceGradient(d, chosen, None, None)
+        dd_dq = q.new_zeros((n, self.n_joints)) if wrt_q else None
+        dd_dp = q.new_empty((n, 3)) if wrt_p else None
+        hand, frames, jacobian = self._chain_frames(q, wrt_q)
+        for index, part in enumerate(self.parts):
+            rows = ((chosen >= part.link_slice.start) & (chosen < part.link_slice.stop)).nonzero().squeeze(1)
+            if rows.numel() == 0:
+                continue
+            local = chosen[rows] - part.link_slice.start
+            q_part = q[rows][:, part.joint_index]
+            if part is self.arm:
+                g_q, g_p = part.link_gradient(q_part, p[rows], local, wrt_q=wrt_q, wrt_p=wrt_p)
+                if dd_dq is not None and g_q is not None:
+                    dd_dq[rows, : self.n_arm_joints] = g_q
+                if dd_dp is not None and g_p is not None:
+                    dd_dp[rows] = g_p
+                continue
+            frame = frames[index - 1][rows]
+            g_q, g_local = part.link_gradient(
+                q_part, self._into(frame, p[rows]), local, wrt_q=wrt_q, wrt_p=True)
+            assert g_local is not None
+            g = (g_local[:, None, :] @ frame[:, :3, :3].transpose(1, 2)).squeeze(1)  # (k, 3) base frame
+            if dd_dp is not None:
+                dd_dp[rows] = g
+            if dd_dq is not None:
+                assert g_q is not None and jacobian is not None
+                dd_dq[rows[:, None], part.joint_index[None, :]] = g_q
+                dd_dq[rows, : self.n_arm_joints] = _through_mount(
+                    g[:, None], p[rows], hand[rows, :3, 3], jacobian[rows])[:, 0]
+        return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
+
+
+def _through_mount(g: Tensor, p: Tensor, t_hand: Tensor, jacobian: Tensor) -> Tensor:
+    """dd/dq over the arm's joints of a chain's links: g (K, L_c, 3) the links' gradients in the
+    base frame, p (K, 3), t_hand (K, 3) the hand frame's origin, jacobian (K, 6, m_a) its
+    geometric Jacobian (v of that origin, then w) -> (K, L_c, m_a) = -g . (v_j + w_j x (p - t_hand)):
+    a world point seen from the moving hand moves against the hand's velocity at that point."""
+    v, w = jacobian[:, :3], jacobian[:, 3:]  # (K, 3, m_a) each
+    r = (p - t_hand)[:, :, None].expand_as(w)  # (K, 3, m_a)
+    return -(g @ (v + torch.cross(w, r, dim=1)))
+
+
+def _system_box(arm: _Part, chains: Sequence[_Part], hand_mount: np.ndarray) -> Domain | None:
+    """A box that holds every link at every configuration: the arm's trained box grown by the
+    farthest any chain's trained box reaches from the mount link's origin (which the arm's box
+    holds)."""
+    if arm.domain is None:
+        return None
+    reach = 0.0
+    for chain in chains:
+        if chain.domain is None or chain.mount is None:
+            return None
+        lower, upper = chain.domain.lower, chain.domain.upper
+        corners = np.array(np.meshgrid(*zip(lower, upper, strict=True))).reshape(3, -1).T  # (8, 3)
+        transform = hand_mount @ chain.mount.double().cpu().numpy()
+        in_mount_link = corners @ transform[:3, :3].T + transform[:3, 3]
+        reach = max(reach, float(np.linalg.norm(in_mount_link, axis=1).max()))
+    return Domain(tuple(x - reach for x in arm.domain.lower),  # type: ignore[arg-type]
+                  tuple(x + reach for x in arm.domain.upper))  # type: ignore[arg-type]
+
+
+def _joint_types(urdf_text: str, names: Sequence[str]) -> tuple[str, ...]:
+    import xml.etree.ElementTree as ET
+
+    types = {j.get("name", ""): j.get("type", "") for j in ET.fromstring(urdf_text).iter("joint")}
+    return tuple(types.get(name, "") for name in names)
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def load_composite(path: str | os.PathLike[str], *, device: torch.device | str = "cpu",
+                   dtype: torch.dtype = torch.float32, chunk_samples: int = 0,
+                   jacobian_chunk_samples: int = 0, workers: int = 0,
+                   compute_path: str = "fast") -> CompositeModel:
+    """Read a composite description, load and check every checkpoint it names, and build the
+    model; CheckpointError names the chain and what is wrong. ``compute_path`` "fast"
+    (``rndf.fast.fast_evaluator``) or "eager" (``EagerEvaluator``), chunks and workers as there."""
+    import pytorch_kinematics as pk
+
+    from rndf.robot import _build_chain
+
+    path = Path(path)
+    description = CompositeDescription.read(path)
+    device = torch.device(device)
+    folder = path.parent
+    loaded: dict[Path, tuple[Checkpoint, FastRNDF | EagerEvaluator]] = {}
+
+    def load(what: str, relative: str, robot: str,
+             urdf_sha256: str) -> tuple[Checkpoint, FastRNDF | EagerEvaluator]:
+        file = (folder / relative).resolve()
+        if not file.is_file():
+            raise _fail(path, f"{what}: checkpoint {relative!r} not found (looked for {file})")
+        if file not in loaded:
+            try:
+                checkpoint = load_checkpoint(file, device=device, dtype=dtype)
+            except CheckpointError as exc:
+                raise _fail(path, f"{what}: checkpoint {relative!r} is refused: {exc}") from exc
+            chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
+            impl: FastRNDF | EagerEvaluator = (
+                fast_evaluator(checkpoint.network, **chunks, workers=workers) if compute_path == "fast"
+                else EagerEvaluator(checkpoint.network, **chunks))
+            loaded[file] = (checkpoint, impl)
+        checkpoint, impl = loaded[file]
+        if checkpoint.robot.name != robot or checkpoint.robot.urdf_sha256 != urdf_sha256:
+            raise _fail(path, f"{what}: checkpoint {relative!r} is of robot {checkpoint.robot.name!r} "
+                              f"(URDF sha256 {checkpoint.robot.urdf_sha256[:12]}...), the composite "
+                              f"expects {robot!r} ({urdf_sha256[:12]}...)")
+        return checkpoint, impl
+
+    arm_checkpoint, arm_impl = load("arm", description.arm_checkpoint, description.arm_robot,
+                                    description.arm_urdf_sha256)
+    arm_robot = arm_checkpoint.robot
+    try:
+        mount_chain = pk.SerialChain(_build_chain(arm_robot.urdf_text), description.mount_link)
+    except Exception as exc:  # pytorch-kinematics raises assorted errors for a missing frame
+        raise _fail(path, f"arm: mount link {description.mount_link!r} is not a link of the arm's "
+                          f"URDF ({exc})") from exc
+    if list(mount_chain.get_joint_parameter_names()) != list(arm_robot.joint_names):
+        raise _fail(path, f"arm: the chain to {description.mount_link!r} has joints "
+                          f"{mount_chain.get_joint_parameter_names()}, the arm model "
+                          f"{list(arm_robot.joint_names)}")
+    mount_chain = mount_chain.to(dtype=dtype, device=device)
+    m_arm, n_arm_links = len(arm_robot.joint_names), len(arm_robot.link_names)
+    arm = _Part("arm", arm_checkpoint, arm_impl, arm_checkpoint.domain,
+                torch.arange(m_arm, device=device), slice(0, n_arm_links), None)
+
+    joint_names, link_names = list(arm_robot.joint_names), list(arm_robot.link_names)
+    limits = [tuple(pair) for pair in arm_robot.joint_limits]
+    joint_types = list(_joint_types(arm_robot.urdf_text, arm_robot.joint_names))
+    chains, digests = [], [_file_sha256((folder / description.arm_checkpoint).resolve())]
+    for spec in description.chains:
+        what = f"chain {spec.name!r}"
+        checkpoint, impl = load(what, spec.checkpoint, spec.robot, spec.urdf_sha256)
+        robot = checkpoint.robot
+        if tuple(robot.joint_names) != spec.model_joints:
+            raise _fail(path, f"{what}: checkpoint {spec.checkpoint!r} has joints {list(robot.joint_names)}, "
+                              f"the composite names {list(spec.model_joints)} (model_joints)")
+        if tuple(robot.link_names) != spec.model_links:
+            raise _fail(path, f"{what}: checkpoint {spec.checkpoint!r} has links {list(robot.link_names)}, "
+                              f"the composite names {list(spec.model_links)} (model_links)")
+        clash = sorted((set(spec.joints) & set(joint_names)) | (set(spec.links) & set(link_names)))
+        if clash:
+            raise _fail(path, f"{what}: names {clash} are the arm's or another chain's")
+        first_joint, first_link = len(joint_names), len(link_names)
+        joint_names += spec.joints
+        link_names += spec.links
+        limits += [tuple(pair) for pair in robot.joint_limits]
+        joint_types += _joint_types(robot.urdf_text, robot.joint_names)
+        chains.append(_Part(
+            spec.name, checkpoint, impl, checkpoint.domain,
+            torch.arange(first_joint, first_joint + len(spec.joints), device=device),
+            slice(first_link, first_link + len(spec.links)),
+            torch.as_tensor(spec.mount, dtype=dtype, device=device)))
+        digests.append(_file_sha256((folder / spec.checkpoint).resolve()))
+    urdf_text = _system_urdf(description, arm_robot.urdf_text, [c.checkpoint.robot.urdf_text for c in chains])
+    try:
+        system_chain = _build_chain(urdf_text)
+    except Exception as exc:
+        raise _fail(path, f"the joined URDF does not build a kinematic tree: {exc}") from exc
+    if list(system_chain.get_joint_parameter_names()) != joint_names:
+        raise _fail(path, "the joined URDF orders its joints "
+                          f"{system_chain.get_joint_parameter_names()}, the composite {joint_names}")
+    shape = {k: v for k, v in description.to_dict().items() if k != "evaluation"}
+    digest = hashlib.sha256(json.dumps(shape, sort_keys=True).encode()
+                            + "".join(digests).encode()).hexdigest()
+    robot_info = RobotInfo(
+        name=description.model_id,
+        joint_names=tuple(joint_names),
+        joint_limits=tuple((float(lo), float(hi)) for lo, hi in limits),
+        link_names=tuple(link_names),
+        urdf_sha256=hashlib.sha256(urdf_text.encode()).hexdigest(),
+        urdf_text=urdf_text,
+        geometry="composite",
+    )
+    return CompositeModel(description, arm, chains, robot_info, tuple(joint_types), mount_chain,
+                          system_chain.to(dtype=dtype, device=device), device, dtype, digest)
+
+
+def _system_urdf(description: CompositeDescription, arm_urdf: str, chain_urdfs: Sequence[str]) -> str:
+    """One URDF of the whole system, for its kinematics (``link_poses``, and what GetModel and
+    ForwardKinematics serve): every chain's URDF renamed to the composite's joint and link
+    names (other elements prefixed with the chain's name) and hung from the mount link at
+    hand_mount x mount. Its meshes keep their URIs; the exact reference with resolvable meshes
+    is the robot preset (``iiwa-allegro`` for the default composite)."""
+    from rndf.assembly import attach, rename, root_link
+
+    text = arm_urdf
+    for spec, chain_urdf in zip(description.chains, chain_urdfs, strict=True):
+        names = {**dict(zip(spec.model_joints, spec.joints, strict=True)),
+                 **dict(zip(spec.model_links, spec.links, strict=True))}
+        renamed = rename(chain_urdf, names, prefix=f"{spec.name}:")
+        text = attach(text, renamed, name=description.model_id, parent_link=description.mount_link,
+                      child_root=root_link(renamed), mount=description.hand_mount @ spec.mount,
+                      joint_name=f"{spec.name}:mount")
+    return text

@@ -1,0 +1,47 @@
+"""Composite models for tests: the iiwa-allegro composite description over random-weight
+checkpoints of the real robots (the iiwa and the Allegro chain presets), written in a second."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from rndf.arm_hand import composite_description
+from rndf.checkpoint import Checkpoint, RobotInfo, save_checkpoint
+from rndf.domain import Domain
+from rndf.networks import NetworkConfig, build_network
+from rndf.robot import RobotDescription
+
+ARM_BOX = Domain((-1.0, -1.0, -0.5), (1.0, 1.0, 1.5))
+HAND_BOX = Domain((-0.15, -0.15, -0.15), (0.2, 0.2, 0.25))
+CHAIN_PRESETS = ("allegro-palm", "allegro-finger", "allegro-thumb")
+
+
+def robot_info(preset: str) -> RobotInfo:
+    return RobotInfo.from_description(RobotDescription.load(preset))
+
+
+def write_checkpoint(path: Path, robot: RobotInfo, *, model_id: str, domain: Domain, seed: int) -> Path:
+    torch.manual_seed(seed)
+    network = build_network(NetworkConfig(arch="rndf", n_joints=len(robot.joint_names),
+                                          n_links=len(robot.link_names), k=32))
+    return save_checkpoint(Checkpoint(network=network, model_id=model_id, model_version="0.0.1", robot=robot,
+                                      dataset={"sampler": {"limit_expansion": 0.05}}, domain=domain), path)
+
+
+def write_composite(directory: Path, *, model_id: str = "iiwa-allegro", arm_file: str = "arm.safetensors",
+                    arm_id: str = "arm") -> Path:
+    """directory/<arm_file> (served on its own too), directory/chains/allegro-*.safetensors and
+    directory/<model_id>.composite.json; returns the description's path."""
+    arm = robot_info("iiwa")
+    write_checkpoint(directory / arm_file, arm, model_id=arm_id, domain=ARM_BOX, seed=0)
+    (directory / "chains").mkdir(exist_ok=True)
+    for seed, preset in enumerate(CHAIN_PRESETS, start=1):
+        write_checkpoint(directory / "chains" / f"{preset}.safetensors", robot_info(preset),
+                         model_id=preset, domain=HAND_BOX, seed=seed)
+    description = composite_description(arm_checkpoint=arm_file, arm_urdf_sha256=arm.urdf_sha256,
+                                        model_id=model_id)
+    path = directory / f"{model_id}.composite.json"
+    description.write(path)
+    return path

@@ -1,0 +1,188 @@
+"""The composite model (rndf.composite): its kinematics against the exact system URDF, its
+Jacobians against finite differences of its own forward (the arm joints' columns of hand links
+included), the closest link's gradient against the full Jacobian, and what loading refuses."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from composite_fixtures import HAND_BOX, robot_info, write_checkpoint, write_composite
+
+from rndf.checkpoint import CheckpointError
+from rndf.composite import CompositeDescription, load_composite
+from rndf.robot import RobotDescription
+
+
+@pytest.fixture(scope="module")
+def composite_path(tmp_path_factory) -> Path:
+    return write_composite(tmp_path_factory.mktemp("composite"))
+
+
+@pytest.fixture(scope="module")
+def composite64(composite_path):
+    return load_composite(composite_path, dtype=torch.float64)
+
+
+def configurations(composite, n: int, seed: int = 0) -> torch.Tensor:
+    limits = np.array(composite.robot.joint_limits)
+    rng = np.random.default_rng(seed)
+    return torch.as_tensor(rng.uniform(limits[:, 0], limits[:, 1], size=(n, composite.n_joints)))
+
+
+def points_near_links(composite, q: torch.Tensor, seed: int = 1) -> torch.Tensor:
+    """One point per configuration, 2-5 cm from a random link's origin (hand links included)."""
+    rng = np.random.default_rng(seed)
+    poses = composite.link_poses(q)  # (B, L, 4, 4)
+    links = rng.integers(0, composite.n_links, size=q.shape[0])
+    offset = torch.as_tensor(rng.uniform(-0.05, 0.05, size=(q.shape[0], 3)))
+    return poses[torch.arange(q.shape[0]), links, :3, 3] + offset
+
+
+def test_names_order_and_kinematics_match_the_system_urdf(composite64):
+    system = RobotDescription.load("iiwa-allegro")
+    assert composite64.robot.joint_names == system.joint_names  # 7 arm joints, then joint_0.0..15.0
+    assert composite64.robot.link_names == system.link_names  # 8 arm links, then the hand's 21
+    assert (composite64.n_joints, composite64.n_links) == (23, 29)
+    q = configurations(composite64, 6)
+    error = (composite64.link_poses(q) - system.forward_kinematics(q)).abs().max()
+    assert float(error) < 1e-6  # the URDF origins are written to 12 significant digits
+
+
+def test_jacobians_match_finite_differences_of_the_forward(composite64):
+    q = configurations(composite64, 8)
+    p = points_near_links(composite64, q)
+    d, dd_dq, dd_dp = composite64.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    assert torch.equal(d, composite64.distance(q, p))
+    eps = 1e-6
+    distance = composite64.distance
+    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
+                        for e in torch.eye(23, dtype=q.dtype)], dim=-1)  # (B, L, m)
+    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
+                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)  # (B, L, 3)
+    assert float((dd_dq - fd_q).norm() / fd_q.norm()) < 1e-4
+    assert float((dd_dp - fd_p).norm() / fd_p.norm()) < 1e-4
+    hand_on_arm = fd_q[:, 8:, :7]  # the arm joints' effect on hand links, through the mount
+    assert float(hand_on_arm.norm()) > 0
+    assert float((dd_dq[:, 8:, :7] - hand_on_arm).norm() / hand_on_arm.norm()) < 1e-4
+    # a hand link's distance does not depend on another chain's joints
+    index_links, thumb_joints = slice(9, 14), slice(19, 23)
+    assert float(dd_dq[:, index_links, thumb_joints].abs().max()) == 0.0
+
+
+def test_closest_link_gradient_is_the_full_jacobians_row(composite64):
+    q = configurations(composite64, 16, seed=3)
+    p = points_near_links(composite64, q, seed=4)
+    d, dd_dq, dd_dp = composite64.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    closest = composite64.min_distance_and_gradient(q, p, wrt_q=True, wrt_p=True)
+    rows = torch.arange(q.shape[0])
+    assert torch.equal(closest.link, d.argmin(dim=1))
+    assert torch.allclose(closest.dd_dq, dd_dq[rows, closest.link], atol=1e-12)
+    assert torch.allclose(closest.dd_dp, dd_dp[rows, closest.link], atol=1e-12)
+    given = torch.full((q.shape[0],), 20, dtype=torch.int64)  # a middle-finger link for every row
+    chosen = composite64.min_distance_and_gradient(q, p, wrt_q=True, link=given)
+    assert torch.allclose(chosen.dd_dq, dd_dq[rows, 20], atol=1e-12)
+
+
+def test_a_configuration_shared_by_every_point_is_computed_once_with_the_same_answer(composite64):
+    q = configurations(composite64, 1)
+    p = points_near_links(composite64, q.expand(32, -1).contiguous(), seed=5)
+    shared = q.expand(32, -1)  # row stride 0, as a cloud's samples arrive
+    a = composite64.distance_and_jacobian(shared, p, wrt_q=True, wrt_p=True)
+    b = composite64.distance_and_jacobian(shared.contiguous(), p, wrt_q=True, wrt_p=True)
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x, y)
+
+
+def test_points_far_from_the_hand_get_the_chains_bound_not_their_extrapolation(composite64):
+    """A point 1 m from the hand is far outside every chain's box: each hand link's answer is
+    rndf.domain's bound in the chain's frame, sqrt(a^2 + b^2) with a the distance to the box and
+    b the network at the point's projection on it (a + b where b < 0, as random weights give)."""
+    q = configurations(composite64, 4, seed=6)
+    hand = composite64.link_poses(q)[:, 8, :3, 3]
+    p = hand + torch.tensor([0.0, 0.0, 1.0], dtype=q.dtype)
+    d = composite64.distance(q, p)
+    _, frames, _ = composite64._chain_frames(q, False)
+    for chain, frame in zip(composite64.chains, frames, strict=True):
+        p_chain = composite64._into(frame, p)  # (B, 3)
+        lower, upper = (torch.tensor(x, dtype=q.dtype) for x in (chain.domain.lower, chain.domain.upper))
+        to_box = (p_chain - torch.maximum(torch.minimum(p_chain, upper), lower)).norm(dim=1)  # (B,)
+        assert bool((to_box > 0.3).all())
+        c = torch.maximum(torch.minimum(p_chain, upper), lower)
+        b = chain.impl.distance(q[:, chain.joint_index], c)  # (B, L_c)
+        a = to_box[:, None]
+        expected = torch.where(b >= 0, torch.sqrt(a**2 + b**2), a + b)
+        assert torch.allclose(d[:, chain.link_slice], expected, rtol=1e-12, atol=1e-12)
+
+
+def test_the_system_box_holds_every_link(composite64):
+    q = configurations(composite64, 64, seed=7)
+    origins = composite64.link_poses(q)[..., :3, 3].reshape(-1, 3)
+    box = composite64.domain
+    assert bool((origins >= torch.tensor(box.lower, dtype=q.dtype)).all())
+    assert bool((origins <= torch.tensor(box.upper, dtype=q.dtype)).all())
+
+
+def test_the_description_round_trips(composite_path):
+    description = CompositeDescription.read(composite_path)
+    again = CompositeDescription.from_dict(json.loads(json.dumps(description.to_dict())))
+    assert again.to_dict() == description.to_dict()
+    assert [c.name for c in description.chains] == ["palm", "index", "middle", "ring", "thumb"]
+    # the index, middle and ring fingers are one checkpoint at three mounts
+    assert len({c.checkpoint for c in description.chains}) == 3
+
+
+def _edited(composite_path: Path, tmp_path: Path, edit) -> Path:
+    for item in composite_path.parent.iterdir():
+        target = tmp_path / item.name
+        if item.is_dir():
+            target.mkdir(exist_ok=True)
+            for inner in item.iterdir():
+                (target / inner.name).write_bytes(inner.read_bytes())
+        else:
+            target.write_bytes(item.read_bytes())
+    data = json.loads(composite_path.read_text())
+    edit(data, tmp_path)
+    path = tmp_path / composite_path.name
+    path.write_text(json.dumps(data))
+    return path
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda d, root: (root / "chains" / "allegro-thumb.safetensors").unlink(),
+     "chain 'thumb': checkpoint 'chains/allegro-thumb.safetensors' not found"),
+    (lambda d, root: d["chains"][1].update(checkpoint="chains/allegro-thumb.safetensors"),
+     "chain 'index': checkpoint 'chains/allegro-thumb.safetensors' is of robot 'allegro-thumb'"),
+    (lambda d, root: d["chains"][2].update(model_joints=["joint_4.0", "joint_5.0", "joint_6.0", "joint_7.0"]),
+     "chain 'middle': checkpoint 'chains/allegro-finger.safetensors' has joints"),
+    (lambda d, root: d["chains"][0].update(links=["lbr_iiwa_link_7"]),
+     "chain 'palm': names ['lbr_iiwa_link_7'] are the arm's"),
+    (lambda d, root: d["arm"].update(mount_link="no_such_link"), "mount link 'no_such_link'"),
+    (lambda d, root: d.update(colour="red"), "unknown keys ['colour']"),
+    (lambda d, root: d["hand_mount"].update(xyz=[0, 0, float("nan")]), "hand_mount.xyz must be three finite"),
+    (lambda d, root: (root / "chains" / "allegro-palm.safetensors").write_bytes(b"not a checkpoint"),
+     "chain 'palm': checkpoint 'chains/allegro-palm.safetensors' is refused"),
+])
+def test_a_bad_composite_is_refused_naming_the_chain_and_the_fault(composite_path, tmp_path, edit, message):
+    path = _edited(composite_path, tmp_path, edit)
+    with pytest.raises(CheckpointError) as raised:
+        load_composite(path)
+    assert message in str(raised.value)
+
+
+def test_a_chain_checkpoint_of_another_robot_version_is_refused(composite_path, tmp_path):
+    """Same robot name, other URDF (a changed hand): refused by its URDF hash."""
+    def edit(data, root):
+        info = robot_info("allegro-finger")
+        text = info.urdf_text + "<!-- changed -->"
+        other = type(info)(**{**info.__dict__, "urdf_text": text,
+                              "urdf_sha256": hashlib.sha256(text.encode()).hexdigest()})
+        write_checkpoint(root / "chains" / "allegro-finger.safetensors", other, model_id="allegro-finger",
+                         domain=HAND_BOX, seed=9)
+    path = _edited(composite_path, tmp_path, edit)
+    with pytest.raises(CheckpointError, match=r"chain 'index': .* is of robot 'allegro-finger' .* expects"):
+        load_composite(path)
