@@ -223,7 +223,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     for path in paths.values():
         print(f"wrote {path}")
     if args.record:
-        record_evaluation(args.model, checkpoint_record(evaluation.results))
+        from rndf_training.evaluate.composite import is_composite, record_composite_evaluation
+
+        record = record_composite_evaluation if is_composite(args.model) else record_evaluation
+        record(args.model, checkpoint_record(evaluation.results))
         print(f"recorded the figures in {args.model}")
     return 0
 
@@ -345,7 +348,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ev = sub.add_parser("eval", help="evaluate a checkpoint on a held-out dataset "
                                      "(Table I metrics, Jacobians, figures)")
-    ev.add_argument("--model", required=True, help="checkpoint (.safetensors)")
+    ev.add_argument("--model", required=True,
+                    help="checkpoint (.safetensors) or composite description (.composite.json)")
     ev.add_argument("--data", required=True, help="test dataset directory")
     ev.add_argument("--out", default=None,
                     help="output directory (default: <model dir>/<model stem>-eval)")

@@ -16,6 +16,12 @@ from rndf.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from rndf.networks import count_parameters
 from rndf.robot import RobotDescription
 from rndf_training.dataset import Dataset
+from rndf_training.evaluate.composite import (
+    CompositeCheckpoint,
+    CompositeNetwork,
+    is_composite,
+    load_composite_for_eval,
+)
 from rndf_training.evaluate.config import EvalConfig
 from rndf_training.evaluate.field import GroundTruth
 from rndf_training.evaluate.inference import evaluate_distances, param_dtype
@@ -50,9 +56,14 @@ def evaluate_checkpoint(model: str | os.PathLike, data: str | os.PathLike, *,
     torch_device = select_device(device)
     if not Path(model).is_file():
         raise CheckpointError(f"model not found: {model}")
-    checkpoint = load_checkpoint(model, device=torch_device)
-    dataset = Dataset(data)
-    check_dataset_matches(checkpoint, dataset)
+    checkpoint: Checkpoint | CompositeCheckpoint
+    if is_composite(model):  # <id>.composite.json: several networks joined (rndf.composite)
+        dataset = Dataset(data)
+        checkpoint = load_composite_for_eval(model, dataset, torch_device)
+    else:
+        checkpoint = load_checkpoint(model, device=torch_device)
+        dataset = Dataset(data)
+        check_dataset_matches(checkpoint, dataset)
     network = checkpoint.network.eval()
     cfg = checkpoint.config
     manifest = dataset.manifest
@@ -87,7 +98,8 @@ def evaluate_checkpoint(model: str | os.PathLike, data: str | os.PathLike, *,
             "model_id": checkpoint.model_id,
             "model_version": checkpoint.model_version,
             "network": cfg.to_dict(),
-            "parameters": count_parameters(network),
+            "parameters": (network.parameter_count() if isinstance(network, CompositeNetwork)
+                           else count_parameters(network)),
             "robot": checkpoint.robot.name,
             "urdf_sha256": checkpoint.robot.urdf_sha256,
             "training_dataset_sha256": train_sha,

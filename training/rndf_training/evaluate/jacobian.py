@@ -84,7 +84,10 @@ def model_jacobian(network: nn.Module, q: np.ndarray, p: np.ndarray, *,
         for s in range(0, len(q), chunk_size):
             qt = as_tensor(q[s:s + chunk_size], device, dtype)
             pt = as_tensor(p[s:s + chunk_size], device, dtype)
-            out.append(distance_and_jacobian(network, qt, pt).dd_dq.double().cpu().numpy())
+            # a composite (rndf_training.evaluate.composite) computes its own Jacobian
+            own = getattr(network, "distance_and_jacobian", None)
+            result = own(qt, pt) if own is not None else distance_and_jacobian(network, qt, pt)
+            out.append(result.dd_dq.double().cpu().numpy())
     if not out:
         return np.empty((0, getattr(network, "n_links", 0), q.shape[1]), np.float64)
     return np.concatenate(out)
