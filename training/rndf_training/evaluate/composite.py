@@ -99,10 +99,12 @@ def load_composite_for_eval(path: str | os.PathLike[str], dataset: Dataset,
     """Load the composite and check it against the dataset's robot (names, then kinematics)."""
     composite = load_composite(path, device=device, dtype=torch.float32)
     robot = dataset.manifest.get("robot", {})
-    for what, mine in (("joint_names", composite.robot.joint_names), ("link_names", composite.robot.link_names)):
+    names = (("joint_names", composite.robot.joint_names), ("link_names", composite.robot.link_names))
+    for what, mine in names:
         if list(robot.get(what, [])) != list(mine):
-            raise DatasetError(f"{dataset.root}: the dataset's {what.replace('_', ' ')} {robot.get(what)} "
-                               f"differ from the composite's {list(mine)}")
+            label = what.replace("_", " ")
+            raise DatasetError(f"{dataset.root}: the dataset's {label} {robot.get(what)} differ from the "
+                               f"composite's {list(mine)}")
     spec = robot.get("spec")
     if not spec:
         raise DatasetError(f"{dataset.root}: the manifest names no robot to load for the ground truth")
