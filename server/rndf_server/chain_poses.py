@@ -70,22 +70,39 @@ class ChainPoses:
             raise ValueError(f"links {missing} are not in the URDF's tree")
         self._link_slots = np.array([slot[name] for name in link_names])
         self.n_slots = len(slot)
+        # the moving joints, (J,) in step order, for the batched motions of __call__
+        moving = [step for step in self._steps if step[2] != "fixed"]
+        self._moving_index = {}
+        for i, step in enumerate(self._steps):
+            if step[2] != "fixed":
+                self._moving_index[i] = len(self._moving_index)
+        self._columns = np.array([step[4] for step in moving], dtype=np.int64)
+        self._axes = np.array([step[3] for step in moving]).reshape(-1, 3)
+        self._revolute = np.array([step[2] != "prismatic" for step in moving], dtype=bool)
+        self._k = np.array([[[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]] for a in self._axes])
+        self._k = self._k.reshape(-1, 3, 3)
+        self._k2 = self._k @ self._k
+        self._origins_moving = np.array([step[1] for step in moving]).reshape(-1, 4, 4)
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """q (B, m) -> T_base_link (B, L, 4, 4) float64."""
         q = np.asarray(q, dtype=np.float64)
         n = q.shape[0]
+        # every moving joint's motion at once: Rodrigues' rotations, (B, J, 3, 3)
+        theta = q[:, self._columns]  # (B, J)
+        s, c = np.sin(theta)[..., None, None], np.cos(theta)[..., None, None]
+        rotation = np.eye(3) + s * self._k + (1 - c) * self._k2
+        rotation = np.where(self._revolute[:, None, None], rotation, np.eye(3))
+        local = np.zeros((n, len(self._columns), 4, 4))
+        local[..., :3, :3] = rotation
+        local[..., :3, 3] = self._axes * (theta * ~self._revolute)[..., None]  # prismatic travel
+        local[..., 3, 3] = 1.0
+        local = self._origins_moving @ local  # (B, J, 4, 4): origin, then the joint's motion
         frames = np.empty((self.n_slots, n, 4, 4))
         frames[0] = np.eye(4)
-        for i, (parent, origin, kind, axis, col) in enumerate(self._steps, start=1):
-            pose = frames[parent] @ origin  # (B, 4, 4)
-            if kind in ("revolute", "continuous"):
-                theta = q[:, col]
-                k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-                s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
-                motion = np.eye(3) + s * k + (1 - c) * (k @ k)  # Rodrigues, (B, 3, 3)
-                pose[:, :3, :3] = pose[:, :3, :3] @ motion
-            elif kind == "prismatic":
-                pose[:, :3, 3] += (pose[:, :3, :3] @ axis) * q[:, col, None]
-            frames[i] = pose
+        for i, (parent, origin, kind, _, _) in enumerate(self._steps, start=1):
+            if kind == "fixed":
+                frames[i] = frames[parent] @ origin
+            else:
+                frames[i] = frames[parent] @ local[:, self._moving_index[i - 1]]
         return frames[self._link_slots].transpose(1, 0, 2, 3)

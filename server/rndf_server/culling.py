@@ -44,6 +44,7 @@ __all__ = ["Candidates", "CulledCollisionWork", "LinkCuller", "culler_for"]
 _cullers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _NONE = object()  # cached: the model has no bounds
 _lock = threading.Lock()
+_NEAREST = 16  # neighbours per sphere asked of the tree at once; more by a ball query
 
 
 def culler_for(model: ServedModel) -> LinkCuller | None:
@@ -79,9 +80,12 @@ class Candidates:
     bound_point: np.ndarray
     bound_link: np.ndarray
 
-
-def _joined(parts: list[np.ndarray]) -> np.ndarray:
-    return np.concatenate(parts) if parts else np.zeros(0, np.int64)
+    def configs(self, start: int, stop: int) -> Candidates:
+        """The candidates of configurations [start, stop), renumbered from 0."""
+        lo, hi = self.starts[start], self.starts[stop]
+        return Candidates(self.config_index[lo:hi] - start, self.point_index[lo:hi],
+                          self.starts[start:stop + 1] - lo, self.bound[start:stop],
+                          self.bound_point[start:stop], self.bound_link[start:stop])
 
 
 class LinkCuller:
@@ -106,49 +110,68 @@ class LinkCuller:
         return np.einsum("bsij,sj->bsi", T[..., :3, :3], self.centers) + T[..., :3, 3]
 
     def candidates(self, q: np.ndarray, tree: cKDTree | None, n_points: int, threshold: float) -> Candidates:
-        """The pairs of q (B, m) and the tree's points that culling keeps at ``threshold``."""
+        """The pairs of q (B, m) and the tree's points that culling keeps at ``threshold``.
+
+        One k-nearest query of every sphere centre finds the points within r_s + threshold
+        of sphere s (and the nearest point, for the bound); a sphere whose k nearest are all
+        within reach asks the tree for all of its points. No loop over configurations.
+        """
         n_configs, n_spheres = q.shape[0], self.radii.size
         if n_points == 0 or tree is None or n_configs == 0:
             empty = np.zeros(0, np.int64)
             return Candidates(empty, empty, np.zeros(n_configs + 1, np.int64), np.full(n_configs, np.inf),
                               np.full(n_configs, -1, np.int32), np.full(n_configs, -1, np.int32))
         centers = self.world_spheres(q).reshape(-1, 3)  # (B * S, 3)
-        radii = np.tile(self.radii, n_configs)  # (B * S,)
-        near = tree.query_ball_point(centers, radii + threshold)  # (B * S,) lists of point indices
-        configs, points, counts = [], [], np.zeros(n_configs, np.int64)
-        for b in range(n_configs):
-            lists = near[b * n_spheres:(b + 1) * n_spheres]
-            if any(len(x) for x in lists):
-                idx = np.unique(np.concatenate([np.asarray(x, np.int64) for x in lists]))
-                configs.append(np.full(idx.size, b, np.int64))
-                points.append(idx)
-                counts[b] = idx.size
-        gap, nearest = tree.query(centers, k=1)  # (B * S,)
-        gap = (gap - radii).reshape(n_configs, n_spheres)
-        which = gap.argmin(axis=1)  # (B,) the sphere nearest to any point
-        rows = np.arange(n_configs)
-        starts = np.concatenate([[0], np.cumsum(counts)])
+        reach = np.tile(self.radii + threshold, n_configs)  # (B * S,)
+        k = min(_NEAREST, n_points)
+        gap, nearest = tree.query(centers, k=k)  # (B * S, k), nearest first
+        gap, nearest = gap.reshape(-1, k), nearest.reshape(-1, k)
+        within = gap <= reach[:, None]  # (B * S, k)
+        rows, cols = np.nonzero(within)
+        pairs = [rows // n_spheres * n_points + nearest[rows, cols]]  # config * N + point
+        if k < n_points:
+            for row in np.flatnonzero(within[:, -1]):  # the k nearest were not all there is
+                ball = np.asarray(tree.query_ball_point(centers[row], reach[row]), np.int64)
+                pairs.append(row // n_spheres * n_points + ball)
+        key = np.unique(np.concatenate(pairs))  # sorted by configuration, then point
+        config_index, point_index = key // n_points, key % n_points
+        counts = np.bincount(config_index, minlength=n_configs)
+        # the nearest point to the nearest sphere, exact
+        first = gap[:, 0] - np.tile(self.radii, n_configs)  # (B * S,)
+        first_point = nearest[:, 0]
+        first = first.reshape(n_configs, n_spheres)
+        which = first.argmin(axis=1)  # (B,) the sphere nearest to any point
+        b = np.arange(n_configs)
         return Candidates(
-            _joined(configs), _joined(points), starts, gap[rows, which],
-            nearest.reshape(n_configs, n_spheres)[rows, which].astype(np.int32),
+            config_index, point_index, np.concatenate([[0], np.cumsum(counts)]), first[b, which],
+            first_point.reshape(n_configs, n_spheres)[b, which].astype(np.int32),
             self.sphere_link[which].astype(np.int32),
         )
 
-    def collision_work(self, q: Tensor, scene: Scene, safety_margin: float, n_links: int, *,
-                       link_collided: bool, max_samples: int) -> CulledCollisionWork:
-        """The CulledCollisionWork of q (B, m) against ``scene``."""
-        threshold = safety_margin + self.slack_m
+    def scene_candidates(self, q: Tensor, scene: Scene, safety_margin: float, max_samples: int) -> Candidates:
+        """The candidates of q (B, m) against ``scene`` at the margin's threshold. Raises
+        ResourceExhausted beyond ``max_samples`` pairs."""
         tree = scene.tree if scene.tree is not None or scene.n_points == 0 else cKDTree(scene.points)
-        q_host = q.detach().cpu().numpy()
-        candidates = self.candidates(q_host, tree, scene.n_points, threshold)
+        q_host = q.detach().cpu().numpy().astype(np.float64)
+        candidates = self.candidates(q_host, tree, scene.n_points, safety_margin + self.slack_m)
         if candidates.config_index.size > max_samples:
             raise ResourceExhausted(
                 f"q: {candidates.config_index.size} (configuration, point) pairs within reach of the "
                 f"robot, over the server's limit of {max_samples} per request; split the request")
+        return candidates
+
+    def collision_work(self, q: Tensor, scene: Scene, safety_margin: float, n_links: int, *,
+                       link_collided: bool, max_samples: int,
+                       candidates: Candidates | None = None) -> CulledCollisionWork:
+        """The CulledCollisionWork of q (B, m) against ``scene`` (``candidates``: those of q,
+        from ``scene_candidates``, when known already)."""
+        if candidates is None:
+            candidates = self.scene_candidates(q, scene, safety_margin, max_samples)
         points = torch.from_numpy(scene.points)
         if q.device.type != "cpu":
             points = points.to(q.device)
-        return CulledCollisionWork(q, points, candidates, safety_margin, threshold, n_links, link_collided)
+        return CulledCollisionWork(q, points, candidates, safety_margin, safety_margin + self.slack_m,
+                                   n_links, link_collided)
 
 
 class CulledCollisionWork:

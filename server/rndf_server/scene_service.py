@@ -8,8 +8,9 @@ CheckCollision on a scene builds one work for its configurations: a
 ``culling.CulledCollisionWork`` over the (configuration, point) pairs that the model's link
 bounding volumes cannot rule out, or, for a model without recorded volumes, the plain
 ``compute.CollisionWork`` over every point. With ``stop_at_first_collision`` the unary
-method evaluates the configurations in growing chunks (1, 2, 4, ...) and stops after the
-chunk holding the first collision; on a stream the query is one work whose result is cut
+method evaluates the configurations in order, in chunks of growing samples (256, 512,
+...; configurations whose points are all culled cost none) and stops after the chunk
+holding the first collision; on a stream the query is one work whose result is cut
 after the first collision (the same answer; a stream's reader cannot wait between chunks).
 """
 
@@ -44,6 +45,9 @@ __all__ = [
 ]
 
 DEFAULT_SPACING_M = 0.02
+# samples of an early-exit call's first pass; each next pass takes twice as many. A pass of a
+# few hundred samples costs about what the pass itself costs to start
+FIRST_CHUNK_SAMPLES = 256
 MIN_SPACING_M = 0.002
 
 Compute = Callable[[Any], Any]  # work -> its result (runs it on the model's batcher)
@@ -200,14 +204,23 @@ class SceneCollisionQuery:
     stop_at_first: bool
     q_clamped: bool
     max_samples: int
+    # culling's (configuration, point) pairs for every configuration; None: not culled
+    candidates: culling.Candidates | None = None
+
+    def samples_per_config(self) -> np.ndarray:
+        """(B,) the samples each configuration's evaluation takes."""
+        if self.candidates is not None:
+            return np.diff(self.candidates.starts)
+        return np.full(self.q.shape[0], self.scene.n_points)
 
     def work_for(self, start: int, stop: int) -> Any:
         """The work of configurations [start, stop)."""
         q = self.q[start:stop]
         culler = culling.culler_for(self.model)
-        if culler is not None:
+        if culler is not None and self.candidates is not None:
             return culler.collision_work(q, self.scene, self.safety_margin, self.model.n_links,
-                                         link_collided=self.link_collided, max_samples=self.max_samples)
+                                         link_collided=self.link_collided, max_samples=self.max_samples,
+                                         candidates=self.candidates.configs(start, stop))
         samples = q.shape[0] * self.scene.n_points
         if samples > self.max_samples:
             raise ResourceExhausted(
@@ -252,8 +265,12 @@ def decode_scene_collision(request: pb.CheckCollisionRequest, registry: ModelReg
     q = torch.from_numpy(inputs.q)
     if model.device.type != "cpu":
         q = q.to(model.device)
+    culler = culling.culler_for(model)
+    candidates = None if culler is None else culler.scene_candidates(
+        q, scene, inputs.safety_margin, limits.max_request_samples)
     return SceneCollisionQuery(model, scene, q, inputs.safety_margin, inputs.link_collided,
-                               request.stop_at_first_collision, inputs.q_clamped, limits.max_request_samples)
+                               request.stop_at_first_collision, inputs.q_clamped, limits.max_request_samples,
+                               candidates)
 
 
 def merge(results: list[CollisionResult], n_configs: int, checked: int,
@@ -282,23 +299,35 @@ def merge(results: list[CollisionResult], n_configs: int, checked: int,
                            num_checked=checked)
 
 
+def chunks(samples: np.ndarray, first: int = FIRST_CHUNK_SAMPLES) -> list[tuple[int, int]]:
+    """Configuration ranges [start, stop) covering samples (B,) in order, each taking at
+    least ``first``, then twice as many, ... samples (at least one configuration each; the
+    configurations that take none ride along for free)."""
+    ends, budget, start, total = [], first, 0, np.cumsum(samples)
+    while start < samples.size:
+        done = total[start - 1] if start else 0
+        stop = int(np.searchsorted(total, done + budget, side="left")) + 1
+        stop = min(max(stop, start + 1), samples.size)
+        ends.append((start, stop))
+        start, budget = stop, 2 * budget
+    return ends
+
+
 def check_collision(query: SceneCollisionQuery, compute: Compute) -> CollisionResult:
-    """Answer a SceneCollisionQuery: in one work, or with stop_at_first in chunks of 1, 2,
-    4, ... configurations until one collides."""
+    """Answer a SceneCollisionQuery: in one work, or with stop_at_first in chunks of growing
+    samples (``chunks``) until one collides."""
     n_configs = query.q.shape[0]
     if not query.stop_at_first or n_configs <= 1:
         result = compute(query.work_for(0, n_configs))
         return cut_after_first(result) if query.stop_at_first else result
-    results, spans, start, size = [], [], 0, 1
-    while start < n_configs:
-        stop = min(start + size, n_configs)
+    results, spans = [], []
+    for start, stop in chunks(query.samples_per_config()):
         result = compute(query.work_for(start, stop))
         results.append(result)
         spans.append((start, stop))
         hits = np.flatnonzero(result.collided)
         if hits.size:
             return merge(results, n_configs, start + int(hits[0]) + 1, spans)
-        start, size = stop, 2 * size
     return merge(results, n_configs, n_configs, spans)
 
 

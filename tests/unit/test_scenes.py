@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -119,3 +121,14 @@ def test_rotated_box_and_bad_primitives():
 
     with pytest.raises(PrimitiveError, match="shape"):
         surface_point_count(scene_pb2.Primitive(), 0.02)
+
+
+def test_early_exit_chunks_grow_by_samples():
+    from rndf_server.scene_service import chunks
+
+    assert chunks(np.array([300, 0, 0, 10, 600, 5, 5])) == [(0, 1), (1, 5), (5, 7)]
+    assert chunks(np.zeros(5, np.int64)) == [(0, 5)]
+    assert chunks(np.full(8, 1000)) == [(0, 1), (1, 2), (2, 4), (4, 7), (7, 8)]  # >= 256, 512, 1024, ..
+    spans = chunks(np.random.default_rng(0).integers(0, 50, 100))
+    assert spans[0][0] == 0 and spans[-1][1] == 100
+    assert all(a[1] == b[0] for a, b in itertools.pairwise(spans))
