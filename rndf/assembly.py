@@ -40,6 +40,7 @@ __all__ = [
     "resolve_mesh_paths",
     "root_link",
     "with_package_uris",
+    "write_resolved_urdf",
 ]
 
 
@@ -232,3 +233,15 @@ def root_link(urdf_text: str) -> str:
     if len(roots) != 1:
         raise ValueError(f"the URDF has {len(roots)} root links: {roots[:5]}")
     return roots[0]
+
+
+def write_resolved_urdf(preset: str, directory: str | Path) -> Path:
+    """Write preset ``preset``'s URDF into ``directory`` with absolute mesh paths (for PyBullet,
+    which reads no package map) and return its path."""
+    from rndf.assets import resolve_preset
+
+    found = resolve_preset(preset)
+    text = resolve_mesh_paths(found.urdf_path.read_text(), found.package_map, found.urdf_path.parent)
+    path = Path(directory) / f"{found.name}.urdf"
+    path.write_text(text)
+    return path

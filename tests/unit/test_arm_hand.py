@@ -78,7 +78,16 @@ def test_origins_round_trip(rpy):
     xyz, angles = matrix_to_xyz_rpy(matrix)
     assert np.allclose(origin_matrix(xyz, angles), matrix, atol=1e-12)
     attributes = format_origin(matrix)
-    again = origin_matrix([float(v) for v in attributes["xyz"].split()], [float(v) for v in attributes["rpy"].split()])
+    again = origin_matrix(*[[float(v) for v in attributes[key].split()] for key in ("xyz", "rpy")])
     assert np.allclose(again, matrix, atol=1e-10)
-    assert format_origin(again) == attributes or np.allclose(
-        origin_matrix(*[[float(v) for v in format_origin(again)[k].split()] for k in ("xyz", "rpy")]), matrix)
+    assert format_origin(again) == attributes  # written, read and written again: the same text
+
+
+def test_pybullet_loads_the_system_urdf_with_the_same_kinematics():
+    from rndf_training.reference_checks import pybullet_link_poses
+
+    system = RobotDescription.load("iiwa-allegro")
+    rng = np.random.default_rng(2)
+    q = rng.uniform(system.joint_limits[:, 0], system.joint_limits[:, 1], size=(3, system.n_joints))
+    theirs = pybullet_link_poses(system, q)  # from a copy with absolute mesh paths
+    assert np.abs(theirs - system.forward_kinematics(q).numpy()).max() < 1e-5

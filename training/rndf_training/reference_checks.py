@@ -55,11 +55,20 @@ def pybullet_link_poses(robot: RobotDescription, q: np.ndarray) -> np.ndarray:
 
     if robot.urdf_path is None:
         raise ValueError("the PyBullet check needs a robot loaded from a URDF file")
+    import tempfile
+
+    from rndf.assembly import write_resolved_urdf
+    from rndf.assets import PRESETS
+
     with _quiet_stdout():
         client = pb.connect(pb.DIRECT)
+    scratch = tempfile.TemporaryDirectory()
     try:
+        urdf_path = robot.urdf_path
+        if "package://" in robot.urdf_text and robot.name in PRESETS:  # PyBullet reads no package map
+            urdf_path = write_resolved_urdf(robot.name, scratch.name)
         with _quiet_stdout():
-            body = pb.loadURDF(str(robot.urdf_path), useFixedBase=True, physicsClientId=client)
+            body = pb.loadURDF(str(urdf_path), useFixedBase=True, physicsClientId=client)
         joint_index, link_index = {}, {}
         for j in range(pb.getNumJoints(body, physicsClientId=client)):
             info = pb.getJointInfo(body, j, physicsClientId=client)
@@ -87,6 +96,7 @@ def pybullet_link_poses(robot: RobotDescription, q: np.ndarray) -> np.ndarray:
         return out
     finally:
         pb.disconnect(physicsClientId=client)
+        scratch.cleanup()
 
 
 def check_fk(robot: RobotDescription, n_configs: int, rng: np.random.Generator) -> dict:
