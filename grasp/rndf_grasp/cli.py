@@ -98,6 +98,8 @@ def _eval(args: argparse.Namespace) -> int:
         physics=not args.no_physics,
         out=out,
         judge=judge,
+        render_dir=Path(args.render) if args.render else None,
+        n_render=args.n_render,
     )
     print(json.dumps(summary, indent=2))
     if args.summary:
@@ -154,6 +156,8 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--no-physics", action="store_true", help="skip the PyBullet lift test")
     ev.add_argument("--out", help="JSON lines, one record per scene")
     ev.add_argument("--summary", help="write the summary JSON here")
+    ev.add_argument("--render", help="draw the first --n-render grasps into this folder (PNG)")
+    ev.add_argument("--n-render", type=int, default=2, help="how many grasps to draw (default 2)")
     ev.set_defaults(run=_eval)
 
     sc = commands.add_parser("scenes", help="write randomised scenes as YAML files")

@@ -37,8 +37,9 @@ def evaluate_scene(
     config: PlannerConfig,
     *,
     physics: bool = True,
+    render: Path | None = None,
 ) -> dict[str, Any]:
-    """One scene's record: plan, exact verdict, physics."""
+    """One scene's record: plan, exact verdict, physics (and a picture into ``render``)."""
     from rndf_grasp.hand import PALM
     from rndf_grasp.ik import lift_configuration
     from rndf_grasp.physics import physics_check
@@ -66,6 +67,11 @@ def evaluate_scene(
         )
         record["physics"] = {"held": outcome.held, "lift_m": outcome.lift, "max_gap_m": outcome.max_gap}
         record["held"] = outcome.held
+    if render is not None:
+        from rndf_grasp.physics import render_png
+
+        render_png(scene, result.q, backend.joint_names, render)
+        record["picture"] = str(render)
     return record
 
 
@@ -115,9 +121,11 @@ def evaluate(
     physics: bool = True,
     out: Path | None = None,
     judge: Any = None,
+    render_dir: Path | None = None,
+    n_render: int = 2,
 ) -> dict[str, Any]:
     """Evaluate ``n_scenes`` scenes of ``seed``; records go to ``out`` (JSON lines) as they
-    finish. Returns the summary."""
+    finish; the first ``n_render`` grasps are drawn into ``render_dir``. Returns the summary."""
     from rndf_grasp.judge import ExactJudge
 
     judge = judge or ExactJudge(mu=config.mu)
@@ -127,7 +135,12 @@ def evaluate(
     try:
         for i, scene in enumerate(scenes):
             started = time.perf_counter()
-            record = evaluate_scene(backend, judge, scene, grasp_type, config, physics=physics)
+            picture = None
+            if render_dir is not None and i < n_render:
+                picture = render_dir / f"{scene.name}-{backend.name}.png"
+            record = evaluate_scene(
+                backend, judge, scene, grasp_type, config, physics=physics, render=picture
+            )
             record["backend"] = backend.name
             records.append(record)
             logger.info(

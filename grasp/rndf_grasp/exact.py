@@ -72,19 +72,23 @@ class ExactBackend:
         points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 3) for c in clouds])
         self.calls += 1
         poses = self.poses(q[None])[0]
-        d = self.link_distances(poses, points) if len(points) else np.zeros((0, n_links))
-        per_cloud = split_closest(d, sizes)
-        # forward differences: each link's distance to its closest points at q + h e_j
-        shifted = self.poses(q[None] + FD_STEP * np.eye(m))  # (m, L, 4, 4)
-        out = []
         offsets = np.cumsum([0, *sizes[:-1]])
+        d = self.link_distances(poses, points) if len(points) else np.zeros((0, n_links))  # (N, L)
+        per_cloud = split_closest(d, sizes)
+        # forward differences: each link's distance to its closest point of every cloud at
+        # q + h e_j, one query per link for all clouds
+        shifted = self.poses(q[None] + FD_STEP * np.eye(m))  # (m, L, 4, 4)
+        filled = [k for k in range(len(clouds)) if sizes[k]]
+        targets = np.stack([points[offsets[k] + per_cloud[k][1]] for k in filled], axis=1)  # (L, K, 3)
+        values = np.stack([per_cloud[k][0] for k in filled], axis=1)  # (L, K)
+        jac = np.zeros((n_links, len(filled), m))
+        for link, field in enumerate(self.fields):
+            R, t = shifted[:, link, :3, :3], shifted[:, link, :3, 3]  # (m, 3, 3), (m, 3)
+            local = np.einsum("jba,jkb->jka", R, targets[link][None] - t[:, None])  # (m, K, 3) link frame
+            moved = field.signed_distance(local.reshape(-1, 3)).reshape(m, len(filled))
+            jac[link] = ((moved - values[link]) / FD_STEP).T  # (K, m)
+        out = []
         for k, (value, index) in enumerate(per_cloud):
-            jac = np.zeros((n_links, m))
-            if sizes[k]:
-                targets = points[offsets[k] + index]  # (L, 3): link l's closest point
-                for link, field in enumerate(self.fields):
-                    R, t = shifted[:, link, :3, :3], shifted[:, link, :3, 3]  # (m, 3, 3), (m, 3)
-                    local = np.einsum("jba,jb->ja", R, targets[link] - t)  # (m, 3) in link frame
-                    jac[link] = (field.signed_distance(local) - value[link]) / FD_STEP
-            out.append(Closest(value, index, jac))
+            block = jac[:, filled.index(k)] if sizes[k] else np.zeros((n_links, m))
+            out.append(Closest(value, index, block))
         return out

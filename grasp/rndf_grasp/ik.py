@@ -83,26 +83,41 @@ def solve_palm_ik(
     iterations: int = 80,
     damping: float = 0.05,
     max_step: float = 0.25,
+    rotation_weight: float = 0.2,
+    position_weight: tuple[float, float, float] = (1.0, 1.0, 1.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Arm joints (the first ``n_arm``) for each target from ``q_start`` (m,), the hand's
-    joints kept. Returns q (T, m) and the residual position errors (T,) metres."""
+    joints kept. ``rotation_weight``: metres per radian of orientation error (0.2: 1 rad
+    weighs as 20 cm); ``position_weight`` per base axis. Returns q (T, m) and the residual
+    position errors (T,) metres (weighted)."""
     q = np.repeat(np.asarray(q_start, np.float64)[None], len(targets), axis=0)
     lower, upper = backend.lower[:n_arm], backend.upper[:n_arm]
-    margin = 0.02 * (upper - lower)
+    margin = 0.01 * (upper - lower)
     errors = np.full(len(targets), np.inf)
+    weights = np.concatenate([position_weight, np.full(3, rotation_weight)])  # (6,)
     for _ in range(iterations):
         poses, jac = backend.kinematics_batch(q)  # (T, L, 4, 4), (T, L, 6, m)
         done = True
         for t, target in enumerate(targets):
-            e = _pose_error(poses[t, palm_index], target)
-            e[3:] *= 0.2  # metres against radians: 1 rad weighs as 20 cm
+            e = _pose_error(poses[t, palm_index], target) * weights
             errors[t] = np.linalg.norm(e[:3])
-            if errors[t] < 0.003 and np.linalg.norm(e[3:]) < 0.01:
+            if errors[t] < 0.003 and np.linalg.norm(e[3:]) < 0.05 * rotation_weight:
                 continue
             done = False
-            J = jac[t, palm_index, :, :n_arm].copy()  # (6, n_arm)
-            J[3:] *= 0.2
-            step = J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(6), e)
+            J = jac[t, palm_index, :, :n_arm] * weights[:, None]  # (6, n_arm)
+            # joints held at a limit that the step would push beyond are taken out of J, and
+            # the step solved again with the others (so a limit does not stall the solve)
+            free = np.ones(n_arm, dtype=bool)
+            for _ in range(n_arm):
+                Jf = J * free
+                step = Jf.T @ np.linalg.solve(Jf @ Jf.T + damping**2 * np.eye(6), e)
+                blocked = free & (
+                    ((q[t, :n_arm] <= lower + margin + 1e-9) & (step < 0))
+                    | ((q[t, :n_arm] >= upper - margin - 1e-9) & (step > 0))
+                )
+                if not blocked.any():
+                    break
+                free &= ~blocked
             step *= min(1.0, max_step / max(np.abs(step).max(), 1e-12))
             q[t, :n_arm] = np.clip(q[t, :n_arm] + step, lower + margin, upper - margin)
         if done:
@@ -117,9 +132,13 @@ def solve_palm_ik(
 def lift_configuration(
     backend: Backend, q: np.ndarray, *, palm_index: int, height: float = 0.10
 ) -> np.ndarray:
-    """q with the arm moved so that the palm rises ``height`` metres, its orientation kept."""
+    """q with the arm moved so that the palm rises ``height`` metres. Its horizontal place
+    and orientation are kept where the joint limits allow, weighed lightly: near the base a
+    low palm may need to move out a little to rise."""
     poses, _ = backend.kinematics_batch(np.asarray(q, np.float64)[None])
     palm = poses[0, palm_index]
     target = PalmTarget(palm[:3, :3], palm[:3, 3] + np.array([0.0, 0.0, height]), "lift")
-    lifted, _ = solve_palm_ik(backend, [target], q, palm_index=palm_index)
+    lifted, _ = solve_palm_ik(
+        backend, [target], q, palm_index=palm_index, rotation_weight=0.03, position_weight=(0.2, 0.2, 1.0)
+    )
     return lifted[0]

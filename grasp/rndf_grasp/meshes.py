@@ -20,6 +20,7 @@ __all__ = [
     "TriangleMesh",
     "box_mesh",
     "cylinder_mesh",
+    "farthest_points",
     "interior_points",
     "load_obj",
     "sample_surface",
@@ -158,11 +159,12 @@ def sample_surface(
     u, v = np.where(flip, 1 - u, u), np.where(flip, 1 - v, v)
     a, b, c = (mesh.vertices[mesh.faces[face, i]] for i in range(3))
     points = a + u[:, None] * (b - a) + v[:, None] * (c - a)
-    chosen = _farthest_points(points, n_points, rng)
+    chosen = farthest_points(points, n_points, rng)
     return points[chosen], normals[face[chosen]]
 
 
-def _farthest_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+def farthest_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Indices of ``n`` of ``points`` (M, 3), each the farthest from those chosen before."""
     if n >= len(points):
         return np.arange(len(points))
     chosen = np.empty(n, dtype=np.int64)
@@ -175,7 +177,7 @@ def _farthest_points(points: np.ndarray, n: int, rng: np.random.Generator) -> np
 
 
 def interior_points(
-    points: np.ndarray, normals: np.ndarray, depths: tuple[float, ...] = (0.006, 0.012, 0.02, 0.03)
+    points: np.ndarray, normals: np.ndarray, depths: tuple[float, ...] = (0.005, 0.01, 0.015, 0.02, 0.03)
 ) -> np.ndarray:
     """Points inside the solid: surface points moved inwards by each depth, kept where they
     are still inside (their nearest surface point's outward normal faces away from them)

@@ -32,7 +32,7 @@ from rndf_grasp.closure import ClosureResult, force_closure
 from rndf_grasp.errors import OutOfReach
 from rndf_grasp.hand import ARM_JOINTS, PALM, contact_links, object_offset, preshape
 from rndf_grasp.ik import approach_targets, solve_palm_ik
-from rndf_grasp.meshes import interior_points, sample_surface
+from rndf_grasp.meshes import farthest_points, interior_points, sample_surface
 from rndf_grasp.scene import Scene
 
 __all__ = ["PlanResult", "PlannerConfig", "PlanningProblem", "plan_grasp", "smooth_max"]
@@ -46,17 +46,18 @@ REACH_M = 1.05  # shoulder to the palm's grasp point at full stretch, with margi
 @dataclass(frozen=True)
 class PlannerConfig:
     lambda1: float = 1.0
-    lambda2: float = 1.0
+    lambda2: float = 4.0  # penetration weighs more than a gap: a link sunk in the object is worse
     penetration_allowance: float = 0.003  # d_p, m
     obstacle_clearance: float = 0.01  # d_min, m
     free_clearance: float = 0.0  # free links from the object, m
     tau: float = 0.002  # smooth max temperature, m
-    restarts: int = 3
-    max_iterations: int = 60
-    object_points: int = 400
-    obstacle_points: int = 150  # per obstacle shape
+    restarts: int = 2
+    max_iterations: int = 50
+    object_points: int = 300
+    interior_points: int = 200
+    obstacle_points: int = 100  # per obstacle shape
     table_spacing: float = 0.02  # m
-    table_radius: float = 0.25  # table points within this of the object, m
+    table_radius: float = 0.15  # table points within this of the object, m
     contact_tolerance: float = 0.005  # a contact link within this of the surface is in contact
     mu: float = 0.5
     seed: int = 0
@@ -103,6 +104,8 @@ class PlanningProblem:
         contact = np.array([names.index(n) for n in contact_links(grasp_type)])
         free = np.array([i for i in range(len(names)) if i not in set(contact)])
         interior = interior_points(points, normals)
+        if len(interior) > config.interior_points:  # evenly thinned, as the surface
+            interior = interior[farthest_points(interior, config.interior_points, rng)]
         radius = 0.5 * float((high - low).max())
         return cls(grasp_type, points, normals, interior, obstacle_points, contact, free, centre, radius)
 
