@@ -11,7 +11,9 @@
 ``SceneMotionValidator`` checks an edge's states (``validSegmentCount`` of them, the end
 state first and the inside in bisection order, as OMPL's DiscreteMotionValidator does) in
 one batched call with ``stop_at_first_collision``, so that the server stops at the first
-colliding state as OMPL would. Both return plain Python ``bool`` (OMPL's bindings refuse
+colliding state as OMPL would. Each keeps its last 4,096 answers (by the scene's revision
+and the states' exact values: path simplification asks about the same edges again). Both
+return plain Python ``bool`` (OMPL's bindings refuse
 numpy booleans with ``std::bad_cast``). A failed call (the server unreachable, a deadline,
 an expired scene) makes the state or edge invalid and logs a warning, instead of raising
 through ``solve()``. States are read as real vectors (joint values in the model's order).
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,11 +52,34 @@ class CheckStats:
     states_checked: int = 0
     failures: int = 0
     seconds: float = 0.0
+    cache_hits: int = 0
     last_error: str = field(default="", repr=False)
 
 
 def _values(state: Any, n: int) -> list[float]:
     return [state[i] for i in range(n)]
+
+
+class _Answers:
+    """The last ``size`` answers by (scene revision, the states' exact values): OMPL's path
+    simplification asks about the same edges again (about one in five here). Failed calls
+    are not kept."""
+
+    def __init__(self, size: int) -> None:
+        self.size, self._answers = size, OrderedDict()
+
+    def get(self, key: tuple) -> bool | None:
+        answer = self._answers.get(key)
+        if answer is not None:
+            self._answers.move_to_end(key)
+        return answer
+
+    def put(self, key: tuple, answer: bool) -> None:
+        if self.size <= 0:
+            return
+        self._answers[key] = answer
+        if len(self._answers) > self.size:
+            self._answers.popitem(last=False)
 
 
 def _check(scene: Scene, q: np.ndarray, margin: float, stats: CheckStats, timeout: float | None,
@@ -79,15 +105,26 @@ def _check(scene: Scene, q: np.ndarray, margin: float, stats: CheckStats, timeou
 class SceneValidityChecker(ob.StateValidityChecker):
     """A state is valid when the robot keeps ``safety_margin`` from the scene."""
 
-    def __init__(self, si: Any, scene: Scene, *, safety_margin: float, timeout: float | None = None) -> None:
+    def __init__(self, si: Any, scene: Scene, *, safety_margin: float, timeout: float | None = None,
+                 cache_size: int = 4096) -> None:
         super().__init__(si)
         self.scene, self.safety_margin, self.timeout = scene, float(safety_margin), timeout
         self.n_joints = si.getStateDimension()
         self.stats = CheckStats()
+        self._answers = _Answers(cache_size)
 
     def isValid(self, state: Any) -> bool:
-        q = np.array([_values(state, self.n_joints)], dtype=np.float32)  # (1, m)
+        values = _values(state, self.n_joints)
+        key = (self.scene.revision, *values)
+        known = self._answers.get(key)
+        if known is not None:
+            self.stats.cache_hits += 1
+            return known
+        q = np.array([values], dtype=np.float32)  # (1, m)
         first = _check(self.scene, q, self.safety_margin, self.stats, self.timeout, stop_at_first=False)
+        if first is None:
+            return False
+        self._answers.put(key, first == -1)
         return bool(first == -1)
 
 
@@ -109,12 +146,14 @@ class SceneMotionValidator(ob.MotionValidator):
     """An edge s1 -> s2 is valid when each of its ``validSegmentCount(s1, s2)`` states after
     s1 is (s1 is valid already, as OMPL assumes); one batched call per edge with early exit."""
 
-    def __init__(self, si: Any, scene: Scene, *, safety_margin: float, timeout: float | None = None) -> None:
+    def __init__(self, si: Any, scene: Scene, *, safety_margin: float, timeout: float | None = None,
+                 cache_size: int = 4096) -> None:
         super().__init__(si)
         self.si, self.space = si, si.getStateSpace()
         self.scene, self.safety_margin, self.timeout = scene, float(safety_margin), timeout
         self.n_joints = si.getStateDimension()
         self.stats = CheckStats()
+        self._answers = _Answers(cache_size)
 
     def _edge(self, s1: Any, s2: Any) -> tuple[np.ndarray, np.ndarray]:
         """The edge's states in checking order, (n, m) float32, and their indices 1 .. n."""
@@ -126,6 +165,10 @@ class SceneMotionValidator(ob.MotionValidator):
         return q.astype(np.float32), steps
 
     def checkMotion(self, s1: Any, s2: Any, last_valid: Any = None) -> bool:
+        key = (self.scene.revision, *_values(s1, self.n_joints), *_values(s2, self.n_joints))
+        if last_valid is None and self._answers.get(key) is not None:
+            self.stats.cache_hits += 1
+            return bool(self._answers.get(key))
         q, steps = self._edge(s1, s2)
         stop_early = last_valid is None
         if not stop_early:  # the last valid state is needed: check in order along the edge
@@ -133,6 +176,7 @@ class SceneMotionValidator(ob.MotionValidator):
         first = _check(self.scene, q, self.safety_margin, self.stats, self.timeout, stop_at_first=True)
         if first is None:
             return False
+        self._answers.put(key, first == -1)
         if first == -1:
             return True
         if last_valid is not None:
@@ -148,12 +192,15 @@ class SceneMotionValidator(ob.MotionValidator):
             logger.debug("cannot report the last valid state of a motion", exc_info=True)
 
 
-def use_scene(si: Any, scene: Scene, *, safety_margin: float,
-              timeout: float | None = None) -> tuple[SceneValidityChecker, SceneMotionValidator]:
+def use_scene(si: Any, scene: Scene, *, safety_margin: float, timeout: float | None = None,
+              cache_size: int = 4096) -> tuple[SceneValidityChecker, SceneMotionValidator]:
     """Set ``si``'s state validity checker and motion validator to ``scene``'s; returns both
-    (keep them referenced for as long as ``si`` plans)."""
-    checker = SceneValidityChecker(si, scene, safety_margin=safety_margin, timeout=timeout)
-    motions = SceneMotionValidator(si, scene, safety_margin=safety_margin, timeout=timeout)
+    (keep them referenced for as long as ``si`` plans). ``cache_size``: answers kept per
+    checker, keyed by the scene's revision (0: none)."""
+    checker = SceneValidityChecker(si, scene, safety_margin=safety_margin, timeout=timeout,
+                                   cache_size=cache_size)
+    motions = SceneMotionValidator(si, scene, safety_margin=safety_margin, timeout=timeout,
+                                   cache_size=cache_size)
     si.setStateValidityChecker(checker)
     si.setMotionValidator(motions)
     return checker, motions

@@ -112,3 +112,19 @@ def test_a_planner_solves_through_the_adapter():
     ss.simplifySolution()
     path = ss.getSolutionPath()
     assert all(path.getState(i)[0] <= 0.5 for i in range(path.getStateCount()))
+
+
+def test_answers_are_kept_per_scene_revision():
+    client = Client()
+    space, _si, checker, motions = _setup(client)
+    state, a, b = _state(space, 0.1, 0.0), _state(space, -0.5, 0.0), _state(space, 0.2, 0.0)
+    assert checker.isValid(state) is True and checker.isValid(state) is True
+    assert motions.checkMotion(a, b) is True and motions.checkMotion(a, b) is True
+    assert len(client.requests) == 2 and checker.stats.cache_hits == 1 and motions.stats.cache_hits == 1
+    checker.scene._info.revision = 2  # an update: asked again
+    assert checker.isValid(state) is True and len(client.requests) == 3
+    failing = Client(fail=True)
+    checker.scene._client = failing
+    checker.scene._info.revision = 3
+    assert checker.isValid(state) is False and checker.isValid(state) is False
+    assert len(failing.requests) == 2  # a failure is not kept
