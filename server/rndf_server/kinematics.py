@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import threading
 import weakref
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,23 +31,61 @@ logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
-class _LinkChain:
-    """The serial chain from the base to one link, and which columns of q it reads."""
+class _Joint:
+    """A movable joint: which column of q, its child link (whose frame is the joint's), its
+    axis in that frame, and whether it slides."""
 
-    serial: Any  # pytorch_kinematics.SerialChain
-    columns: np.ndarray  # (k,) indices into q of the serial chain's joints, in its order
+    column: int
+    child: str
+    axis: np.ndarray  # (3,)
+    prismatic: bool
+
+
+def _movable_joints(
+    urdf_text: str, joint_names: tuple[str, ...]
+) -> tuple[dict[str, _Joint], dict[str, tuple[str, str]]]:
+    """The URDF's movable joints by name, and each link's (parent joint, parent link)."""
+    joints: dict[str, _Joint] = {}
+    parent_of: dict[str, tuple[str, str]] = {}
+    for joint in ET.fromstring(urdf_text).iter("joint"):
+        name, child, parent = joint.get("name", ""), joint.find("child"), joint.find("parent")
+        if child is None or parent is None:
+            continue
+        parent_of[child.get("link", "")] = (name, parent.get("link", ""))
+        if name in joint_names:
+            axis_node = joint.find("axis")
+            xyz = axis_node.get("xyz", "1 0 0") if axis_node is not None else "1 0 0"
+            axis = np.array([float(x) for x in xyz.split()])
+            prismatic = joint.get("type") == "prismatic"
+            joints[name] = _Joint(
+                joint_names.index(name), child.get("link", ""), axis / np.linalg.norm(axis), prismatic
+            )
+    return joints, parent_of
+
+
+def _ancestors(link: str, joints: dict[str, _Joint], parent_of: dict[str, tuple[str, str]]) -> list[str]:
+    """The movable joints between the root and ``link``."""
+    chain: list[str] = []
+    while link in parent_of:
+        joint, link = parent_of[link]
+        if joint in joints:
+            chain.append(joint)
+    return chain
 
 
 class ModelKinematics:
     """Forward kinematics of one model's robot: the links of ``Model.robot.link_names`` as
-    functions of the m joints of ``Model.robot.joints``."""
+    functions of the m joints of ``Model.robot.joints``.
+
+    Poses are pytorch-kinematics' (one pass over the tree); geometric Jacobians are built from
+    the same pass: the column of joint j for link l is (z_j x (p_l - p_j), z_j) for a revolute
+    joint and (z_j, 0) for a prismatic one, z_j and p_j the joint's axis and origin (its child
+    link's frame) in the base frame, and zero where j is not between the root and l.
+    """
 
     def __init__(self, urdf_text: str, joint_names: tuple[str, ...], link_names: tuple[str, ...]) -> None:
-        import pytorch_kinematics as pk
-
         from rndf.robot import _build_chain
 
-        tree = _build_chain(urdf_text)  # float32: pytorch-kinematics builds serial chains from it
         self.chain = _build_chain(urdf_text).to(dtype=torch.float64)
         self.link_names = link_names
         chain_joints = list(self.chain.get_joint_parameter_names())
@@ -58,37 +97,52 @@ class ModelKinematics:
         absent = [name for name in link_names if name not in frames]
         if absent:
             raise ValueError(f"the robot's URDF has no links {absent}")
-        self._links: list[_LinkChain] = []
-        for name in link_names:
-            serial = pk.SerialChain(tree, name).to(dtype=torch.float64)
-            names = serial.get_joint_parameter_names()
-            self._links.append(_LinkChain(serial, np.array([joint_names.index(j) for j in names], dtype=int)))
+        joints, parent_of = _movable_joints(urdf_text, joint_names)
+        self._joints = [joints[name] for name in joint_names]  # (m,) in the column order of q
+        # (L, m) True where joint j moves link l
+        self._moves = np.zeros((len(link_names), len(joint_names)), dtype=bool)
+        for index, link in enumerate(link_names):
+            for joint in _ancestors(link, joints, parent_of):
+                self._moves[index, joints[joint].column] = True
         self.n_joints = len(joint_names)
+
+    def _frames(self, q: np.ndarray) -> dict[str, Any]:
+        q_chain = torch.from_numpy(np.asarray(q, np.float64)[:, self._chain_order])  # (B, m) chain order
+        return self.chain.forward_kinematics(q_chain)
 
     def poses(self, q: np.ndarray) -> np.ndarray:
         """q (B, m) -> link poses (B, L, 4, 4) float64, base frame."""
-        n = q.shape[0]
-        if n == 0:
+        if q.shape[0] == 0:
             return np.empty((0, len(self.link_names), 4, 4))
-        q_chain = torch.from_numpy(np.asarray(q, np.float64)[:, self._chain_order])  # (B, m) chain order
-        frames = self.chain.forward_kinematics(q_chain)
+        frames = self._frames(q)
         # L x (B, 4, 4) -> (B, L, 4, 4)
         return torch.stack([frames[name].get_matrix() for name in self.link_names], dim=1).numpy()
+
+    def poses_and_jacobians(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """q (B, m) -> poses (B, L, 4, 4) and geometric Jacobians (B, L, 6, m), float64."""
+        n, n_links = q.shape[0], len(self.link_names)
+        if n == 0:
+            return np.empty((0, n_links, 4, 4)), np.zeros((0, n_links, 6, self.n_joints))
+        frames = self._frames(q)
+        poses = torch.stack([frames[name].get_matrix() for name in self.link_names], dim=1).numpy()
+        joint_poses = torch.stack(
+            [frames[j.child].get_matrix() for j in self._joints], dim=1
+        ).numpy()  # (B, m, 4, 4)
+        axes = np.einsum(
+            "bjik,jk->bji", joint_poses[..., :3, :3], np.stack([j.axis for j in self._joints])
+        )  # (B, m, 3)
+        origins = joint_poses[..., :3, 3]  # (B, m, 3)
+        prismatic = np.array([j.prismatic for j in self._joints])
+        lever = poses[:, :, None, :3, 3] - origins[:, None]  # (B, L, m, 3)
+        linear = np.where(prismatic[None, None, :, None], axes[:, None], np.cross(axes[:, None], lever))
+        angular = np.where(prismatic[None, None, :, None], 0.0, np.broadcast_to(axes[:, None], lever.shape))
+        jacobian = np.concatenate([linear, angular], axis=-1) * self._moves[None, :, :, None]  # (B, L, m, 6)
+        return poses, np.ascontiguousarray(jacobian.transpose(0, 1, 3, 2))
 
     def jacobians(self, q: np.ndarray) -> np.ndarray:
         """q (B, m) -> geometric Jacobians (B, L, 6, m) float64 of each link frame's origin
         (linear rows first), base frame; zero columns for joints that do not move a link."""
-        n = q.shape[0]
-        out = np.zeros((n, len(self.link_names), 6, self.n_joints))
-        if n == 0:
-            return out
-        q64 = np.asarray(q, np.float64)
-        for index, link in enumerate(self._links):
-            if len(link.columns) == 0:  # a link fixed to the base
-                continue
-            jac = link.serial.jacobian(torch.from_numpy(q64[:, link.columns]))  # (B, 6, k)
-            out[:, index][..., link.columns] = jac.numpy()  # (B, 6, k) into the link's columns
-        return out
+        return self.poses_and_jacobians(q)[1]
 
 
 # one ModelKinematics per loaded model (ServedModel hashes by identity): a reloaded model
@@ -133,11 +187,13 @@ def forward_kinematics(
         error: ServiceError = ResourceExhausted(exc.message) if exhausted else InvalidArgument(exc.message)
         raise error from None
     kinematics = kinematics_of(model)
-    response = kinematics_pb2.ForwardKinematicsResponse(
-        model_id=model.id,
-        model_version=model.version,
-        link_poses=wire.encode(kinematics.poses(inputs.q)),
-    )
     if inputs.jacobian:
-        response.jacobian.CopyFrom(wire.encode(kinematics.jacobians(inputs.q)))
+        poses, jacobian = kinematics.poses_and_jacobians(inputs.q)
+    else:
+        poses, jacobian = kinematics.poses(inputs.q), None
+    response = kinematics_pb2.ForwardKinematicsResponse(
+        model_id=model.id, model_version=model.version, link_poses=wire.encode(poses)
+    )
+    if jacobian is not None:
+        response.jacobian.CopyFrom(wire.encode(jacobian))
     return response

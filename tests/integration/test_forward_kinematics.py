@@ -88,7 +88,7 @@ def test_async_client_and_bad_requests_name_the_field(served):
     answer = asyncio.run(run())
     assert answer.link_poses.shape == (2, len(robot.link_names), 4, 4)
     with DistanceClient(server.address, timeout=30) as client:
-        wrong_width = r"^q: expected shape \[B, 7\], got \[2, 23\].*lbr_iiwa_joint_1"
+        wrong_width = r"^INVALID_ARGUMENT: q: expected shape \[B, 7\], got \[2, 23\].*lbr_iiwa_joint_1"
         with pytest.raises(InvalidArgument, match=wrong_width):
             client.forward_kinematics(np.zeros((2, 23)))
         with pytest.raises(ValueError, match="q: every value must be finite"):
