@@ -476,7 +476,9 @@ def test_retry_policy_becomes_grpcs_service_config():
     }
     methods = {(n["service"], n["method"]) for n in method_config["name"]}
     assert methods == {
-        ("rndf.v1.RndfService", m) for m in ("ListModels", "GetModel", "Distance", "CheckCollision")
+        ("rndf.v1.RndfService", m) for m in ("ListModels", "GetModel", "Distance", "CheckCollision",
+                                             "RegisterScene", "UpdateScene", "DeleteScene",
+                                             "ForwardKinematics")
     }
     tiny = RetryPolicy(initial_backoff_s=0, max_backoff_s=0.001).grpc_retry_policy()
     assert tiny["initialBackoff"] == tiny["maxBackoff"] == "0.010000000s"  # GRPC_MIN_BACKOFF_S
