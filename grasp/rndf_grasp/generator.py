@@ -18,11 +18,12 @@ import numpy as np
 from rndf_grasp.meshes import load_obj
 from rndf_grasp.scene import Scene, pose_matrix, scene_from_dict
 
-__all__ = ["GRASP_TYPES", "PYBULLET_OBJECTS", "generate_scene", "generate_scenes"]
+__all__ = ["GRASP_TYPES", "PYBULLET_OBJECTS", "PYBULLET_RANDOM_OBJECTS", "generate_scene", "generate_scenes"]
 
 GRASP_TYPES = ("pinch", "power", "wrap")
 
-# OBJ files shipped in pybullet_data (mesh units vary: each is scaled to the size drawn below)
+# OBJ files shipped in pybullet_data (mesh units vary: each is scaled to the size drawn below):
+# the named objects, and the random objects it ships (drawn as one more kind, one of ten)
 PYBULLET_OBJECTS = (
     "duck.obj",
     "bunny.obj",
@@ -30,8 +31,8 @@ PYBULLET_OBJECTS = (
     "objects/mug.obj",
     "lego/lego.obj",
     "teddy2_VHACD_CHs.obj",
-    *(f"random_urdfs/{i:03d}/{i:03d}.obj" for i in (0, 1, 2, 3, 4, 5, 6, 7, 8, 9)),
 )
+PYBULLET_RANDOM_OBJECTS = tuple(f"random_urdfs/{i:03d}/{i:03d}.obj" for i in range(10))
 # longest extent of the object (m) by grasp type: fingertips, a fist, the hand and forearm
 _SIZE_M = {"pinch": (0.035, 0.05), "power": (0.07, 0.09), "wrap": (0.16, 0.22)}
 _TABLE = {"height": 0.0, "center": [0.65, 0.0], "size": [0.7, 1.0]}
@@ -40,7 +41,11 @@ _TABLE = {"height": 0.0, "center": [0.65, 0.0], "size": [0.7, 1.0]}
 def _mesh_entry(rng: np.random.Generator, size: float, position_xy: np.ndarray) -> dict:
     import pybullet_data
 
-    name = PYBULLET_OBJECTS[rng.integers(len(PYBULLET_OBJECTS))]
+    kind = int(rng.integers(len(PYBULLET_OBJECTS) + 1))
+    if kind < len(PYBULLET_OBJECTS):
+        name = PYBULLET_OBJECTS[kind]
+    else:
+        name = PYBULLET_RANDOM_OBJECTS[rng.integers(len(PYBULLET_RANDOM_OBJECTS))]
     mesh = load_obj(Path(pybullet_data.getDataPath()) / name, "object.mesh")
     scale = size / float(np.ptp(mesh.vertices, axis=0).max())
     rpy = [0.0, 0.0, float(rng.uniform(-math.pi, math.pi))]

@@ -57,7 +57,7 @@ class PlannerConfig:
     interior_points: int = 200
     obstacle_points: int = 100  # per obstacle shape
     table_spacing: float = 0.02  # m
-    table_radius: float = 0.15  # table points within this of the object, m
+    table_radius: float = 0.3  # table points within this of the object, m
     contact_tolerance: float = 0.005  # a contact link within this of the surface is in contact
     mu: float = 0.5
     seed: int = 0
@@ -292,8 +292,8 @@ def plan_grasp(
         key = (not evaluation.feasible, evaluation.f)
         if best is None or key < best[0]:
             best = (key, q, evaluation, label, int(result.nit))
-        if evaluation.feasible and float(evaluation.contact_d.max()) <= config.contact_tolerance:
-            break  # every contact link on the surface: nothing better to find
+        if evaluation.feasible and float(evaluation.contact_d.max()) <= 2 * config.contact_tolerance:
+            break  # every contact link at the surface: good enough, no further restart
     assert best is not None
     _, q, evaluation, label, nit = best
     in_contact = evaluation.contact_d <= config.contact_tolerance
