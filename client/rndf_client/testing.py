@@ -30,7 +30,7 @@ import grpc
 import numpy as np
 
 from rndf_client import wire
-from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, rndf_service_pb2_grpc, tensor_pb2
+from rndf_client._gen.rndf.v1 import model_pb2, rndf_service_pb2, rndf_service_pb2_grpc, scene_pb2, tensor_pb2
 from rndf_client.wire import encode
 
 __all__ = ["CallRecord", "FakeRndfServer", "FakeRndfService", "FakeRobot"]
@@ -210,6 +210,9 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         self._failures: deque[_Failure] = deque()
         self._stream_cuts: deque[tuple[int, grpc.StatusCode, str]] = deque()
         self._lock = threading.Lock()
+        # planning scenes: id -> (points (N, 3) float32, revision); points only (the fake
+        # refuses primitives), no lifetime, no owners
+        self.scenes: dict[str, tuple[np.ndarray, int]] = {}
 
     # --- test controls ------------------------------------------------------------------------
 
@@ -295,6 +298,11 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         self, request: rndf_service_pb2.DistanceRequest, prefix: str = ""
     ) -> rndf_service_pb2.DistanceResponse:
         self._model(request.model_id, prefix)
+        if request.scene_id:  # the scene's points as the cloud
+            with_points = rndf_service_pb2.DistanceRequest()
+            with_points.CopyFrom(request)
+            with_points.points.CopyFrom(encode(self._scene_points(request.scene_id, prefix)))
+            request = with_points
         inputs: wire.DistanceInputs = self._checked(wire.check_distance, request, prefix)
         q, points, mode = inputs.q, inputs.points, "cloud" if inputs.cloud else "paired"
         d, grad_q, grad_p = self.robot.evaluate(q, points, mode)
@@ -315,10 +323,22 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
             response.point_gradient.CopyFrom(encode(grad_p, dtype=_F32))
         return response
 
+    def _scene_points(self, scene_id: str, prefix: str) -> np.ndarray:
+        with self._lock:
+            scene = self.scenes.get(scene_id)
+        if scene is None:
+            raise _Abort(grpc.StatusCode.NOT_FOUND, f"{prefix}scene_id: no scene {scene_id!r}")
+        return scene[0]
+
     def _collision(
         self, request: rndf_service_pb2.CheckCollisionRequest, prefix: str = ""
     ) -> rndf_service_pb2.CheckCollisionResponse:
         self._model(request.model_id, prefix)
+        if request.scene_id:  # the scene's points as the obstacles
+            with_points = rndf_service_pb2.CheckCollisionRequest()
+            with_points.CopyFrom(request)
+            with_points.obstacle_points.CopyFrom(encode(self._scene_points(request.scene_id, prefix)))
+            request = with_points
         inputs: wire.CollisionInputs = self._checked(wire.check_collision, request, prefix)
         q, obstacles = inputs.q, inputs.obstacles
         b, n, num_links = q.shape[0], obstacles.shape[0], len(self.robot.link_names)
@@ -332,6 +352,13 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
             closest_point = closest_link = np.full(b, -1)
             min_distance = np.full(b, np.inf)
             link_collided = np.zeros((b, num_links), dtype=bool)
+        hits = np.flatnonzero(min_distance < request.safety_margin)
+        checked = int(hits[0]) + 1 if hits.size and request.stop_at_first_collision else b
+        if checked < b:  # not evaluated after the first collision, as the server answers
+            min_distance = np.where(np.arange(b) < checked, min_distance, np.nan)
+            closest_point = np.where(np.arange(b) < checked, closest_point, -1)
+            closest_link = np.where(np.arange(b) < checked, closest_link, -1)
+            link_collided[checked:] = False
         response = rndf_service_pb2.CheckCollisionResponse(
             model_id=self.model_id,
             model_version=self.version,
@@ -340,6 +367,8 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
             closest_link=encode(closest_link, dtype=_I32),
             closest_point=encode(closest_point, dtype=_I32),
             q_clamped=inputs.q_clamped,
+            first_collision=int(hits[0]) if hits.size else -1,
+            num_checked=checked,
         )
         if request.return_link_collided:
             response.link_collided.CopyFrom(encode(link_collided, dtype=_BOOL))
@@ -382,6 +411,64 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
             return self._collision(request)
         except _Abort as exc:
             _abort(context, exc)
+
+    def _scene_request_points(self, request: Any) -> np.ndarray:
+        if request.primitives:
+            raise _Abort(grpc.StatusCode.UNIMPLEMENTED, "primitives: the fake server stores points only")
+        if not request.HasField("points"):
+            return np.zeros((0, 3), np.float32)
+        try:
+            return wire.decode(request.points, expected_shape=("N", 3), name="points", copy=True)
+        except wire.ArrayDecodeError as exc:
+            raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, str(exc)) from None
+
+    def _scene_info(self, scene_id: str) -> scene_pb2.SceneInfo:
+        points, revision = self.scenes[scene_id]
+        return scene_pb2.SceneInfo(scene_id=scene_id, model_id=self.model_id, num_points=len(points),
+                                   ttl_s=600.0, revision=revision, culled=False)
+
+    def RegisterScene(
+        self, request: scene_pb2.RegisterSceneRequest, context: grpc.ServicerContext
+    ) -> scene_pb2.RegisterSceneResponse:
+        self._enter("RegisterScene", context)
+        try:
+            self._model(request.model_id)
+            points = self._scene_request_points(request)
+        except _Abort as exc:
+            _abort(context, exc)
+        with self._lock:
+            scene_id = f"scene-{len(self.scenes) + 1}"
+            self.scenes[scene_id] = (points, 1)
+            return scene_pb2.RegisterSceneResponse(scene=self._scene_info(scene_id))
+
+    def UpdateScene(
+        self, request: scene_pb2.UpdateSceneRequest, context: grpc.ServicerContext
+    ) -> scene_pb2.UpdateSceneResponse:
+        self._enter("UpdateScene", context)
+        try:
+            old = self._scene_points(request.scene_id, "")
+            points = self._scene_request_points(request)
+            if request.mode not in (scene_pb2.SCENE_UPDATE_MODE_ADD, scene_pb2.SCENE_UPDATE_MODE_REPLACE):
+                raise _Abort(grpc.StatusCode.INVALID_ARGUMENT, "mode: required")
+        except _Abort as exc:
+            _abort(context, exc)
+        with self._lock:
+            replace = request.mode == scene_pb2.SCENE_UPDATE_MODE_REPLACE
+            merged = points if replace else np.concatenate([old, points])
+            self.scenes[request.scene_id] = (merged, self.scenes[request.scene_id][1] + 1)
+            return scene_pb2.UpdateSceneResponse(scene=self._scene_info(request.scene_id))
+
+    def DeleteScene(
+        self, request: scene_pb2.DeleteSceneRequest, context: grpc.ServicerContext
+    ) -> scene_pb2.DeleteSceneResponse:
+        self._enter("DeleteScene", context)
+        try:
+            self._scene_points(request.scene_id, "")
+        except _Abort as exc:
+            _abort(context, exc)
+        with self._lock:
+            self.scenes.pop(request.scene_id, None)
+        return scene_pb2.DeleteSceneResponse()
 
     def StreamDistance(
         self,

@@ -128,3 +128,25 @@ def test_answers_are_kept_per_scene_revision():
     checker.scene._info.revision = 3
     assert checker.isValid(state) is False and checker.isValid(state) is False
     assert len(failing.requests) == 2  # a failure is not kept
+
+
+def test_the_fake_server_serves_scenes():
+    from rndf_client import DistanceClient, NotFound
+    from rndf_client.testing import FakeRndfServer
+
+    with FakeRndfServer() as server, DistanceClient(server.address, timeout=10) as client:
+        points = np.random.default_rng(0).uniform(-1, 1, (40, 3)).astype(np.float32)
+        scene = Scene.register(client, points)
+        q = np.random.default_rng(1).uniform(-1, 1, (12, 3)).astype(np.float32)
+        plain = client.check_collision(q, points, safety_margin=0.3)
+        on_scene = scene.check_collision(q, safety_margin=0.3)
+        np.testing.assert_array_equal(on_scene.collided, plain.collided)
+        np.testing.assert_array_equal(on_scene.min_distance, plain.min_distance)
+        edge = scene.check_collision(q, safety_margin=0.3, stop_at_first_collision=True)
+        hits = np.flatnonzero(plain.collided)
+        assert edge.first_collision == (int(hits[0]) if hits.size else -1)
+        assert edge.num_checked == (int(hits[0]) + 1 if hits.size else len(q))
+        assert scene.update(points[:5], replace=True).num_points == 5 and scene.revision == 2
+        scene.delete()
+        with pytest.raises(NotFound):
+            scene.check_collision(q)
