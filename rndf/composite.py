@@ -273,7 +273,7 @@ class _Part:
     checkpoint: Checkpoint
     impl: FastRNDF | EagerEvaluator
     domain: Domain | None
-    joint_index: Tensor  # (m_c,) int64 columns of the composite's q
+    joint_index: slice  # the composite's q columns of this part's joints
     link_slice: slice  # the composite's links of this part
     mount: Tensor | None  # (4, 4) base frame in the hand frame; None: the arm (base frame)
 
@@ -317,13 +317,105 @@ class _Part:
         return (None if dd_dq is None else dd_dq[:, 0]), (None if dd_dp is None else dd_dp[:, 0])
 
 
+class SerialChainFK:
+    """Forward kinematics and the geometric Jacobian of the serial chain from a URDF's root to
+    one link, in batched torch: the mount link's pose for every sample of a pass (a dozen
+    small matrix products, where pytorch-kinematics' general tree walk costs tens of
+    milliseconds per thousand rows).
+
+    Each step is a joint: its origin (4, 4), then for a revolute joint a rotation about its
+    axis (in the joint's frame) by q_j; fixed joints have no axis."""
+
+    def __init__(self, steps: list[tuple[Tensor, Tensor | None]], joint_names: tuple[str, ...]) -> None:
+        self.steps = steps  # [(origin (4, 4), axis (3,) unit | None)] from the root to the link
+        self.joint_names = joint_names
+
+    @classmethod
+    def from_urdf(cls, urdf_text: str, link: str) -> SerialChainFK:
+        import xml.etree.ElementTree as ET
+
+        root = ET.fromstring(urdf_text)
+        by_child = {j.find("child").attrib["link"]: j for j in root.findall("joint")  # type: ignore[union-attr]
+                    if j.find("child") is not None}
+        if root.find(f"link[@name='{link}']") is None:
+            raise ValueError(f"mount link {link!r} is not a link of the arm's URDF")
+        joints, current = [], link
+        while current in by_child:
+            joints.append(by_child[current])
+            current = by_child[current].find("parent").attrib["link"]  # type: ignore[union-attr]
+        steps, names = [], []
+        for joint in reversed(joints):
+            origin = joint.find("origin")
+            attributes = origin.attrib if origin is not None else {}
+            xyz = [float(v) for v in attributes.get("xyz", "0 0 0").split()]
+            rpy = [float(v) for v in attributes.get("rpy", "0 0 0").split()]
+            kind = joint.attrib.get("type", "")
+            axis = None
+            if kind in ("revolute", "continuous"):
+                element = joint.find("axis")
+                values = [float(v) for v in (element.attrib.get("xyz", "1 0 0") if element is not None
+                                             else "1 0 0").split()]
+                axis = torch.tensor(values, dtype=torch.float64)
+                axis = axis / axis.norm()
+                names.append(joint.attrib["name"])
+            elif kind != "fixed":
+                raise ValueError(f"joint {joint.attrib['name']!r} is {kind!r}: the mount chain takes "
+                                 "revolute, continuous and fixed joints")
+            steps.append((torch.as_tensor(origin_matrix(xyz, rpy)), axis))
+        return cls(steps, tuple(names))
+
+    def to(self, *, dtype: torch.dtype, device: torch.device | str) -> SerialChainFK:
+        steps = [(o.to(dtype=dtype, device=device), None if a is None else a.to(dtype=dtype, device=device))
+                 for o, a in self.steps]
+        return SerialChainFK(steps, self.joint_names)
+
+    def forward(self, q: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """q (k, m) -> (the link's pose (k, 4, 4), and per moving joint its frame (k, 4, 4) before
+        its rotation, in which its axis is given)."""
+        pose = q.new_zeros((q.shape[0], 4, 4))
+        pose[:, range(4), range(4)] = 1.0
+        frames, j = [], 0
+        for origin, axis in self.steps:
+            pose = pose @ origin
+            if axis is not None:
+                frames.append(pose)
+                pose = pose @ _rotation(axis, q[:, j])
+                j += 1
+        return pose, frames
+
+    def jacobian(self, joint_frames: list[Tensor], point: Tensor) -> Tensor:
+        """The geometric Jacobian (k, 6, m) of a frame rigidly attached to the link, with v the
+        velocity of ``point`` (k, 3): per joint w_j = R_j axis_j, v_j = w_j x (point - o_j)."""
+        axes = [a for _, a in self.steps if a is not None]
+        w = torch.stack([frame[:, :3, :3] @ axis for frame, axis in zip(joint_frames, axes, strict=True)],
+                        dim=2)  # (k, 3, m)
+        origins = torch.stack([frame[:, :3, 3] for frame in joint_frames], dim=2)  # (k, 3, m)
+        v = torch.cross(w, point[:, :, None] - origins, dim=1)
+        return torch.cat([v, w], dim=1)
+
+
+def _rotation(axis: Tensor, angle: Tensor) -> Tensor:
+    """(k, 4, 4) rotations by ``angle`` (k,) about the unit ``axis`` (3,):
+    R = cos I + sin [axis]x + (1 - cos) axis axis^T (Rodrigues)."""
+    x, y, z = axis
+    cross = torch.stack([torch.stack([0 * x, -z, y]), torch.stack([z, 0 * x, -x]),
+                         torch.stack([-y, x, 0 * x])])  # (3, 3) [axis]x
+    outer = axis[:, None] * axis[None, :]
+    c, s = torch.cos(angle)[:, None, None], torch.sin(angle)[:, None, None]
+    out = angle.new_zeros((angle.shape[0], 4, 4))
+    out[:, :3, :3] = c * torch.eye(3, dtype=angle.dtype, device=angle.device) + s * cross + (1 - c) * outer
+    out[:, 3, 3] = 1.0
+    return out
+
+
 class CompositeModel:
     """A loaded composite: evaluate it like one network (``rndf.fast``'s evaluator methods:
     ``distance``, ``distance_and_jacobian``, ``min_distance_and_gradient``), and its link
     poses (``link_poses``). Build it with :func:`load_composite`."""
 
     def __init__(self, description: CompositeDescription, arm: _Part, chains: list[_Part],
-                 robot: RobotInfo, joint_types: tuple[str, ...], mount_chain: Any, system_chain: Any,
+                 robot: RobotInfo, joint_types: tuple[str, ...], mount_chain: SerialChainFK,
+                 system_chain: Any,
                  device: torch.device, dtype: torch.dtype, digest: str) -> None:
         self.description = description
         self.model_id = description.model_id
@@ -338,8 +430,8 @@ class CompositeModel:
         self.digest = digest  # sha256 over the description and every checkpoint's digests
         self.n_joints = len(robot.joint_names)
         self.n_links = len(robot.link_names)
-        self.n_arm_joints = int(arm.joint_index.numel())
-        self._mount_chain = mount_chain  # pytorch-kinematics serial chain, base -> mount link
+        self.n_arm_joints = arm.joint_index.stop
+        self._mount_chain = mount_chain  # base -> mount link
         self._system_chain = system_chain  # the whole system's tree (robot.urdf_text)
         self._hand_mount = torch.as_tensor(description.hand_mount, dtype=dtype, device=device)
         self.chunk_samples = arm.impl.chunk_samples
@@ -371,16 +463,10 @@ class CompositeModel:
         n = q_arm.shape[0]
         shared = n > 1 and q_arm.stride(0) == 0
         rows = q_arm[:1] if shared else q_arm
-        link = self._mount_chain.forward_kinematics(rows).get_matrix()  # (k, 4, 4) the mount link
+        link, joint_frames = self._mount_chain.forward(rows)  # (k, 4, 4) the mount link
         hand = link @ self._hand_mount
         frames = [hand @ c.mount for c in self.chains if c.mount is not None]
-        jacobian = None
-        if with_jacobian:
-            j_link = self._mount_chain.jacobian(rows)  # (k, 6, m_a) at the mount link's origin
-            offset = (hand[:, :3, 3] - link[:, :3, 3])[:, :, None].expand_as(j_link[:, 3:])
-            # the hand frame's origin moves with v + w x (t_hand - t_link)
-            v = j_link[:, :3] + torch.cross(j_link[:, 3:], offset, dim=1)
-            jacobian = torch.cat([v, j_link[:, 3:]], dim=1)
+        jacobian = self._mount_chain.jacobian(joint_frames, hand[:, :3, 3]) if with_jacobian else None
         if shared:
             hand = hand.expand(n, 4, 4)
             frames = [f.expand(n, 4, 4) for f in frames]
@@ -493,7 +579,7 @@ class CompositeModel:
                 dd_dp[rows] = g
             if dd_dq is not None:
                 assert g_q is not None and jacobian is not None
-                dd_dq[rows[:, None], part.joint_index[None, :]] = g_q
+                dd_dq[rows, part.joint_index] = g_q
                 dd_dq[rows, : self.n_arm_joints] = _through_mount(
                     g[:, None], p[rows], hand[rows, :3, 3], jacobian[rows])[:, 0]
         return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
@@ -546,8 +632,6 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
     """Read a composite description, load and check every checkpoint it names, and build the
     model; CheckpointError names the chain and what is wrong. ``compute_path`` "fast"
     (``rndf.fast.fast_evaluator``) or "eager" (``EagerEvaluator``), chunks and workers as there."""
-    import pytorch_kinematics as pk
-
     from rndf.robot import _build_chain
 
     path = Path(path)
@@ -582,18 +666,16 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
                                     description.arm_urdf_sha256)
     arm_robot = arm_checkpoint.robot
     try:
-        mount_chain = pk.SerialChain(_build_chain(arm_robot.urdf_text), description.mount_link)
-    except Exception as exc:  # pytorch-kinematics raises assorted errors for a missing frame
-        raise _fail(path, f"arm: mount link {description.mount_link!r} is not a link of the arm's "
-                          f"URDF ({exc})") from exc
-    if list(mount_chain.get_joint_parameter_names()) != list(arm_robot.joint_names):
+        mount_chain = SerialChainFK.from_urdf(arm_robot.urdf_text, description.mount_link)
+    except ValueError as exc:
+        raise _fail(path, f"arm: {exc}") from exc
+    if mount_chain.joint_names != tuple(arm_robot.joint_names):
         raise _fail(path, f"arm: the chain to {description.mount_link!r} has joints "
-                          f"{mount_chain.get_joint_parameter_names()}, the arm model "
-                          f"{list(arm_robot.joint_names)}")
+                          f"{list(mount_chain.joint_names)}, the arm model {list(arm_robot.joint_names)}")
     mount_chain = mount_chain.to(dtype=dtype, device=device)
     m_arm, n_arm_links = len(arm_robot.joint_names), len(arm_robot.link_names)
     arm = _Part("arm", arm_checkpoint, arm_impl, arm_checkpoint.domain,
-                torch.arange(m_arm, device=device), slice(0, n_arm_links), None)
+                slice(0, m_arm), slice(0, n_arm_links), None)
 
     joint_names, link_names = list(arm_robot.joint_names), list(arm_robot.link_names)
     limits = [tuple(pair) for pair in arm_robot.joint_limits]
@@ -619,7 +701,7 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
         joint_types += _joint_types(robot.urdf_text, robot.joint_names)
         chains.append(_Part(
             spec.name, checkpoint, impl, checkpoint.domain,
-            torch.arange(first_joint, first_joint + len(spec.joints), device=device),
+            slice(first_joint, first_joint + len(spec.joints)),
             slice(first_link, first_link + len(spec.links)),
             torch.as_tensor(spec.mount, dtype=dtype, device=device)))
         digests.append(_file_sha256((folder / spec.checkpoint).resolve()))

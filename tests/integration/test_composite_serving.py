@@ -103,7 +103,8 @@ def test_wrong_joint_counts_are_refused_naming_the_models_joints(client):
 
 @pytest.mark.parametrize(("fault", "edit"), [
     ("missing chain checkpoint", lambda d, root: (root / "chains" / "allegro-thumb.safetensors").unlink()),
-    ("chain of another robot", lambda d, root: d["chains"][4].update(checkpoint="chains/allegro-finger.safetensors")),
+    ("chain of another robot",
+     lambda d, root: d["chains"][4].update(checkpoint="chains/allegro-finger.safetensors")),
     ("joint names differ", lambda d, root: d["chains"][1].update(model_joints=["a", "b", "c", "d"])),
 ])
 def test_a_broken_composite_is_refused_at_load_and_the_rest_served(model_dir, tmp_path, caplog, fault, edit):
@@ -119,3 +120,18 @@ def test_a_broken_composite_is_refused_at_load_and_the_rest_served(model_dir, tm
             client.get_model("iiwa-allegro")
     refusal = [r.getMessage() for r in caplog.records if "refusing" in r.getMessage()]
     assert any("iiwa-allegro.composite.json" in m and "chain" in m for m in refusal), (fault, refusal)
+
+
+def test_the_composite_bench_measures_in_process_and_through_grpc(model_dir, in_process, tmp_path):
+    from rndf_training.bench import composite as bench
+
+    rows = bench.measure_in_process(in_process, [256], repeats=1)
+    assert set(rows[0]["us_per_sample"]) == set(bench.MODES)
+    assert all(value > 0 for value in rows[0]["us_per_sample"].values())
+    grpc = bench.measure_grpc(model_dir, in_process, "arm", cloud_points=64, repeats=1, threads=1)
+    assert grpc["p50_ms"]["composite values + dd/dq"] > 0
+    text = bench.markdown({"cpu": "test", "threads": 1, "load_average_start": [0.0],
+                           "load_average_end": [0.0],
+                           "composite": "iiwa-allegro", "composite_architecture": in_process.architecture,
+                           "arm": "arm", "in_process": rows, "grpc": grpc})
+    assert "| 256 |" in text and "composite closest link + dd/dq" in text

@@ -244,7 +244,8 @@ def test_empty_batch():
 @needs_native
 @pytest.mark.parametrize("k, gain, n_joints, n_links", [(64, 2.0, M, L), (128, 1.5, M, L), (96, 2.0, M, L),
                                                        (64, 2.0, 16, 21), (24, 2.0, 4, 3),
-                                                       (64, 2.0, 4, 5), (64, 2.0, 0, 1)])  # a finger, the palm
+                                                       # a finger, the palm
+                                                       (64, 2.0, 4, 5), (64, 2.0, 0, 1)])
 @pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
 @pytest.mark.parametrize("amx", [False, pytest.param(True, marks=needs_amx)])  # float32 FMAs, bf16 x 6 tiles
 def test_jacobians_match_autograd(k, gain, n_joints, n_links, n, amx):
