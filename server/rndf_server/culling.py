@@ -23,6 +23,7 @@ candidates, the exact distance from the nearest point to the nearest sphere, fro
 
 from __future__ import annotations
 
+import logging
 import threading
 import weakref
 from dataclasses import dataclass
@@ -41,6 +42,8 @@ from rndf_server.scenes import Scene
 
 __all__ = ["Candidates", "CulledCollisionWork", "LinkCuller", "culler_for"]
 
+logger = logging.getLogger(__name__)
+
 _cullers: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 _NONE = object()  # cached: the model has no bounds
 _lock = threading.Lock()
@@ -56,7 +59,8 @@ def culler_for(model: ServedModel) -> LinkCuller | None:
         bounds = getattr(model.checkpoint, "link_bounds", None)
         try:
             culler = _NONE if bounds is None else LinkCuller(model, bounds)
-        except ValueError:
+        except (ValueError, AttributeError, KeyError):  # bounds that do not fit this model's robot
+            logger.warning("model %s: link_bounds do not fit its robot; served without culling", model.id)
             culler = _NONE
         with _lock:
             _cullers[model] = culler
