@@ -18,7 +18,8 @@ import plan_ompl
 
 def test_the_example_plans_clear_paths(tmp_path):
     out = tmp_path / "runs.json"
-    assert plan_ompl.main(["--scenes", "1", "--seed", "5", "--time-limit", "15", "--json", str(out)]) == 0
+    assert plan_ompl.main(["--scenes", "1", "--seed", "5", "--time-limit", "15", "--check-step", "0.02",
+                           "--json", str(out)]) == 0
     record = json.loads(out.read_text())
     runs = {r["checker"]: r for r in record["runs"]}
     assert set(runs) == {"rndf", "pybullet"}
