@@ -19,6 +19,7 @@ multiplies the two), so contacts see the planner's mu.
 from __future__ import annotations
 
 import logging
+import math
 import struct
 import tempfile
 import zlib
@@ -255,16 +256,20 @@ def render_png(
     path: Path,
     *,
     size: tuple[int, int] = (640, 480),
-    distance: float = 0.55,
-    yaw: float = 50.0,
+    distance: float = 0.6,
+    yaw: float | None = None,
     pitch: float = -30.0,
 ) -> None:
-    """A picture of the robot at ``q`` in the scene (PyBullet's TinyRenderer, headless)."""
+    """A picture of the robot at ``q`` in the scene (PyBullet's TinyRenderer, headless),
+    looking at the object from its side (``yaw`` None: square to the direction from the
+    arm's base, so that the arm does not hide the hand)."""
     world = _World(scene, 0.5)
     try:
         p = world.p
         world.set_q(joint_names, q)
         target = scene.object.centre.tolist()
+        if yaw is None:
+            yaw = math.degrees(math.atan2(target[1], target[0])) + 90.0
         view = p.computeViewMatrixFromYawPitchRoll(target, distance, yaw, pitch, 0, 2)
         projection = p.computeProjectionMatrixFOV(50, size[0] / size[1], 0.02, 5.0)
         _, _, rgba, _, _ = p.getCameraImage(size[0], size[1], view, projection, renderer=p.ER_TINY_RENDERER)
