@@ -59,7 +59,7 @@ def test_a_power_grasp_planned_through_the_service(server):
 
     backend = ServiceBackend(server.address)
     scene = scene_from_dict(SCENE)
-    result = plan_grasp(backend, scene, "power", PlannerConfig(restarts=1))
+    result = plan_grasp(backend, scene, "power", PlannerConfig(restarts=3, max_iterations=60))
     assert result.feasible and result.calls == backend.calls
     verdict = ExactJudge().judge(scene, "power", result.q)
     assert verdict.collision_free, verdict.summary()
