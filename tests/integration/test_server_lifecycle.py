@@ -95,7 +95,7 @@ def test_the_bundled_models_default_to_k64_and_a_directory_to_its_first_id(model
     assert bundled.resolved_default_model == "iiwa-rndf-k64"
     with run_server(bundled) as server:
         assert server.registry.default_id == "iiwa-rndf-k64"
-        assert sorted(server.registry) == ["iiwa-rndf-k128", "iiwa-rndf-k64"]
+        assert sorted(server.registry) == ["iiwa-allegro", "iiwa-rndf-k128", "iiwa-rndf-k64"]
     assert ServerConfig(model_dir=model_dir).resolved_default_model == ""
     assert ServerConfig(default_model="iiwa-rndf-k128").resolved_default_model == "iiwa-rndf-k128"
 

@@ -43,6 +43,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--out", type=Path, default=Path("bench-results"), help="output directory")
     parser.add_argument(
+        "--composite",
+        metavar="MODEL_DIR",
+        type=Path,
+        nargs="?",
+        const=Path(""),
+        default=None,
+        help="also time the iiwa-allegro composite against its arm, in process and through gRPC "
+        "(python -m rndf_training.bench.composite; MODEL_DIR holds it, default the bundled models; "
+        "written to OUT/composite/)",
+    )
+    parser.add_argument(
         "--quick", action="store_true", help="a run of under a minute (fewer sizes and samples)"
     )
     parser.add_argument(
@@ -172,6 +183,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"wrote {settings.out / 'results.md'}, results.json, time_per_sample.png "
         f"in {results['meta']['seconds']:.1f} s"
     )
+    if args.composite is not None:
+        from rndf_training.bench import composite
+
+        composite_args = ["--out", str(settings.out / "composite"), "--threads", str(args.threads or 1)]
+        if str(args.composite):
+            composite_args += ["--model-dir", str(args.composite)]
+        if args.no_grpc:
+            composite_args.append("--no-grpc")
+        if quick:
+            composite_args += ["--batches", "4096", "--repeats", "1"]
+        composite.main(composite_args)
     for t in results["targets"]:
         met = "-" if t["passed"] is None else ("met" if t["passed"] else "NOT met")
         print(f"  {t['target']}: {fmt(t['value'])} (goal {t['goal']}): {met}")
