@@ -1,0 +1,216 @@
+#!/usr/bin/env python
+"""The service's per-request overhead beside the gRPC floor, measured in one run.
+
+    python scripts/measure_overhead.py [--duration 8] [--scenarios all] [--json out.json]
+
+Starts two servers as subprocesses on this machine: the floor (a bare grpcio server whose
+Distance handler does no work: it returns a prepared DistanceResponse of the size a real
+answer to that request has) and ``rndf-server`` (default flags, metrics on a free port).
+Then drives each with the same load generator (``rndf-loadtest``'s ``run_load``, one
+shared ``DistanceClient``, closed loop) for each scenario:
+
+    paired-1    1 client,  paired B=64          (p50 target: <= 1.3x the floor's)
+    paired-16   16 clients, paired B=64         (req/s target: >= 50 % of the floor's)
+    cloud-1     1 client,  cloud 1 x 1,000
+    cloud-64    64 clients, cloud 1 x 1,000     (samples/s target: >= 70 % of in-process)
+
+and prints, per scenario, req/s, samples/s, p50/p99 of both servers and their ratios,
+with the ``rndf_batch_size`` histogram the server's batcher formed during it (the
+difference of the metric before and after). Last, the in-process fast path (the served
+model's evaluator, called directly on this process's threads) at batch 16,384 on the
+same random points, the reference of the cloud-64 target, and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import urllib.request
+
+import grpc
+import numpy as np
+
+from rndf.ports import free_port
+from rndf_client._client import DistanceClient
+from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client.loadtest_cli import LoadSpec, make_pool, run_load
+from rndf_client.wire import encode
+
+MODEL_ID = "iiwa-rndf-k64"
+SCENARIOS = {  # name: (clients, mode, configs, points)
+    "paired-1": (1, "paired", 64, 64),
+    "paired-16": (16, "paired", 64, 64),
+    "cloud-1": (1, "cloud", 1, 1000),
+    "cloud-64": (64, "cloud", 1, 1000),
+}
+IN_PROCESS_BATCH = 16384
+
+
+# ------------------------------------------------------------------ the floor server
+def serve_floor(port: int, n_links: int, threads: int) -> None:
+    """A bare grpcio server: Distance answers with zeros of the real answer's shape."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    responses: dict[tuple, rndf_service_pb2.DistanceResponse] = {}
+
+    class FloorServicer(rndf_service_pb2_grpc.RndfServiceServicer):
+        def Distance(self, request, context):
+            key = (tuple(request.q.shape), tuple(request.points.shape), request.point_mode)
+            response = responses.get(key)
+            if response is None:  # the first request of a shape: built once
+                configs, points = request.q.shape[0], request.points.shape[0]
+                cloud = request.point_mode == rndf_service_pb2.POINT_MODE_CLOUD
+                shape = (configs, points, n_links) if cloud else (configs, n_links)
+                response = responses.setdefault(key, rndf_service_pb2.DistanceResponse(
+                    model_id=MODEL_ID, model_version="0", distance=encode(np.zeros(shape, np.float32))))
+            return response
+
+    server = grpc.server(ThreadPoolExecutor(max_workers=threads))
+    rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(FloorServicer(), server)
+    server.add_insecure_port(f"127.0.0.1:{port}")
+    server.start()
+    server.wait_for_termination()
+
+
+# ------------------------------------------------------------------ measuring
+def batch_histogram(metrics_port: int) -> dict[str, float]:
+    """rndf_batch_size{model=MODEL_ID} cumulative bucket counts (le -> count)."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).read().decode()
+    buckets = {}
+    for line in text.splitlines():
+        if line.startswith("rndf_batch_size_bucket") and f'model="{MODEL_ID}"' in line:
+            le = line.split('le="')[1].split('"')[0]
+            buckets[le] = float(line.rsplit(" ", 1)[1])
+    return buckets
+
+
+def histogram_delta(before: dict[str, float], after: dict[str, float]) -> dict[str, int]:
+    """Passes per bucket (non-cumulative) between two readings: 'le' -> passes."""
+    out, previous = {}, 0.0
+    for le in after:
+        cumulative = after[le] - before.get(le, 0.0)
+        if cumulative - previous:
+            out[le] = int(cumulative - previous)
+        previous = cumulative
+    return out
+
+
+def wait_ready(address: str, timeout_s: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            with DistanceClient(address, timeout=5) as client:
+                client.get_model()
+                return
+        except Exception:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
+def load(address: str, scenario: str, duration_s: float, warmup_s: float, limits: np.ndarray) -> dict:
+    clients, mode, configs, points = SCENARIOS[scenario]
+    spec = LoadSpec(concurrency=clients, duration_s=duration_s, requests=None, rate=None, warmup_s=warmup_s,
+                    configs=configs, points=points, mode=mode, jacobian=False, timeout_s=10.0)
+    with DistanceClient(address, timeout=10.0, model_id=MODEL_ID) as client:
+        return run_load(client, spec, make_pool(limits, spec, seed=0))
+
+
+def in_process_samples_per_s(limits: np.ndarray, repeats: int) -> float:
+    """The served model's evaluator at IN_PROCESS_BATCH samples (cloud 16 x 1,024), best of ``repeats``."""
+    import torch
+
+    from rndf_server.app import run_server
+    from rndf_server.compute import Kind
+    from rndf_server.config import ServerConfig
+
+    spec = LoadSpec(1, 1.0, None, None, 0.0, IN_PROCESS_BATCH, 1, "paired", False, None)
+    q, p = make_pool(limits, spec, seed=0, size=1)[0]
+    with run_server(ServerConfig(address="127.0.0.1:0", model_dir=None)) as server:
+        evaluate = server.servicer.models.batchers[MODEL_ID]._evaluate
+        qt, pt = torch.from_numpy(q), torch.from_numpy(p)
+        evaluate(Kind(), qt, pt)
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            evaluate(Kind(), qt, pt)
+            best = min(best, time.perf_counter() - start)
+    return IN_PROCESS_BATCH / best
+
+
+def summary(report: dict) -> dict:
+    lat = report["latency_ms"]
+    return {"req_s": report["ok_requests_per_s"], "samples_s": report["samples_per_s"],
+            "p50_ms": lat["p50"], "p99_ms": lat["p99"], "errors": report["errors"]}
+
+
+def main() -> None:
+    if len(sys.argv) == 5 and sys.argv[1] == "--serve-floor":
+        serve_floor(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]))
+        return
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--duration", type=float, default=8.0, help="seconds measured per run")
+    parser.add_argument("--warmup", type=float, default=1.0, help="unmeasured seconds before each")
+    parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
+    parser.add_argument("--server-args", default="", help="extra rndf-server flags (one string)")
+    parser.add_argument("--json", help="also write the figures as JSON")
+    args = parser.parse_args()
+
+    floor_port, rndf_port, metrics_port = free_port(), free_port(), free_port()
+    floor = subprocess.Popen([sys.executable, __file__, "--serve-floor", str(floor_port), "8", "64"])
+    server = subprocess.Popen(
+        [sys.executable, "-m", "rndf_server.main", "--address", f"127.0.0.1:{rndf_port}",
+         "--metrics-port", str(metrics_port), "--metrics-host", "127.0.0.1", "--log-level", "WARNING",
+         *args.server_args.split()])
+    results: dict = {"load_average_start": os.getloadavg(), "scenarios": {}}
+    try:
+        wait_ready(f"127.0.0.1:{rndf_port}")
+        with DistanceClient(f"127.0.0.1:{rndf_port}", timeout=10) as client:
+            model = client.get_model(MODEL_ID)
+        limits, n_links = model.joint_limits, len(model.link_names)
+        if n_links != 8:  # the floor was started for 8 links: restart it for this model's count
+            floor.terminate()
+            floor.wait()
+            floor = subprocess.Popen(
+                [sys.executable, __file__, "--serve-floor", str(floor_port), str(n_links), "64"])
+        grpc.channel_ready_future(grpc.insecure_channel(f"127.0.0.1:{floor_port}")).result(timeout=30)
+        print(f"load average {os.getloadavg()[0]:.2f} at the start", flush=True)
+        print("| scenario | server | req/s | samples/s | p50 ms | p99 ms |\n|" + "---|" * 6, flush=True)
+        for scenario in args.scenarios:
+            timing = (scenario, args.duration, args.warmup, limits)
+            floor_report = summary(load(f"127.0.0.1:{floor_port}", *timing))
+            before = batch_histogram(metrics_port)
+            rndf_report = summary(load(f"127.0.0.1:{rndf_port}", *timing))
+            histogram = histogram_delta(before, batch_histogram(metrics_port))
+            results["scenarios"][scenario] = {"floor": floor_report, "rndf": rndf_report,
+                                              "batch_size_passes": histogram}
+            for name, r in (("floor", floor_report), ("rndf", rndf_report)):
+                print(f"| {scenario} | {name} | {r['req_s']:.0f} | {r['samples_s']:,.0f} | {r['p50_ms']:.2f} "
+                      f"| {r['p99_ms']:.2f} |", flush=True)
+            print(f"|  | rndf / floor | {rndf_report['req_s'] / floor_report['req_s']:.2f} | | "
+                  f"{rndf_report['p50_ms'] / floor_report['p50_ms']:.2f} | |  batch sizes (le: passes, "
+                  f"including warm-up) {histogram}", flush=True)
+    finally:
+        for process in (floor, server):
+            process.terminate()
+        for process in (floor, server):
+            process.wait()
+    results["in_process_samples_per_s"] = in_process_samples_per_s(limits, repeats=20)
+    results["load_average_end"] = os.getloadavg()
+    print(f"in-process fast path, batch {IN_PROCESS_BATCH}: {results['in_process_samples_per_s']:,.0f} "
+          "samples/s")
+    if "cloud-64" in results["scenarios"]:
+        share = results["scenarios"]["cloud-64"]["rndf"]["samples_s"] / results["in_process_samples_per_s"]
+        print(f"cloud-64 through the service: {share:.0%} of it")
+    print(f"load average {results['load_average_end'][0]:.2f} at the end")
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump(results, out, indent=2)
+
+
+if __name__ == "__main__":
+    main()
