@@ -302,6 +302,15 @@ def _check_finite(array: np.ndarray, name: str) -> None:
     )
 
 
+def _check_points(points: np.ndarray, name: str) -> None:
+    """Every value finite and within MAX_COORDINATE_M: one comparison where all are (NaN
+    compares false), else the two checks in turn for the message."""
+    if (np.abs(points) <= MAX_COORDINATE_M).all():
+        return
+    _check_finite(points, name)
+    _check_coordinates(points, name)
+
+
 def _check_coordinates(points: np.ndarray, name: str) -> None:
     far = np.abs(points) > MAX_COORDINATE_M
     if far.any():
@@ -423,8 +432,7 @@ def check_distance(
     n_bytes = samples * (floats * 4 + 4 * request.min_over_links)
     _check_response_bytes(n_bytes, limits, "ask for fewer configurations or points, or min_over_links")
     _check_finite(q, prefix + "q")
-    _check_finite(points, prefix + "points")
-    _check_coordinates(points, prefix + "points")
+    _check_points(points, prefix + "points")
     strict = request.strict_joint_limits or limits.strict_joint_limits
     clamped = _check_joints(q, model, prefix + "q", strict, limits)
     return DistanceInputs(
@@ -445,8 +453,7 @@ def check_collision(
     n_configs, n_points = q.shape[0], obstacles.shape[0]
     _check_samples(n_configs * n_points, f"B x N = {n_configs} x {n_points}", limits)
     _check_finite(q, prefix + "q")
-    _check_finite(obstacles, prefix + "obstacle_points")
-    _check_coordinates(obstacles, prefix + "obstacle_points")
+    _check_points(obstacles, prefix + "obstacle_points")
     strict = request.strict_joint_limits or limits.strict_joint_limits
     clamped = _check_joints(q, model, prefix + "q", strict, limits)
     return CollisionInputs(q, obstacles, float(margin), request.return_link_collided, clamped)

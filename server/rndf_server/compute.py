@@ -182,9 +182,10 @@ class Evaluator:
     def _bounded_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
         if self.domain is not None:
             c, outside = self.domain.project(p)  # (K, 3), (K,)
-            if bool(outside.any()):
+            beyond = _count(outside)
+            if beyond:
                 if self.on_beyond_box is not None:
-                    self.on_beyond_box(int(outside.sum()))
+                    self.on_beyond_box(beyond)
                 if kind.closest_only:
                     return self._bounded_closest(kind, q, p, c, outside)
                 return Outputs(*self.domain.extend(p, c, outside, *self._network_outputs(kind, q, c)))
@@ -229,11 +230,24 @@ class Evaluator:
         return ClosestOutputs(*self.impl.min_distance_and_gradient(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
 
 
+def _count(mask: Tensor) -> int:
+    """True entries of a bool tensor; on the CPU through numpy, whose call costs a small
+    pass a few microseconds where torch's dispatch costs several times that."""
+    if mask.device.type == "cpu":
+        return int(np.count_nonzero(mask.numpy()))
+    return int(mask.sum())
+
+
 def _all_finite(outputs: Outputs | ClosestOutputs) -> bool:
     """Whether every output value is finite: one reduction (and one device sync) per pass.
     A sum is non-finite iff some term is (NaN, +-inf) or the finite terms overflow, which
-    needs values near 1e38 m: refused too, rightly."""
-    total = sum(t.sum(dtype=torch.float32) for t in _floats(outputs) if t is not None)
+    needs values near 1e38 m: refused too, rightly. CPU outputs are summed by numpy (float32
+    like torch's sum; a small pass's sum costs a quarter of torch's dispatch)."""
+    floats = [t for t in _floats(outputs) if t is not None]
+    if all(t.device.type == "cpu" for t in floats):
+        with np.errstate(all="ignore"):  # an overflow or inf - inf is the answer here, not a warning
+            return all(math.isfinite(_numpy(t).sum(dtype=np.float32)) for t in floats)
+    total = sum(t.sum(dtype=torch.float32) for t in floats)
     return bool(torch.isfinite(total))
 
 

@@ -307,3 +307,31 @@ def test_a_non_finite_closest_output_fails_the_pass(network, inputs, monkeypatch
     with pytest.raises(NonFiniteOutput):
         evaluator(compute.Kind(True, True, closest_only=True), q, points[:B])
     assert counted == [1]
+
+
+@pytest.mark.parametrize(
+    ("values", "finite"),
+    [
+        ([0.5, -1.0, 3.0], True),
+        ([0.5, float("nan"), 3.0], False),
+        ([0.5, float("inf"), 3.0], False),
+        ([float("-inf"), 1.0, 3.0], False),
+        ([float("inf"), float("-inf"), 3.0], False),
+        ([3e38, 3e38, 0.0], False),  # finite terms whose float32 sum overflows: refused, as by torch's
+    ],
+)
+def test_all_finite_on_the_cpu_follows_the_float32_sum(values, finite, recwarn):
+    d = torch.tensor(values, dtype=torch.float32).reshape(3, 1)
+    want = bool(torch.isfinite(d.sum(dtype=torch.float32)))
+    assert want == finite
+    assert compute._all_finite(compute.Outputs(d, None, None)) is finite
+    dd_dq = torch.zeros(3, 1, 2)
+    dd_dq[1, 0, 1] = float(values[1])
+    with_jacobian = compute.Outputs(torch.zeros(3, 1), dd_dq, None)
+    assert compute._all_finite(with_jacobian) is bool(np.isfinite(values[1]))
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]  # no numpy warnings
+
+
+def test_count_of_a_mask():
+    mask = torch.tensor([True, False, True, True])
+    assert compute._count(mask) == 3 and compute._count(mask[:0]) == 0
