@@ -369,29 +369,66 @@ class SerialChainFK:
                  for o, a in self.steps]
         return SerialChainFK(steps, self.joint_names)
 
+    def _z_steps(self) -> tuple[list[Tensor], Tensor]:
+        """The chain with every joint turned about z: a rotation about the unit axis a is
+        A Rz(q) A^T with A a fixed rotation taking z to a, so pose @ origin @ R(a, q) =
+        (pose @ origin @ A) @ Rz(q) @ A^T; the A^T joins the next step's constant. Returns
+        ([C_j (4, 4)] one constant before each moving joint, the constant after the last)."""
+        cached = self.__dict__.get("_z")
+        if cached is not None:
+            return cached
+        constants, pending = [], torch.eye(4, dtype=self.steps[0][0].dtype, device=self.steps[0][0].device)
+        for origin, axis in self.steps:
+            pending = pending @ origin
+            if axis is None:
+                continue
+            align = torch.eye(4, dtype=origin.dtype, device=origin.device)
+            align[:3, :3] = _z_to(axis)
+            constants.append(pending @ align)
+            pending = align.transpose(0, 1).clone()
+        self.__dict__["_z"] = (constants, pending)
+        return constants, pending
+
     def forward(self, q: Tensor) -> tuple[Tensor, list[Tensor]]:
-        """q (k, m) -> (the link's pose (k, 4, 4), and per moving joint its frame (k, 4, 4) before
-        its rotation, in which its axis is given)."""
+        """q (k, m) -> (the link's pose (k, 4, 4), and per moving joint its frame (k, 4, 4)
+        turned so that its axis is z, before its rotation).
+
+        Each joint is one constant product (a (k x 4, 4) x (4, 4) GEMM) and a rotation of two
+        columns by q_j (elementwise): no batched 4 x 4 products."""
+        constants, last = self._z_steps()
         pose = q.new_zeros((q.shape[0], 4, 4))
         pose[:, range(4), range(4)] = 1.0
-        frames, j = [], 0
-        for origin, axis in self.steps:
-            pose = pose @ origin
-            if axis is not None:
-                frames.append(pose)
-                pose = pose @ _rotation(axis, q[:, j])
-                j += 1
-        return pose, frames
+        frames = []
+        for j, constant in enumerate(constants):
+            pose = pose @ constant
+            frames.append(pose)
+            c, s = torch.cos(q[:, j])[:, None], torch.sin(q[:, j])[:, None]
+            x, y = pose[:, :, 0], pose[:, :, 1]  # (k, 4) columns
+            pose = torch.stack([c * x + s * y, c * y - s * x, pose[:, :, 2], pose[:, :, 3]], dim=2)
+        return pose @ last, frames
 
     def jacobian(self, joint_frames: list[Tensor], point: Tensor) -> Tensor:
         """The geometric Jacobian (k, 6, m) of a frame rigidly attached to the link, with v the
-        velocity of ``point`` (k, 3): per joint w_j = R_j axis_j, v_j = w_j x (point - o_j)."""
-        axes = [a for _, a in self.steps if a is not None]
-        w = torch.stack([frame[:, :3, :3] @ axis for frame, axis in zip(joint_frames, axes, strict=True)],
-                        dim=2)  # (k, 3, m)
+        velocity of ``point`` (k, 3): per joint w_j its frame's z axis, v_j = w_j x (point - o_j)."""
+        w = torch.stack([frame[:, :3, 2] for frame in joint_frames], dim=2)  # (k, 3, m)
         origins = torch.stack([frame[:, :3, 3] for frame in joint_frames], dim=2)  # (k, 3, m)
         v = torch.cross(w, point[:, :, None] - origins, dim=1)
         return torch.cat([v, w], dim=1)
+
+
+def _z_to(axis: Tensor) -> Tensor:
+    """(3, 3) a rotation taking the z axis to the unit ``axis`` (3,)."""
+    z = torch.zeros_like(axis)
+    z[2] = 1.0
+    cos = float(axis @ z)
+    if cos > 1 - 1e-12:
+        return torch.eye(3, dtype=axis.dtype, device=axis.device)
+    if cos < -1 + 1e-12:  # a half turn about x
+        return torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=axis.dtype, device=axis.device))
+    turn = torch.linalg.cross(z, axis)
+    turn = turn / turn.norm()
+    angle = torch.tensor([float(np.arccos(cos))], dtype=axis.dtype, device=axis.device)
+    return _rotation(turn, angle)[0, :3, :3]
 
 
 def _rotation(axis: Tensor, angle: Tensor) -> Tensor:

@@ -186,3 +186,30 @@ def test_a_chain_checkpoint_of_another_robot_version_is_refused(composite_path, 
     path = _edited(composite_path, tmp_path, edit)
     with pytest.raises(CheckpointError, match=r"chain 'index': .* is of robot 'allegro-finger' .* expects"):
         load_composite(path)
+
+
+@pytest.mark.parametrize(("preset", "link"), [("iiwa", "lbr_iiwa_link_7"), ("allegro-thumb", "link_15.0_tip"),
+                                              ("allegro-finger", "link_3.0_tip")])
+def test_the_serial_chain_kinematics_match_the_urdfs_and_finite_differences(preset, link):
+    """SerialChainFK (every joint turned about z, axes -x, y and z in the hand's chains) against
+    pytorch-kinematics, and its geometric Jacobian against finite differences of a point's motion."""
+    from rndf.composite import SerialChainFK
+
+    robot = RobotDescription.load(preset)
+    chain = SerialChainFK.from_urdf(robot.urdf_text, link).to(dtype=torch.float64, device="cpu")
+    assert chain.joint_names == robot.joint_names
+    rng = np.random.default_rng(0)
+    lower, upper = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
+    q = torch.as_tensor(rng.uniform(lower, upper, size=(6, robot.n_joints)))
+    pose, frames = chain.forward(q)
+    want = robot.forward_kinematics(q)[:, robot.link_names.index(link)]
+    assert float((pose - want).abs().max()) < 1e-6
+    point = pose[:, :3, 3] + torch.tensor([0.01, -0.02, 0.03], dtype=q.dtype)
+    jacobian = chain.jacobian(frames, point)  # (B, 6, m)
+    local = torch.linalg.solve(pose, torch.cat([point, torch.ones(6, 1, dtype=q.dtype)], 1)[:, :, None])
+    eps = 1e-6
+    for j in range(robot.n_joints):
+        step = torch.zeros_like(q)
+        step[:, j] = eps
+        moved = [(chain.forward(q + sign * step)[0] @ local)[:, :3, 0] for sign in (1, -1)]
+        assert torch.allclose(jacobian[:, :3, j], (moved[0] - moved[1]) / (2 * eps), atol=1e-7)
