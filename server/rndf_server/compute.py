@@ -355,6 +355,8 @@ class DistanceWork:
     def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
         """q (k, m), p (k, 3) of samples [start, stop)."""
         if not self.cloud:
+            if start == 0 and stop == self.n_samples:  # a whole paired request: the tensors themselves
+                return self.q, self.points
             return self.q[start:stop], self.points[start:stop]
         return grid_inputs(self.q, self.points, start, stop)
 
