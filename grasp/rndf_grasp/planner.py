@@ -49,7 +49,7 @@ class PlannerConfig:
     lambda2: float = 4.0  # penetration weighs more than a gap: a link sunk in the object is worse
     penetration_allowance: float = 0.003  # d_p, m
     obstacle_clearance: float = 0.01  # d_min, m
-    free_clearance: float = 0.0  # free links from the object, m
+    free_clearance: float = 0.005  # free links from the object, m (the clouds' gaps: > 0)
     tau: float = 0.002  # smooth max temperature, m
     restarts: int = 2
     max_iterations: int = 50
@@ -110,19 +110,32 @@ class PlanningProblem:
         return cls(grasp_type, points, normals, interior, obstacle_points, contact, free, centre, radius)
 
 
+def _grid(centre: np.ndarray, half: np.ndarray, spacing: float) -> np.ndarray:
+    """(K, 2) a grid of ``spacing`` over the rectangle centre +- half."""
+    gx, gy = np.meshgrid(
+        np.arange(centre[0] - half[0], centre[0] + half[0] + 1e-9, spacing),
+        np.arange(centre[1] - half[1], centre[1] + half[1] + 1e-9, spacing),
+        indexing="ij",
+    )
+    return np.stack([gx.ravel(), gy.ravel()], -1)
+
+
 def table_points(scene: Scene, centre: np.ndarray, config: PlannerConfig) -> np.ndarray:
-    """A grid on the table's top within ``table_radius`` of the object (and on the table)."""
+    """The table as points: a fine grid (``table_spacing``) of its top within ``table_radius``
+    of the object, a coarse one (2.5 x the spacing) over the rest of its top, and a coarse
+    layer 6 cm below the top, so that a link cannot pass under the top unseen."""
     table = scene.table
     assert table is not None
-    s = config.table_spacing
-    r = config.table_radius
-    axis = np.arange(-r, r + 1e-9, s)
-    gx, gy = np.meshgrid(centre[0] + axis, centre[1] + axis, indexing="ij")
-    xy = np.stack([gx.ravel(), gy.ravel()], -1)
-    keep = np.linalg.norm(xy - centre[:2], axis=1) <= r
-    keep &= np.all(np.abs(xy - table.center) <= 0.5 * table.size, axis=1)
-    xy = xy[keep]
-    return np.c_[xy, np.full(len(xy), table.height)]
+    half = 0.5 * table.size
+    fine = _grid(centre[:2], np.full(2, config.table_radius), config.table_spacing)
+    fine = fine[np.linalg.norm(fine - centre[:2], axis=1) <= config.table_radius]
+    coarse = _grid(table.center, half, 2.5 * config.table_spacing)
+    top = np.concatenate([fine, coarse[np.linalg.norm(coarse - centre[:2], axis=1) > config.table_radius]])
+    top = top[np.all(np.abs(top - table.center) <= half + 1e-9, axis=1)]
+    below = _grid(table.center, half, 4 * config.table_spacing)
+    return np.concatenate(
+        [np.c_[top, np.full(len(top), table.height)], np.c_[below, np.full(len(below), table.height - 0.06)]]
+    )
 
 
 @dataclass
