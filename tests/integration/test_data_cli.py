@@ -124,7 +124,8 @@ def test_stats_command(dataset_dir, capsys):
 
 
 @pytest.mark.parametrize("args, message", [
-    (["data", "--robot", "ur5", "--configs", "2", "--out", "X"], "known presets: allegro, iiwa"),
+    (["data", "--robot", "ur5", "--configs", "2", "--out", "X"],
+     "known presets: allegro, allegro-finger, allegro-palm, allegro-thumb, iiwa, iiwa-allegro"),
     (["data", "--robot", "missing.urdf", "--configs", "2", "--out", "X"], "URDF file not found"),
     (["data", "--configs", "0", "--out", "X"], "n_configs must be >= 1"),
     (["data", "--configs", "2", "--points-per-link", "0", "--out", "X"], "points_per_link"),

@@ -53,7 +53,7 @@ def test_mesh_problems_are_reported_once_and_briefly(iiwa, caplog, monkeypatch):
 
 
 def test_unknown_preset_lists_presets():
-    with pytest.raises(RobotAssetError, match=r"unknown robot preset 'ur5'.*allegro, iiwa"):
+    with pytest.raises(RobotAssetError, match=r"unknown robot preset 'ur5'.*allegro, allegro-finger, .*iiwa"):
         RobotDescription.load("ur5")
 
 
