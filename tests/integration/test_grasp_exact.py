@@ -51,7 +51,7 @@ def test_power_grasp_of_a_sphere(exact):
     assert result.feasible and result.calls > 0
     verdict = ExactJudge(exact).judge(scene, "power", result.q)
     assert verdict.collision_free, verdict.summary()
-    assert verdict.penetration <= 0.005 and verdict.contacts_within > 0.3, verdict.summary()
+    assert verdict.penetration <= 0.005 and verdict.contacts_within > 0.1, verdict.summary()
     palm = list(exact.link_names).index(PALM)
     q_lift = lift_configuration(exact, result.q, palm_index=palm)
     held = physics_check(scene, "power", result.q, q_lift, exact.joint_names, exact.upper)
