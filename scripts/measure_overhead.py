@@ -16,20 +16,24 @@ shared ``DistanceClient``, closed loop) for each scenario:
 
 and prints, per scenario, req/s, samples/s, p50/p99 of both servers and their ratios,
 with the ``rndf_batch_size`` histogram the server's batcher formed during it (the
-difference of the metric before and after). Last, the in-process fast path (the served
-model's evaluator, called directly on this process's threads) at batch 16,384 on the
-same random points, the reference of the cloud-64 target, and the load average.
+difference of the metric before and after, warm-up included). The reference of the cloud-64
+target, the in-process fast path (the served model's evaluator, loaded in this process and
+called directly) at batch 16,384 on the same random draw, is timed before and after the
+scenarios; the load average is printed at the start and the end.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
 import sys
 import time
 import urllib.request
+from collections.abc import Callable
+from typing import Any
 
 import grpc
 import numpy as np
@@ -120,25 +124,32 @@ def load(address: str, scenario: str, duration_s: float, warmup_s: float, limits
         return run_load(client, spec, make_pool(limits, spec, seed=0))
 
 
-def in_process_samples_per_s(limits: np.ndarray, repeats: int) -> float:
-    """The served model's evaluator at IN_PROCESS_BATCH samples (cloud 16 x 1,024), best of ``repeats``."""
+def in_process_evaluator(stack: contextlib.ExitStack) -> Callable[[np.ndarray, np.ndarray], Any]:
+    """The served model's evaluator in this process (a server on a free port loads it as
+    rndf-server does), values only."""
     import torch
 
     from rndf_server.app import run_server
     from rndf_server.compute import Kind
     from rndf_server.config import ServerConfig
 
+    server = stack.enter_context(run_server(ServerConfig(address="127.0.0.1:0")))
+    evaluate = server.servicer.models.batchers[MODEL_ID]._evaluate
+    torch.set_num_threads(evaluate.caller_intra_op_threads)  # as the batcher's worker has them
+
+    return lambda q, p: evaluate(Kind(), torch.from_numpy(q), torch.from_numpy(p))
+
+
+def in_process_samples_per_s(evaluate: Callable, limits: np.ndarray, repeats: int) -> float:
+    """``evaluate`` at IN_PROCESS_BATCH samples (paired, the load's random draw), best of ``repeats``."""
     spec = LoadSpec(1, 1.0, None, None, 0.0, IN_PROCESS_BATCH, 1, "paired", False, None)
     q, p = make_pool(limits, spec, seed=0, size=1)[0]
-    with run_server(ServerConfig(address="127.0.0.1:0", model_dir=None)) as server:
-        evaluate = server.servicer.models.batchers[MODEL_ID]._evaluate
-        qt, pt = torch.from_numpy(q), torch.from_numpy(p)
-        evaluate(Kind(), qt, pt)
-        best = float("inf")
-        for _ in range(repeats):
-            start = time.perf_counter()
-            evaluate(Kind(), qt, pt)
-            best = min(best, time.perf_counter() - start)
+    evaluate(q, p)
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        evaluate(q, p)
+        best = min(best, time.perf_counter() - start)
     return IN_PROCESS_BATCH / best
 
 
@@ -167,7 +178,9 @@ def main() -> None:
          "--metrics-port", str(metrics_port), "--metrics-host", "127.0.0.1", "--log-level", "WARNING",
          *args.server_args.split()])
     results: dict = {"load_average_start": os.getloadavg(), "scenarios": {}}
+    stack = contextlib.ExitStack()
     try:
+        evaluate = in_process_evaluator(stack)
         wait_ready(f"127.0.0.1:{rndf_port}")
         with DistanceClient(f"127.0.0.1:{rndf_port}", timeout=10) as client:
             model = client.get_model(MODEL_ID)
@@ -179,6 +192,7 @@ def main() -> None:
                 [sys.executable, __file__, "--serve-floor", str(floor_port), str(n_links), "64"])
         grpc.channel_ready_future(grpc.insecure_channel(f"127.0.0.1:{floor_port}")).result(timeout=30)
         print(f"load average {os.getloadavg()[0]:.2f} at the start", flush=True)
+        in_process = [in_process_samples_per_s(evaluate, limits, repeats=20)]
         print("| scenario | server | req/s | samples/s | p50 ms | p99 ms |\n|" + "---|" * 6, flush=True)
         for scenario in args.scenarios:
             timing = (scenario, args.duration, args.warmup, limits)
@@ -194,18 +208,21 @@ def main() -> None:
             print(f"|  | rndf / floor | {rndf_report['req_s'] / floor_report['req_s']:.2f} | | "
                   f"{rndf_report['p50_ms'] / floor_report['p50_ms']:.2f} | |  batch sizes (le: passes, "
                   f"including warm-up) {histogram}", flush=True)
+        in_process.append(in_process_samples_per_s(evaluate, limits, repeats=20))
     finally:
         for process in (floor, server):
             process.terminate()
         for process in (floor, server):
             process.wait()
-    results["in_process_samples_per_s"] = in_process_samples_per_s(limits, repeats=20)
+        stack.close()
+    results["in_process_samples_per_s"] = in_process  # before and after the scenarios
     results["load_average_end"] = os.getloadavg()
-    print(f"in-process fast path, batch {IN_PROCESS_BATCH}: {results['in_process_samples_per_s']:,.0f} "
-          "samples/s")
+    print(f"in-process fast path, batch {IN_PROCESS_BATCH}, before and after the scenarios: "
+          + " and ".join(f"{x:,.0f}" for x in in_process) + " samples/s")
     if "cloud-64" in results["scenarios"]:
-        share = results["scenarios"]["cloud-64"]["rndf"]["samples_s"] / results["in_process_samples_per_s"]
-        print(f"cloud-64 through the service: {share:.0%} of it")
+        samples = results["scenarios"]["cloud-64"]["rndf"]["samples_s"]
+        print("cloud-64 through the service: " + " and ".join(f"{samples / x:.0%}" for x in in_process)
+              + " of it")
     print(f"load average {results['load_average_end'][0]:.2f} at the end")
     if args.json:
         with open(args.json, "w") as out:
