@@ -43,7 +43,6 @@ from rndf_client._results import (
     ModelList,
     PointMode,
 )
-from rndf_client.kinematics import KinematicsResult
 
 __all__ = [
     "Aborted",
@@ -63,7 +62,6 @@ __all__ = [
     "InvalidArgument",
     "JointInfo",
     "Keepalive",
-    "KinematicsResult",
     "ModelInfo",
     "ModelList",
     "NotFound",
