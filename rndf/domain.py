@@ -30,6 +30,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -75,7 +76,14 @@ class Domain:
         return _bound_tensors(self.lower, self.upper, like.dtype, like.device)
 
     def project(self, p: Tensor) -> tuple[Tensor, Tensor]:
-        """p (K, 3) -> (c (K, 3), p clamped to the box; outside (K,) bool, True where c != p)."""
+        """p (K, 3) -> (c (K, 3), p clamped to the box; outside (K,) bool, True where c != p).
+        On the CPU by numpy: a small request's pass pays torch's dispatch per op several times
+        over (the same values, as tensors sharing numpy's memory)."""
+        if _numpy_ok(p):
+            lower_np, upper_np = _bound_arrays(self.lower, self.upper, p.dtype)
+            p_np = p.numpy()
+            c_np = np.minimum(np.maximum(p_np, lower_np), upper_np)
+            return torch.from_numpy(c_np), torch.from_numpy((c_np != p_np).any(axis=1))
         lower, upper = self._bounds(p)
         c = torch.maximum(torch.minimum(p, upper), lower)
         return c, (c != p).any(dim=1)
@@ -93,6 +101,8 @@ class Domain:
         and dd_dp (K, L, 3) at c (either derivative may be None) -> the same at p; rows
         not ``outside`` are as given (the inputs themselves where no row is outside, else
         copies)."""
+        if _numpy_ok(p, c, outside, d, *(t for t in (dd_dq, dd_dp) if t is not None)):
+            return _extend_numpy(p, c, outside, d, dd_dq, dd_dp)
         rows = outside.nonzero().squeeze(1)
         if rows.numel() == 0:
             return d, dd_dq, dd_dp
@@ -116,6 +126,50 @@ class Domain:
             dd_dp[rows] = by_b[:, :, None] * dd_dp[rows] * free + by_a[:, :, None] * delta / a[:, :, None]
         d[rows] = d_out
         return d, dd_dq, dd_dp
+
+
+def _numpy_ok(*tensors: Tensor) -> bool:
+    """Whether numpy can take these tensors as they are: CPU, no autograd, float32/64 or bool."""
+    return all(t.device.type == "cpu" and not t.requires_grad
+               and t.dtype in (torch.float32, torch.float64, torch.bool) for t in tensors)
+
+
+def _extend_numpy(p: Tensor, c: Tensor, outside: Tensor, d: Tensor, dd_dq: Tensor | None,
+                  dd_dp: Tensor | None) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """``extend`` by numpy on the CPU (see ``project``): the same arithmetic. Every CPU pass
+    takes this path, values alone or with derivatives, so that they round alike (a closest
+    link's pass and the full per-link path must pick the same link among far ties)."""
+    rows = np.flatnonzero(outside.numpy())
+    if rows.size == 0:
+        return d, dd_dq, dd_dp
+    d_np = d.numpy().copy()
+    delta = (p.numpy()[rows] - c.numpy()[rows])[:, None, :]  # (R, 1, 3)
+    a = np.sqrt((delta * delta).sum(axis=2))  # (R, 1)
+    b = d_np[rows]  # (R, L)
+    hypot = np.sqrt(a * a + b * b)
+    sure = b >= 0
+    with np.errstate(divide="ignore", invalid="ignore"):  # hypot = 0 only where sure is false
+        by_b = np.where(sure, b / hypot, 1.0).astype(b.dtype)
+        by_a = np.where(sure, a / hypot, 1.0).astype(b.dtype)
+    d_np[rows] = np.where(sure, hypot, a + b)
+    dq_out = dp_out = None
+    if dd_dq is not None:
+        dq_np = dd_dq.numpy().copy()
+        dq_np[rows] = dq_np[rows] * by_b[:, :, None]
+        dq_out = torch.from_numpy(dq_np)
+    if dd_dp is not None:
+        dp_np = dd_dp.numpy().copy()
+        free = (delta == 0).astype(b.dtype)  # (R, 1, 3): c moves with p on these axes
+        dp_np[rows] = by_b[:, :, None] * dp_np[rows] * free + by_a[:, :, None] * delta / a[:, :, None]
+        dp_out = torch.from_numpy(dp_np)
+    return torch.from_numpy(d_np), dq_out, dp_out
+
+
+@functools.lru_cache(maxsize=64)
+def _bound_arrays(lower: tuple[float, ...], upper: tuple[float, ...],
+                  dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray]:
+    np_dtype = np.float32 if dtype == torch.float32 else np.float64
+    return np.asarray(lower, dtype=np_dtype), np.asarray(upper, dtype=np_dtype)
 
 
 @functools.lru_cache(maxsize=64)

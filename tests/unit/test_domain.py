@@ -115,3 +115,32 @@ def test_from_points_and_round_trip():
     assert Domain.from_dict(domain.to_dict()) == domain
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         Domain.from_points(points[:0])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_the_cpu_numpy_path_gives_the_torch_paths_answers(dtype):
+    """project and extend take numpy on the CPU (a small pass's dispatch cost); inputs that
+    need autograd keep torch's path: both give the same answers within float rounding, and
+    numpy's values alone are the bits it gives with derivatives."""
+    from rndf.domain import Domain
+
+    domain = Domain((-1.0, -0.5, 0.0), (1.0, 0.5, 2.0))
+    g = torch.Generator().manual_seed(0)
+    centre = torch.tensor([0.0, 0.0, 1.0], dtype=dtype)
+    p = (torch.rand(200, 3, generator=g, dtype=dtype) - 0.5) * 2.4 + centre
+    d = torch.randn(200, 8, generator=g, dtype=dtype)  # negative values too (the a + b branch)
+    c_np, out_np = domain.project(p)
+    c_torch, out_torch = domain.project(p.clone().requires_grad_())
+    assert torch.equal(c_np, c_torch.detach()) and torch.equal(out_np, out_torch)
+    assert 30 < int(out_np.sum()) < 190  # inside and outside rows both
+    dd_dq = torch.randn(200, 8, 7, generator=g, dtype=dtype)
+    dd_dp = torch.randn(200, 8, 3, generator=g, dtype=dtype)
+    got = domain.extend(p, c_np, out_np, d, dd_dq, dd_dp)
+    want = domain.extend(p.clone().requires_grad_(), c_np, out_np, d, dd_dq, dd_dp)
+    for x, y in zip(got, want, strict=True):
+        assert x.dtype == dtype and torch.allclose(x, y.detach(), rtol=1e-6, atol=1e-6)
+    values_np = domain.extend(p, c_np, out_np, d)[0]
+    assert torch.equal(values_np, got[0])  # values alone: the same bits as with derivatives
+    inside = ~out_np
+    assert torch.equal(values_np[inside], d[inside])
+    assert domain.extend(p[:0], c_np[:0], out_np[:0], d[:0])[0].shape == (0, 8)
