@@ -228,7 +228,11 @@ def rename(urdf_text: str, names: Mapping[str, str], *, prefix: str) -> str:
 def root_link(urdf_text: str) -> str:
     """The link that is no joint's child."""
     root = _parse(urdf_text)
-    children = {j.find("child").attrib["link"] for j in root.findall("joint") if j.find("child") is not None}
+    children = set()
+    for joint in root.findall("joint"):
+        child = joint.find("child")
+        if child is not None:
+            children.add(child.attrib["link"])
     roots = [link.attrib["name"] for link in root.findall("link") if link.attrib["name"] not in children]
     if len(roots) != 1:
         raise ValueError(f"the URDF has {len(roots)} root links: {roots[:5]}")

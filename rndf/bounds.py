@@ -54,7 +54,8 @@ class LinkSpheres:
         """(N,) distance from points (N, 3), link frame, to the union of the spheres
         (negative inside one)."""
         gaps = np.linalg.norm(points[:, None, :] - self.centers[None], axis=2) - self.radii[None]
-        return gaps.min(axis=1)
+        nearest: np.ndarray = gaps.min(axis=1)
+        return nearest
 
 
 @dataclass(frozen=True)

@@ -279,7 +279,7 @@ class _Part:
 
     @property
     def n_links(self) -> int:
-        return self.link_slice.stop - self.link_slice.start
+        return int(self.link_slice.stop) - int(self.link_slice.start)
 
     def values(self, q: Tensor, p: Tensor) -> Tensor:
         """q (K, m_c), p (K, 3) in the part's frame -> d (K, L_c), beyond the box bounded."""
@@ -374,7 +374,7 @@ class SerialChainFK:
         A Rz(q) A^T with A a fixed rotation taking z to a, so pose @ origin @ R(a, q) =
         (pose @ origin @ A) @ Rz(q) @ A^T; the A^T joins the next step's constant. Returns
         ([C_j (4, 4)] one constant before each moving joint, the constant after the last)."""
-        cached = self.__dict__.get("_z")
+        cached: tuple[list[Tensor], Tensor] | None = self.__dict__.get("_z")
         if cached is not None:
             return cached
         constants, pending = [], torch.eye(4, dtype=self.steps[0][0].dtype, device=self.steps[0][0].device)
@@ -687,10 +687,12 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
                 checkpoint = load_checkpoint(file, device=device, dtype=dtype)
             except CheckpointError as exc:
                 raise _fail(path, f"{what}: checkpoint {relative!r} is refused: {exc}") from exc
-            chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
             impl: FastRNDF | EagerEvaluator = (
-                fast_evaluator(checkpoint.network, **chunks, workers=workers) if compute_path == "fast"
-                else EagerEvaluator(checkpoint.network, **chunks))
+                fast_evaluator(checkpoint.network, chunk_samples=chunk_samples,
+                               jacobian_chunk_samples=jacobian_chunk_samples, workers=workers)
+                if compute_path == "fast"
+                else EagerEvaluator(checkpoint.network, chunk_samples=chunk_samples,
+                                    jacobian_chunk_samples=jacobian_chunk_samples))
             loaded[file] = (checkpoint, impl)
         checkpoint, impl = loaded[file]
         if checkpoint.robot.name != robot or checkpoint.robot.urdf_sha256 != urdf_sha256:

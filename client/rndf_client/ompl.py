@@ -66,15 +66,16 @@ class _Answers:
     are not kept."""
 
     def __init__(self, size: int) -> None:
-        self.size, self._answers = size, OrderedDict()
+        self.size = size
+        self._answers: OrderedDict[tuple[Any, ...], bool] = OrderedDict()
 
-    def get(self, key: tuple) -> bool | None:
+    def get(self, key: tuple[Any, ...]) -> bool | None:
         answer = self._answers.get(key)
         if answer is not None:
             self._answers.move_to_end(key)
         return answer
 
-    def put(self, key: tuple, answer: bool) -> None:
+    def put(self, key: tuple[Any, ...], answer: bool) -> None:
         if self.size <= 0:
             return
         self._answers[key] = answer
@@ -102,7 +103,7 @@ def _check(scene: Scene, q: np.ndarray, margin: float, stats: CheckStats, timeou
     return int(result.first_collision)
 
 
-class SceneValidityChecker(ob.StateValidityChecker):
+class SceneValidityChecker(ob.StateValidityChecker):  # type: ignore[misc]
     """A state is valid when the robot keeps ``safety_margin`` from the scene."""
 
     def __init__(self, si: Any, scene: Scene, *, safety_margin: float, timeout: float | None = None,
@@ -142,7 +143,7 @@ def bisection_order(n: int) -> list[int]:
     return order
 
 
-class SceneMotionValidator(ob.MotionValidator):
+class SceneMotionValidator(ob.MotionValidator):  # type: ignore[misc]
     """An edge s1 -> s2 is valid when each of its ``validSegmentCount(s1, s2)`` states after
     s1 is (s1 is valid already, as OMPL assumes); one batched call per edge with early exit."""
 

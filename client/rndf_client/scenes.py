@@ -221,7 +221,7 @@ def parse_collision(response: rndf_service_pb2.CheckCollisionResponse, n_configs
     """Decode a CheckCollisionResponse of B = ``n_configs``."""
     b = n_configs
 
-    def field(name: str, shape: tuple, dtype: int) -> np.ndarray:
+    def field(name: str, shape: tuple[Any, ...], dtype: int) -> np.ndarray:
         return wire.decode(getattr(response, name), expected_shape=shape, name=name, expected_dtype=dtype)
 
     return SceneCollisionResult(
