@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import copy
 import xml.etree.ElementTree as ET
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -200,10 +200,6 @@ def resolve_mesh_paths(urdf_text: str, package_map: Mapping[str, Path], urdf_dir
     for mesh in root.iter("mesh"):
         mesh.attrib["filename"] = str(resolve_mesh_uri(mesh.attrib["filename"], urdf_dir, package_map))
     return _to_text(root)
-
-
-def link_names(urdf_text: str) -> Iterable[str]:
-    return [link.attrib["name"] for link in _parse(urdf_text).findall("link")]
 
 
 def rename(urdf_text: str, names: Mapping[str, str], *, prefix: str) -> str:

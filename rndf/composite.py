@@ -453,7 +453,7 @@ class CompositeModel:
     def __init__(self, description: CompositeDescription, arm: _Part, chains: list[_Part],
                  robot: RobotInfo, joint_types: tuple[str, ...], mount_chain: SerialChainFK,
                  system_chain: Any,
-                 device: torch.device, dtype: torch.dtype, digest: str) -> None:
+                 device: torch.device, dtype: torch.dtype) -> None:
         self.description = description
         self.model_id = description.model_id
         self.model_version = description.model_version
@@ -464,7 +464,6 @@ class CompositeModel:
         self.joint_types = joint_types
         self.device = device
         self.dtype = dtype
-        self.digest = digest  # sha256 over the description and every checkpoint's digests
         self.n_joints = len(robot.joint_names)
         self.n_links = len(robot.link_names)
         self.n_arm_joints = arm.joint_index.stop
@@ -658,10 +657,6 @@ def _joint_types(urdf_text: str, names: Sequence[str]) -> tuple[str, ...]:
     return tuple(types.get(name, "") for name in names)
 
 
-def _file_sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def load_composite(path: str | os.PathLike[str], *, device: torch.device | str = "cpu",
                    dtype: torch.dtype = torch.float32, chunk_samples: int = 0,
                    jacobian_chunk_samples: int = 0, workers: int = 0,
@@ -719,7 +714,7 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
     joint_names, link_names = list(arm_robot.joint_names), list(arm_robot.link_names)
     limits = [tuple(pair) for pair in arm_robot.joint_limits]
     joint_types = list(_joint_types(arm_robot.urdf_text, arm_robot.joint_names))
-    chains, digests = [], [_file_sha256((folder / description.arm_checkpoint).resolve())]
+    chains = []
     for spec in description.chains:
         what = f"chain {spec.name!r}"
         checkpoint, impl = load(what, spec.checkpoint, spec.robot, spec.urdf_sha256)
@@ -743,7 +738,6 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
             slice(first_joint, first_joint + len(spec.joints)),
             slice(first_link, first_link + len(spec.links)),
             torch.as_tensor(spec.mount, dtype=dtype, device=device)))
-        digests.append(_file_sha256((folder / spec.checkpoint).resolve()))
     urdf_text = _system_urdf(description, arm_robot.urdf_text, [c.checkpoint.robot.urdf_text for c in chains])
     try:
         system_chain = _build_chain(urdf_text)
@@ -752,9 +746,6 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
     if list(system_chain.get_joint_parameter_names()) != joint_names:
         raise _fail(path, "the joined URDF orders its joints "
                           f"{system_chain.get_joint_parameter_names()}, the composite {joint_names}")
-    shape = {k: v for k, v in description.to_dict().items() if k != "evaluation"}
-    digest = hashlib.sha256(json.dumps(shape, sort_keys=True).encode()
-                            + "".join(digests).encode()).hexdigest()
     robot_info = RobotInfo(
         name=description.model_id,
         joint_names=tuple(joint_names),
@@ -765,7 +756,7 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
         geometry="composite",
     )
     return CompositeModel(description, arm, chains, robot_info, tuple(joint_types), mount_chain,
-                          system_chain.to(dtype=dtype, device=device), device, dtype, digest)
+                          system_chain.to(dtype=dtype, device=device), device, dtype)
 
 
 def _system_urdf(description: CompositeDescription, arm_urdf: str, chain_urdfs: Sequence[str]) -> str:
