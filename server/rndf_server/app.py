@@ -70,7 +70,8 @@ def _grpc_options(config: ServerConfig) -> list[tuple[str, int]]:
     options = [
         ("grpc.max_send_message_length", config.max_message_bytes),
         ("grpc.max_receive_message_length", config.max_message_bytes),
-        ("grpc.so_reuseport", 0),  # a port already in use is an error, not a silent share
+        # a port already in use is an error, not a silent share, unless asked (--processes)
+        ("grpc.so_reuseport", 1 if config.reuse_port else 0),
     ]
     if config.max_connection_age_s > 0:
         options += [

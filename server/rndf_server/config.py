@@ -60,6 +60,18 @@ class ServerConfig:
         64 * 2**20,
         "largest request or response message, both ways (gRPC's default of 4 MiB holds only ~130k points)",
     )
+    processes: int = _opt(
+        1,
+        "server processes sharing the address (SO_REUSEPORT), each with its own copy of the models; "
+        "the kernel gives each new connection to one of them, so a client reaches several only "
+        "through several connections, and a planning scene lives in the process that registered it; "
+        "metrics of all of them on the one --metrics-port. 1 = this process serves",
+    )
+    reuse_port: bool = _opt(
+        False,
+        "let other processes bind the same port (SO_REUSEPORT); set by --processes for its "
+        "workers. Off: a port in use is an error, not a silent share",
+    )
     max_connection_age_s: float = _opt(
         300.0, "close connections after this long so that clients re-resolve and rebalance; 0 = never"
     )
@@ -201,6 +213,7 @@ class ServerConfig:
     def __post_init__(self) -> None:
         positive = (
             "grpc_threads",
+            "processes",
             "max_message_bytes",
             "max_batch_samples",
             "max_queue_samples",

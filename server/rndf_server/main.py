@@ -1,6 +1,7 @@
 """``rndf-server``: serve until SIGTERM, SIGINT or SIGHUP, then drain and exit 0.
 
     rndf-server --model-dir models/ --address 0.0.0.0:50051 --metrics-port 9464
+    rndf-server --processes 2 ...     # two worker processes on one port (rndf_server.processes)
 
 Every flag has an RNDF_* environment variable (see ``rndf-server --help``). Exit codes:
 0 after a clean stop, 1 when the server cannot start, 2 for bad flags.
@@ -18,6 +19,7 @@ from rndf_server.app import run_server
 from rndf_server.config import config_from_args
 from rndf_server.errors import StartupError
 from rndf_server.logs import setup_logging
+from rndf_server.processes import supervise
 
 __all__ = ["main", "run"]
 
@@ -75,6 +77,12 @@ def main(
     received: list[int] = []
     restore_signals = _install_signal_handlers(received)
     try:
+        if config.processes > 1:  # a supervisor of worker processes on the shared port
+            code = supervise(config, list(sys.argv[1:] if argv is None else argv),
+                             lambda: bool(received) or stop.wait(_POLL_S))
+            if received:
+                logger.info("received %s: the workers drained and stopped", signal.Signals(received[0]).name)
+            return code
         with run_server(config):
             while not received and not stop.wait(_POLL_S):
                 pass

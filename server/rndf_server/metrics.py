@@ -12,6 +12,9 @@ tests can run several servers in one process).
                                         was refused (INTERNAL), never answered
     rndf_queue_samples{model}           samples waiting now (gauge)
     rndf_model_info{model,version}      1 per loaded model
+
+Under ``rndf-server --processes N`` every worker writes these to files (prometheus_client's
+multiprocess mode) and the supervisor serves their sum (``rndf_server.processes``).
 """
 
 from __future__ import annotations
@@ -74,11 +77,14 @@ class Metrics:
             ["model"],
             registry=r,
         )
+        # how the workers' values of a gauge combine under --processes (multiprocess mode)
         self.queue_samples = Gauge(
-            "rndf_queue_samples", "Samples waiting in the batch queue", ["model"], registry=r
+            "rndf_queue_samples", "Samples waiting in the batch queue", ["model"], registry=r,
+            multiprocess_mode="livesum",
         )
         self.model_info = Gauge(
-            "rndf_model_info", "Loaded models (value 1)", ["model", "version"], registry=r
+            "rndf_model_info", "Loaded models (value 1)", ["model", "version"], registry=r,
+            multiprocess_mode="livemax",
         )
         self._http = None
         self._lock = threading.Lock()
@@ -103,6 +109,8 @@ class Metrics:
         self.model_info.labels(model, version).set(1)
 
     def model_unloaded(self, model: str, version: str) -> None:
+        # a worker's value file keeps a removed series: 0 there says "unloaded" (--processes)
+        self.model_info.labels(model, version).set(0)
         try:
             self.model_info.remove(model, version)
         except KeyError:  # never set
