@@ -111,7 +111,10 @@ def encode(array: npt.ArrayLike, *, dtype: tensor_pb2.DataType | None = None) ->
     target = _WIRE_DTYPES[wire]
     if not np.can_cast(arr.dtype, target, casting="same_kind"):
         raise TypeError(f"refusing to cast a {arr.dtype} array to {_dtype_name(wire)}")
-    if wire == tensor_pb2.DATA_TYPE_INT32 and arr.dtype.kind in "iu" and arr.size:
+    # int32 and narrower integers always fit: only wider ones are scanned
+    if wire == tensor_pb2.DATA_TYPE_INT32 and arr.dtype.kind in "iu" and arr.size and not (
+        arr.dtype.itemsize < 4 or (arr.dtype.itemsize == 4 and arr.dtype.kind == "i")
+    ):
         lo, hi = int(arr.min()), int(arr.max())
         if lo < _INT32.min or hi > _INT32.max:
             raise ValueError(f"integer values [{lo}, {hi}] do not fit in int32")

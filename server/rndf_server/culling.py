@@ -23,6 +23,7 @@ candidates, the exact distance from the nearest point to the nearest sphere, fro
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 import weakref
@@ -132,12 +133,14 @@ class LinkCuller:
         gap, nearest = gap.reshape(-1, k), nearest.reshape(-1, k)
         within = gap <= reach[:, None]  # (B * S, k)
         rows, cols = np.nonzero(within)
-        pairs = [rows // n_spheres * n_points + nearest[rows, cols]]  # config * N + point
-        if k < n_points:
-            for row in np.flatnonzero(within[:, -1]):  # the k nearest were not all there is
-                ball = np.asarray(tree.query_ball_point(centers[row], reach[row]), np.int64)
-                pairs.append(row // n_spheres * n_points + ball)
-        key = np.unique(np.concatenate(pairs))  # sorted by configuration, then point
+        key = rows // n_spheres * n_points + nearest[rows, cols]  # config * N + point
+        full = np.flatnonzero(within[:, -1]) if k < n_points else ()  # the k nearest were not all there is
+        if len(full):  # all of those spheres' points by one ball query (a call per sphere cost ~20 us each)
+            balls = tree.query_ball_point(centers[full], reach[full], return_sorted=False)
+            counts = np.fromiter(map(len, balls), np.int64, count=len(balls))
+            points = np.fromiter(itertools.chain.from_iterable(balls), np.int64, count=int(counts.sum()))
+            key = np.concatenate([key, np.repeat(full // n_spheres * n_points, counts) + points])
+        key = np.unique(key)  # sorted by configuration, then point
         config_index, point_index = key // n_points, key % n_points
         counts = np.bincount(config_index, minlength=n_configs)
         # the nearest point to the nearest sphere, exact

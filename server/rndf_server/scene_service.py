@@ -162,8 +162,11 @@ def _has_points(tensor: Any) -> bool:
     return any(s != 0 for s in tensor.shape) or bool(tensor.data)
 
 
+_EMPTY_POINTS = wire.encode(np.zeros((0, 3), np.float32))  # copied from (CopyFrom), never changed
+
+
 def _empty_points() -> Any:
-    return wire.encode(np.zeros((0, 3), np.float32))
+    return _EMPTY_POINTS
 
 
 class _StopAtFirst:
