@@ -3,12 +3,18 @@
 
     python scripts/bench_scenes.py [--calls 300] [--rounds 5] [--json out.json]
 
-Starts ``rndf-server`` (the bundled models, ``--torch-threads``) and a bare grpc server
+Starts ``rndf-server`` (the bundled models, ``--torch-threads``, ``--model-poll-s 0`` so that
+a checkpoint rewritten during the run does not reload models mid-measurement, and
+``--server-args``) and a bare grpc server
 whose CheckCollision handler only returns a prepared response of the same size as the real
 one (a subprocess each, as in scripts/grpc_floor.py), and times blocking calls from this
 process, the modes interleaved round by round so that the machine's load falls on all alike:
 
-- floor: 1 configuration, the request and response sizes of a scene call;
+- floor: 1 configuration, the request and response sizes of a scene call, a prepared
+  request sent by the bare generated stub (transport alone);
+- floor (client): the same server called as the scene modes are, through
+  ``rndf_client.scenes.Scene.check_collision`` (building the request, decoding the
+  answer), so that the ratio to it leaves the client's own work out of the server's cost;
 - scene 1k: 1 configuration against a ~1,000-point planning scene (plan_ompl.py's seeded
   obstacles as surface points) registered once, culled;
 - scene 10k: the same scene plus 9,000 points 1.5 m and more from the robot's base;
@@ -41,7 +47,7 @@ from plan_ompl import _wait_serving, make_obstacles, obstacle_points
 from rndf.bundled import bundled_model_dir
 from rndf.ports import free_port
 from rndf_client import DistanceClient
-from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc
+from rndf_client._gen.rndf.v1 import rndf_service_pb2, rndf_service_pb2_grpc, scene_pb2
 from rndf_client.scenes import Scene
 from rndf_client.wire import encode
 
@@ -67,6 +73,10 @@ def serve_floor(port: int) -> None:
         def CheckCollision(self, request, context):
             return response
 
+        def RegisterScene(self, request, context):  # for the client's Scene object; nothing stored
+            return scene_pb2.RegisterSceneResponse(scene=scene_pb2.SceneInfo(
+                scene_id="floor", model_id="iiwa-rndf-k64", num_points=request.points.shape[0]))
+
     server = grpc.server(ThreadPoolExecutor(max_workers=8))
     rndf_service_pb2_grpc.add_RndfServiceServicer_to_server(Floor(), server)
     server.add_insecure_port(f"127.0.0.1:{port}")
@@ -91,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scene-seed", type=int, default=3)
     parser.add_argument("--torch-threads", type=int, default=1)
     parser.add_argument("--model", default="iiwa-rndf-k64")
+    parser.add_argument("--server-args", default="", help="extra rndf-server flags (one string)")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
 
@@ -100,17 +111,20 @@ def main(argv: list[str] | None = None) -> int:
     far = far_points(10_000 - len(near), rng)
     address, floor_address = f"127.0.0.1:{free_port()}", f"127.0.0.1:{free_port()}"
     server = subprocess.Popen([str(BIN / "rndf-server"), "--address", address, "--model-dir",
-                               str(bundled_model_dir()), "--torch-threads", str(args.torch_threads)],
+                               str(bundled_model_dir()), "--torch-threads", str(args.torch_threads),
+                               "--model-poll-s", "0", *args.server_args.split()],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     floor = subprocess.Popen([sys.executable, __file__, "--serve-floor", floor_address.split(":")[1]])
     times: dict[str, list[float]] = {}
     try:
         _wait_serving(address)
         with DistanceClient(address, model_id=args.model, timeout=30) as client, \
+                DistanceClient(floor_address, model_id=args.model, timeout=30) as floor_client, \
                 grpc.insecure_channel(floor_address) as channel:
             grpc.channel_ready_future(channel).result(timeout=30)
             floor_stub = rndf_service_pb2_grpc.RndfServiceStub(channel)
             scene_1k = Scene.register(client, near)
+            floor_scene = Scene.register(floor_client, near)
             scene_10k = Scene.register(client, np.concatenate([near, far]))
             model = client.get_model()
             lower = np.array([j.lower for j in model.joints])
@@ -121,6 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             floor_request.CopyFrom(one)
             modes = {
                 "floor": lambda i: floor_stub.CheckCollision(floor_request),
+                "floor (client)": lambda i: floor_scene.check_collision(q[i], safety_margin=MARGIN),
                 "scene 1k": lambda i: scene_1k.check_collision(q[i], safety_margin=MARGIN),
                 "scene 10k": lambda i: scene_10k.check_collision(q[i], safety_margin=MARGIN),
                 "points 1k": lambda i: client.check_collision(q[i], near, safety_margin=MARGIN),
@@ -148,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     per_config = {name: p50[name] / (EDGE if name.startswith("edge") else 1) for name in p50}
     ratios = {
         "scene 1k / floor (target <= 1.5)": p50["scene 1k"] / p50["floor"],
+        "scene 1k / floor through the client (target <= 1.5)": p50["scene 1k"] / p50["floor (client)"],
         "scene 10k / scene 1k, 1 configuration (target <= 2)": p50["scene 10k"] / p50["scene 1k"],
         "edge 10k / edge 1k, per configuration (target <= 2)": p50["edge 10k"] / p50["edge 1k"],
         "points 1k / scene 1k": p50["points 1k"] / p50["scene 1k"],

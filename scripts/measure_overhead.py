@@ -26,10 +26,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import os
 import subprocess
 import sys
+import threading
 import time
 import urllib.request
 from collections.abc import Callable
@@ -103,23 +105,60 @@ def histogram_delta(before: dict[str, float], after: dict[str, float]) -> dict[s
     return out
 
 
-def wait_ready(address: str, timeout_s: float = 120.0) -> None:
+def wait_ready(address: str, timeout_s: float = 120.0, connections: int = 1) -> None:
+    """Until ``connections`` fresh connections each find the model (every worker of
+    ``--processes N`` has loaded it, given enough connections)."""
     deadline = time.monotonic() + timeout_s
-    while True:
+    ready = 0
+    while ready < connections:
         try:
-            with DistanceClient(address, timeout=5) as client:
-                client.get_model()
-                return
+            own_connection = [("grpc.use_local_subchannel_pool", 1)]
+            with DistanceClient(address, timeout=5, channel_options=own_connection) as client:
+                client.get_model(MODEL_ID)
+                ready += 1
         except Exception:
             if time.monotonic() > deadline:
                 raise
+            ready = 0
             time.sleep(0.5)
+    time.sleep(0.5)  # the model loaded, the server marks itself ready just after
 
 
-def load(address: str, scenario: str, duration_s: float, warmup_s: float, limits: np.ndarray) -> dict:
+class ClientsOverConnections:
+    """``connections`` DistanceClients, each on a TCP connection of its own (a channel with
+    its own subchannel pool), the load generator's threads spread over them round-robin (a
+    thread keeps its client): the calls reach every process of ``rndf-server --processes
+    N``, which the kernel shares out by connection."""
+
+    def __init__(self, address: str, connections: int) -> None:
+        self._clients = [DistanceClient(address, timeout=10.0, model_id=MODEL_ID,
+                                        channel_options=[("grpc.use_local_subchannel_pool", 1)])
+                         for _ in range(connections)]
+        self._mine = threading.local()
+        self._next = itertools.count()
+
+    def distance(self, *args: Any, **kwargs: Any) -> Any:
+        client = getattr(self._mine, "client", None)
+        if client is None:
+            client = self._mine.client = self._clients[next(self._next) % len(self._clients)]
+        return client.distance(*args, **kwargs)
+
+    def __enter__(self) -> ClientsOverConnections:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for client in self._clients:
+            client.close()
+
+
+def load(address: str, scenario: str, duration_s: float, warmup_s: float, limits: np.ndarray,
+         connections: int = 1) -> dict:
     clients, mode, configs, points = SCENARIOS[scenario]
     spec = LoadSpec(concurrency=clients, duration_s=duration_s, requests=None, rate=None, warmup_s=warmup_s,
                     configs=configs, points=points, mode=mode, jacobian=False, timeout_s=10.0)
+    if connections > 1:
+        with ClientsOverConnections(address, min(connections, clients)) as spread:
+            return run_load(spread, spec, make_pool(limits, spec, seed=0))  # type: ignore[arg-type]
     with DistanceClient(address, timeout=10.0, model_id=MODEL_ID) as client:
         return run_load(client, spec, make_pool(limits, spec, seed=0))
 
@@ -167,7 +206,13 @@ def main() -> None:
     parser.add_argument("--duration", type=float, default=8.0, help="seconds measured per run")
     parser.add_argument("--warmup", type=float, default=1.0, help="unmeasured seconds before each")
     parser.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
-    parser.add_argument("--server-args", default="", help="extra rndf-server flags (one string)")
+    parser.add_argument("--server-args", default="", help="extra rndf-server flags (one string), "
+                        "e.g. '--processes 2'")
+    parser.add_argument("--connections", type=int, default=1,
+                        help="TCP connections the load's threads are spread over (at most one per "
+                        "thread), to both servers alike; 1: one shared client, as rndf-loadtest")
+    parser.add_argument("--model-poll-s", default="0", help="rndf-server's --model-poll-s; 0 here, so "
+                        "that a checkpoint rewritten during the run does not reload models mid-scenario")
     parser.add_argument("--json", help="also write the figures as JSON")
     args = parser.parse_args()
 
@@ -176,12 +221,13 @@ def main() -> None:
     server = subprocess.Popen(
         [sys.executable, "-m", "rndf_server.main", "--address", f"127.0.0.1:{rndf_port}",
          "--metrics-port", str(metrics_port), "--metrics-host", "127.0.0.1", "--log-level", "WARNING",
-         *args.server_args.split()])
-    results: dict = {"load_average_start": os.getloadavg(), "scenarios": {}}
+         "--model-poll-s", args.model_poll_s, *args.server_args.split()])
+    results: dict = {"load_average_start": os.getloadavg(), "scenarios": {}, "server_args": args.server_args,
+                     "connections": args.connections}
     stack = contextlib.ExitStack()
     try:
         evaluate = in_process_evaluator(stack)
-        wait_ready(f"127.0.0.1:{rndf_port}")
+        wait_ready(f"127.0.0.1:{rndf_port}", connections=max(args.connections, 1) * 2)
         with DistanceClient(f"127.0.0.1:{rndf_port}", timeout=10) as client:
             model = client.get_model(MODEL_ID)
         limits, n_links = model.joint_limits, len(model.link_names)
@@ -195,7 +241,7 @@ def main() -> None:
         in_process = [in_process_samples_per_s(evaluate, limits, repeats=20)]
         print("| scenario | server | req/s | samples/s | p50 ms | p99 ms |\n|" + "---|" * 6, flush=True)
         for scenario in args.scenarios:
-            timing = (scenario, args.duration, args.warmup, limits)
+            timing = (scenario, args.duration, args.warmup, limits, args.connections)
             floor_report = summary(load(f"127.0.0.1:{floor_port}", *timing))
             before = batch_histogram(metrics_port)
             rndf_report = summary(load(f"127.0.0.1:{rndf_port}", *timing))
