@@ -67,7 +67,9 @@ from torch import Tensor
 
 from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
 from rndf.domain import Domain
+from rndf.far_field import BAND_M, SphereFarField, blend_weight
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
+from rndf.kinematics import KinematicTree
 from rndf.meshes import origin_matrix
 from rndf.networks import DistanceJacobian, MinDistanceGradient, check_inputs, check_links
 
@@ -266,8 +268,9 @@ class CompositeDescription:
 # ------------------------------------------------------------------------------ evaluation
 @dataclass(eq=False)
 class _Part:
-    """One network of a composite: its evaluator, its trained box (in its own frame), and
-    where its joints and links go in the composite's."""
+    """One network of a composite: its evaluator, its trained box (in its own frame), its links'
+    bounding spheres for the answer beyond the box (None: the box bound alone), and where its
+    joints and links go in the composite's."""
 
     name: str
     checkpoint: Checkpoint
@@ -276,6 +279,7 @@ class _Part:
     joint_index: slice  # the composite's q columns of this part's joints
     link_slice: slice  # the composite's links of this part
     mount: Tensor | None  # (4, 4) base frame in the hand frame; None: the arm (base frame)
+    far_field: SphereFarField | None = None
 
     @property
     def n_links(self) -> int:
@@ -285,13 +289,65 @@ class _Part:
         """q (K, m_c), p (K, 3) in the part's frame -> d (K, L_c), beyond the box bounded."""
         return self.outputs(q, p, wrt_q=False, wrt_p=False).d
 
-    def outputs(self, q: Tensor, p: Tensor, *, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
-        if self.domain is None:
-            return self._network(q, p, wrt_q, wrt_p)
+    def _regions(self, p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+        """Where each row is against the box: (c (K, 3) p projected on it, outside (K,) bool,
+        a (K,) the distance to it, network (K,) bool: rows that need the network, those
+        inside the box or within the far field's band beyond it); None: every row is inside."""
+        assert self.domain is not None
         c, outside = self.domain.project(p)
         if not bool(outside.any()):
+            return None
+        a = torch.linalg.vector_norm(p - c, dim=1)  # 0 inside
+        network = torch.ones_like(outside) if self.far_field is None else a < BAND_M
+        return c, outside, a, network
+
+    def outputs(self, q: Tensor, p: Tensor, *, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
+        """q (K, m_c), p (K, 3) -> d (K, L_c), dd_dq (K, L_c, m_c) | None, dd_dp (K, L_c, 3) |
+        None: the network inside the box; beyond it the box bound, going over to the
+        spheres' bound through the band (``rndf.far_field``)."""
+        if self.domain is None:
             return self._network(q, p, wrt_q, wrt_p)
-        return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
+        regions = self._regions(p)
+        if regions is None:
+            return self._network(q, p, wrt_q, wrt_p)
+        c, outside, a, network = regions
+        if self.far_field is None:
+            return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
+        n, links, m = p.shape[0], self.n_links, q.shape[1]
+        d = p.new_empty((n, links))
+        dd_dq = p.new_empty((n, links, m)) if wrt_q else None
+        dd_dp = p.new_empty((n, links, 3)) if wrt_p else None
+        near = network.nonzero().squeeze(1)
+        if near.numel():  # inside the box, or in the band: the network at c, the box bound beyond
+            near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
+                                                          *self._network(q[near], c[near], wrt_q, wrt_p))
+            d[near] = near_d
+            if dd_dq is not None:
+                assert near_dq is not None
+                dd_dq[near] = near_dq
+            if dd_dp is not None:
+                assert near_dp is not None
+                dd_dp[near] = near_dp
+        beyond = outside.nonzero().squeeze(1)  # the spheres' bound on every row beyond the box
+        spheres = self.far_field.distance_and_derivatives(q[beyond], p[beyond], wrt_q=wrt_q)
+        w, dw_da = blend_weight(a[beyond], BAND_M)  # (R,); 1 beyond the band
+        bound = d[beyond]  # the box bound where in the band (garbage beyond it: weight 0)
+        band = network[beyond][:, None]  # (R, 1)
+        keep = torch.where(band, 1 - w[:, None], 0.0)  # (R, 1): the box bound's weight
+        take = 1 - keep
+        d[beyond] = keep * torch.where(band, bound, 0.0) + take * spheres.d
+        if dd_dq is not None:
+            assert spheres.dd_dq is not None
+            dd_dq[beyond] = (keep[:, :, None] * torch.where(band[:, :, None], dd_dq[beyond], 0.0)
+                             + take[:, :, None] * spheres.dd_dq)
+        if dd_dp is not None:
+            assert spheres.dd_dx is not None
+            delta = (p[beyond] - c[beyond]) / a[beyond, None]  # (R, 3): d a / d p
+            # (s - e) w'(a) da/dp, only in the band
+            slope = torch.where(band, (spheres.d - bound) * dw_da[:, None], 0.0)  # (R, L)
+            dd_dp[beyond] = (keep[:, :, None] * torch.where(band[:, :, None], dd_dp[beyond], 0.0)
+                             + take[:, :, None] * spheres.dd_dx + slope[:, :, None] * delta[:, None, :])
+        return DistanceJacobian(d, dd_dq, dd_dp)
 
     def _network(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
         if not (wrt_q or wrt_p):
@@ -300,149 +356,52 @@ class _Part:
 
     def link_gradient(self, q: Tensor, p: Tensor, link: Tensor, *, wrt_q: bool,
                       wrt_p: bool) -> tuple[Tensor | None, Tensor | None]:
-        """The derivatives of one link per sample (link (K,) local indices), bounded beyond the
-        box: (dd_dq (K, m_c) | None, dd_dp (K, 3) | None)."""
+        """The derivatives of one link per sample (link (K,) local indices), as ``outputs``
+        gives them: (dd_dq (K, m_c) | None, dd_dp (K, 3) | None)."""
         if self.domain is None:
             out = self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
             return out.dd_dq, out.dd_dp
-        c, outside = self.domain.project(p)
-        at_c = self.impl.min_distance_and_gradient(q, c, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
-        if not bool(outside.any()):
-            return at_c.dd_dq, at_c.dd_dp
-        # the bound on the chosen link's column: (K, 1), (K, 1, m_c), (K, 1, 3)
-        _, dd_dq, dd_dp = self.domain.extend(
-            p, c, outside, at_c.d.gather(1, link[:, None]),
-            None if at_c.dd_dq is None else at_c.dd_dq[:, None],
-            None if at_c.dd_dp is None else at_c.dd_dp[:, None])
-        return (None if dd_dq is None else dd_dq[:, 0]), (None if dd_dp is None else dd_dp[:, 0])
-
-
-class SerialChainFK:
-    """Forward kinematics and the geometric Jacobian of the serial chain from a URDF's root to
-    one link, in batched torch: the mount link's pose for every sample of a pass (a dozen
-    small matrix products, where pytorch-kinematics' general tree walk costs tens of
-    milliseconds per thousand rows).
-
-    Each step is a joint: its origin (4, 4), then for a revolute joint a rotation about its
-    axis (in the joint's frame) by q_j; fixed joints have no axis."""
-
-    def __init__(self, steps: list[tuple[Tensor, Tensor | None]], joint_names: tuple[str, ...]) -> None:
-        self.steps = steps  # [(origin (4, 4), axis (3,) unit | None)] from the root to the link
-        self.joint_names = joint_names
-
-    @classmethod
-    def from_urdf(cls, urdf_text: str, link: str) -> SerialChainFK:
-        import xml.etree.ElementTree as ET
-
-        root = ET.fromstring(urdf_text)
-        by_child = {j.find("child").attrib["link"]: j for j in root.findall("joint")  # type: ignore[union-attr]
-                    if j.find("child") is not None}
-        if root.find(f"link[@name='{link}']") is None:
-            raise ValueError(f"mount link {link!r} is not a link of the arm's URDF")
-        joints, current = [], link
-        while current in by_child:
-            joints.append(by_child[current])
-            current = by_child[current].find("parent").attrib["link"]  # type: ignore[union-attr]
-        steps, names = [], []
-        for joint in reversed(joints):
-            origin = joint.find("origin")
-            attributes = origin.attrib if origin is not None else {}
-            xyz = [float(v) for v in attributes.get("xyz", "0 0 0").split()]
-            rpy = [float(v) for v in attributes.get("rpy", "0 0 0").split()]
-            kind = joint.attrib.get("type", "")
-            axis = None
-            if kind in ("revolute", "continuous"):
-                element = joint.find("axis")
-                values = [float(v) for v in (element.attrib.get("xyz", "1 0 0") if element is not None
-                                             else "1 0 0").split()]
-                axis = torch.tensor(values, dtype=torch.float64)
-                axis = axis / axis.norm()
-                names.append(joint.attrib["name"])
-            elif kind != "fixed":
-                raise ValueError(f"joint {joint.attrib['name']!r} is {kind!r}: the mount chain takes "
-                                 "revolute, continuous and fixed joints")
-            steps.append((torch.as_tensor(origin_matrix(xyz, rpy)), axis))
-        return cls(steps, tuple(names))
-
-    def to(self, *, dtype: torch.dtype, device: torch.device | str) -> SerialChainFK:
-        steps = [(o.to(dtype=dtype, device=device), None if a is None else a.to(dtype=dtype, device=device))
-                 for o, a in self.steps]
-        return SerialChainFK(steps, self.joint_names)
-
-    def _z_steps(self) -> tuple[list[Tensor], Tensor]:
-        """The chain with every joint turned about z: a rotation about the unit axis a is
-        A Rz(q) A^T with A a fixed rotation taking z to a, so pose @ origin @ R(a, q) =
-        (pose @ origin @ A) @ Rz(q) @ A^T; the A^T joins the next step's constant. Returns
-        ([C_j (4, 4)] one constant before each moving joint, the constant after the last)."""
-        cached: tuple[list[Tensor], Tensor] | None = self.__dict__.get("_z")
-        if cached is not None:
-            return cached
-        constants, pending = [], torch.eye(4, dtype=self.steps[0][0].dtype, device=self.steps[0][0].device)
-        for origin, axis in self.steps:
-            pending = pending @ origin
-            if axis is None:
-                continue
-            align = torch.eye(4, dtype=origin.dtype, device=origin.device)
-            align[:3, :3] = _z_to(axis)
-            constants.append(pending @ align)
-            pending = align.transpose(0, 1).clone()
-        self.__dict__["_z"] = (constants, pending)
-        return constants, pending
-
-    def forward(self, q: Tensor) -> tuple[Tensor, list[Tensor]]:
-        """q (k, m) -> (the link's pose (k, 4, 4), and per moving joint its frame (k, 4, 4)
-        turned so that its axis is z, before its rotation).
-
-        Each joint is one constant product (a (k x 4, 4) x (4, 4) GEMM) and a rotation of two
-        columns by q_j (elementwise): no batched 4 x 4 products."""
-        constants, last = self._z_steps()
-        pose = q.new_zeros((q.shape[0], 4, 4))
-        pose[:, range(4), range(4)] = 1.0
-        frames = []
-        for j, constant in enumerate(constants):
-            pose = pose @ constant
-            frames.append(pose)
-            c, s = torch.cos(q[:, j])[:, None], torch.sin(q[:, j])[:, None]
-            x, y = pose[:, :, 0], pose[:, :, 1]  # (k, 4) columns
-            pose = torch.stack([c * x + s * y, c * y - s * x, pose[:, :, 2], pose[:, :, 3]], dim=2)
-        return pose @ last, frames
-
-    def jacobian(self, joint_frames: list[Tensor], point: Tensor) -> Tensor:
-        """The geometric Jacobian (k, 6, m) of a frame rigidly attached to the link, with v the
-        velocity of ``point`` (k, 3): per joint w_j its frame's z axis, v_j = w_j x (point - o_j)."""
-        w = torch.stack([frame[:, :3, 2] for frame in joint_frames], dim=2)  # (k, 3, m)
-        origins = torch.stack([frame[:, :3, 3] for frame in joint_frames], dim=2)  # (k, 3, m)
-        v = torch.cross(w, point[:, :, None] - origins, dim=1)
-        return torch.cat([v, w], dim=1)
-
-
-def _z_to(axis: Tensor) -> Tensor:
-    """(3, 3) a rotation taking the z axis to the unit ``axis`` (3,)."""
-    z = torch.zeros_like(axis)
-    z[2] = 1.0
-    cos = float(axis @ z)
-    if cos > 1 - 1e-12:
-        return torch.eye(3, dtype=axis.dtype, device=axis.device)
-    if cos < -1 + 1e-12:  # a half turn about x
-        return torch.diag(torch.tensor([1.0, -1.0, -1.0], dtype=axis.dtype, device=axis.device))
-    turn = torch.linalg.cross(z, axis)
-    turn = turn / turn.norm()
-    angle = torch.tensor([float(np.arccos(cos))], dtype=axis.dtype, device=axis.device)
-    return _rotation(turn, angle)[0, :3, :3]
-
-
-def _rotation(axis: Tensor, angle: Tensor) -> Tensor:
-    """(k, 4, 4) rotations by ``angle`` (k,) about the unit ``axis`` (3,):
-    R = cos I + sin [axis]x + (1 - cos) axis axis^T (Rodrigues)."""
-    x, y, z = axis
-    cross = torch.stack([torch.stack([0 * x, -z, y]), torch.stack([z, 0 * x, -x]),
-                         torch.stack([-y, x, 0 * x])])  # (3, 3) [axis]x
-    outer = axis[:, None] * axis[None, :]
-    c, s = torch.cos(angle)[:, None, None], torch.sin(angle)[:, None, None]
-    out = angle.new_zeros((angle.shape[0], 4, 4))
-    out[:, :3, :3] = c * torch.eye(3, dtype=angle.dtype, device=angle.device) + s * cross + (1 - c) * outer
-    out[:, 3, 3] = 1.0
-    return out
+        regions = self._regions(p)
+        if regions is None:
+            out = self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+            return out.dd_dq, out.dd_dp
+        c, outside, a, network = regions
+        n, m = p.shape[0], q.shape[1]
+        d = p.new_empty(n)
+        dd_dq = p.new_empty((n, m)) if wrt_q else None
+        dd_dp = p.new_empty((n, 3)) if wrt_p else None
+        near = network.nonzero().squeeze(1)
+        if near.numel():
+            at_c = self.impl.min_distance_and_gradient(q[near], c[near], wrt_q=wrt_q, wrt_p=wrt_p,
+                                                       link=link[near])
+            # the box bound on the chosen link's column: (k, 1), (k, 1, m_c), (k, 1, 3)
+            bound, bound_dq, bound_dp = self.domain.extend(
+                p[near], c[near], outside[near], at_c.d.gather(1, link[near, None]),
+                None if at_c.dd_dq is None else at_c.dd_dq[:, None],
+                None if at_c.dd_dp is None else at_c.dd_dp[:, None])
+            d[near] = bound[:, 0]
+            if dd_dq is not None and bound_dq is not None:
+                dd_dq[near] = bound_dq[:, 0]
+            if dd_dp is not None and bound_dp is not None:
+                dd_dp[near] = bound_dp[:, 0]
+        if self.far_field is None:
+            return dd_dq, dd_dp
+        beyond = outside.nonzero().squeeze(1)
+        s, s_dq, s_dx = self.far_field.link_derivatives(q[beyond], p[beyond], link[beyond], wrt_q=wrt_q)
+        w, dw_da = blend_weight(a[beyond], BAND_M)
+        band = network[beyond]
+        keep = torch.where(band, 1 - w, 0.0)  # (R,)
+        take = 1 - keep
+        if dd_dq is not None:
+            assert s_dq is not None
+            dd_dq[beyond] = (keep[:, None] * torch.where(band[:, None], dd_dq[beyond], 0.0)
+                             + take[:, None] * s_dq)
+        if dd_dp is not None:
+            delta = (p[beyond] - c[beyond]) / a[beyond, None]
+            slope = torch.where(band, (s - d[beyond]) * dw_da, 0.0)
+            dd_dp[beyond] = (keep[:, None] * torch.where(band[:, None], dd_dp[beyond], 0.0)
+                             + take[:, None] * s_dx + slope[:, None] * delta)
+        return dd_dq, dd_dp
 
 
 class CompositeModel:
@@ -451,8 +410,8 @@ class CompositeModel:
     poses (``link_poses``). Build it with :func:`load_composite`."""
 
     def __init__(self, description: CompositeDescription, arm: _Part, chains: list[_Part],
-                 robot: RobotInfo, joint_types: tuple[str, ...], mount_chain: SerialChainFK,
-                 system_chain: Any,
+                 robot: RobotInfo, joint_types: tuple[str, ...], mount_chain: KinematicTree,
+                 system_chain: KinematicTree,
                  device: torch.device, dtype: torch.dtype) -> None:
         self.description = description
         self.model_id = description.model_id
@@ -499,10 +458,10 @@ class CompositeModel:
         n = q_arm.shape[0]
         shared = n > 1 and q_arm.stride(0) == 0
         rows = q_arm[:1] if shared else q_arm
-        link, joint_frames = self._mount_chain.forward(rows)  # (k, 4, 4) the mount link
-        hand = link @ self._hand_mount
+        fk = self._mount_chain.forward(rows)
+        hand = fk.poses[:, 0] @ self._hand_mount  # (k, 4, 4): the mount link's pose times the mount
         frames = [hand @ c.mount for c in self.chains if c.mount is not None]
-        jacobian = self._mount_chain.jacobian(joint_frames, hand[:, :3, 3]) if with_jacobian else None
+        jacobian = self._mount_chain.geometric_jacobian(fk, hand[:, :3, 3], 0) if with_jacobian else None
         if shared:
             hand = hand.expand(n, 4, 4)
             frames = [f.expand(n, 4, 4) for f in frames]
@@ -518,9 +477,7 @@ class CompositeModel:
         """q (B, m) -> every link's pose (B, L, 4, 4) in the base frame, from the system's URDF
         (``robot.urdf_text``: the arm's and every chain's, joined at their mounts)."""
         self._check(q, torch.zeros(q.shape[0], 3, dtype=q.dtype, device=q.device))
-        frames = self._system_chain.forward_kinematics(q)
-        return torch.stack([frames[name].get_matrix().expand(q.shape[0], 4, 4)
-                            for name in self.robot.link_names], dim=1)
+        return self._system_chain.forward(q).poses
 
     # ---------------------------------------------------------------- evaluation
     def _check(self, q: Tensor, p: Tensor) -> None:
@@ -664,8 +621,6 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
     """Read a composite description, load and check every checkpoint it names, and build the
     model; CheckpointError names the chain and what is wrong. ``compute_path`` "fast"
     (``rndf.fast.fast_evaluator``) or "eager" (``EagerEvaluator``), chunks and workers as there."""
-    from rndf.robot import _build_chain
-
     path = Path(path)
     description = CompositeDescription.read(path)
     device = torch.device(device)
@@ -700,16 +655,15 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
                                     description.arm_urdf_sha256)
     arm_robot = arm_checkpoint.robot
     try:
-        mount_chain = SerialChainFK.from_urdf(arm_robot.urdf_text, description.mount_link)
+        mount_chain = KinematicTree.from_urdf(arm_robot.urdf_text, arm_robot.joint_names,
+                                              [description.mount_link])
     except ValueError as exc:
-        raise _fail(path, f"arm: {exc}") from exc
-    if mount_chain.joint_names != tuple(arm_robot.joint_names):
-        raise _fail(path, f"arm: the chain to {description.mount_link!r} has joints "
-                          f"{list(mount_chain.joint_names)}, the arm model {list(arm_robot.joint_names)}")
+        raise _fail(path, f"arm: mount link {description.mount_link!r}: {exc}") from exc
     mount_chain = mount_chain.to(dtype=dtype, device=device)
     m_arm, n_arm_links = len(arm_robot.joint_names), len(arm_robot.link_names)
     arm = _Part("arm", arm_checkpoint, arm_impl, arm_checkpoint.domain,
-                slice(0, m_arm), slice(0, n_arm_links), None)
+                slice(0, m_arm), slice(0, n_arm_links), None,
+                _far_field("arm", arm_checkpoint, path, dtype, device))
 
     joint_names, link_names = list(arm_robot.joint_names), list(arm_robot.link_names)
     limits = [tuple(pair) for pair in arm_robot.joint_limits]
@@ -737,15 +691,13 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
             spec.name, checkpoint, impl, checkpoint.domain,
             slice(first_joint, first_joint + len(spec.joints)),
             slice(first_link, first_link + len(spec.links)),
-            torch.as_tensor(spec.mount, dtype=dtype, device=device)))
+            torch.as_tensor(spec.mount, dtype=dtype, device=device),
+            _far_field(what, checkpoint, path, dtype, device)))
     urdf_text = _system_urdf(description, arm_robot.urdf_text, [c.checkpoint.robot.urdf_text for c in chains])
     try:
-        system_chain = _build_chain(urdf_text)
-    except Exception as exc:
+        system_chain = KinematicTree.from_urdf(urdf_text, joint_names, link_names)
+    except ValueError as exc:
         raise _fail(path, f"the joined URDF does not build a kinematic tree: {exc}") from exc
-    if list(system_chain.get_joint_parameter_names()) != joint_names:
-        raise _fail(path, "the joined URDF orders its joints "
-                          f"{system_chain.get_joint_parameter_names()}, the composite {joint_names}")
     robot_info = RobotInfo(
         name=description.model_id,
         joint_names=tuple(joint_names),
@@ -757,6 +709,20 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
     )
     return CompositeModel(description, arm, chains, robot_info, tuple(joint_types), mount_chain,
                           system_chain.to(dtype=dtype, device=device), device, dtype)
+
+
+def _far_field(what: str, checkpoint: Checkpoint, path: Path, dtype: torch.dtype,
+               device: torch.device) -> SphereFarField | None:
+    """The part's far field from its checkpoint's link_bounds (None where none are recorded,
+    or where the part has no trained box: then it answers beyond the box by the box bound)."""
+    if checkpoint.link_bounds is None or checkpoint.domain is None:
+        return None
+    robot = checkpoint.robot
+    try:
+        tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names)
+        return SphereFarField(tree, checkpoint.link_bounds, dtype=dtype, device=device)
+    except ValueError as exc:
+        raise _fail(path, f"{what}: the far field of its link_bounds: {exc}") from exc
 
 
 def _system_urdf(description: CompositeDescription, arm_urdf: str, chain_urdfs: Sequence[str]) -> str:

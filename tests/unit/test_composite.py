@@ -57,7 +57,7 @@ def test_jacobians_match_finite_differences_of_the_forward(composite64):
     q = configurations(composite64, 8)
     p = points_near_links(composite64, q)
     d, dd_dq, dd_dp = composite64.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
-    assert torch.equal(d, composite64.distance(q, p))
+    assert torch.allclose(d, composite64.distance(q, p), rtol=0, atol=1e-12)
     eps = 1e-6
     distance = composite64.distance
     fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
@@ -95,28 +95,97 @@ def test_a_configuration_shared_by_every_point_is_computed_once_with_the_same_an
     a = composite64.distance_and_jacobian(shared, p, wrt_q=True, wrt_p=True)
     b = composite64.distance_and_jacobian(shared.contiguous(), p, wrt_q=True, wrt_p=True)
     for x, y in zip(a, b, strict=True):
-        assert torch.equal(x, y)
+        assert torch.allclose(x, y, rtol=0, atol=1e-12)
 
 
-def test_points_far_from_the_hand_get_the_chains_bound_not_their_extrapolation(composite64):
-    """A point 1 m from the hand is far outside every chain's box: each hand link's answer is
-    rndf.domain's bound in the chain's frame, sqrt(a^2 + b^2) with a the distance to the box and
-    b the network at the point's projection on it (a + b where b < 0, as random weights give)."""
+def _spheres_distance(composite, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """(B, L): the distance from p (B, 3) to every link's sphere union, from the system's link
+    poses and the checkpoints' link_bounds (the far field's answer, computed independently)."""
+    poses = composite.link_poses(q)  # (B, L, 4, 4)
+    out = []
+    for part in composite.parts:
+        names = part.checkpoint.robot.link_names
+        for index, name in enumerate(names):
+            spheres = part.checkpoint.link_bounds.links[name]
+            pose = poses[:, part.link_slice.start + index]
+            rotated = torch.as_tensor(spheres.centers) @ pose[:, :3, :3].transpose(1, 2)  # (B, S, 3)
+            centers = rotated + pose[:, None, :3, 3]
+            gaps = (p[:, None, :] - centers).norm(dim=2) - torch.as_tensor(spheres.radii)
+            out.append(gaps.min(dim=1).values)
+    return torch.stack(out, dim=1)
+
+
+def _to_box(part, p_part: torch.Tensor) -> torch.Tensor:
+    lower, upper = (torch.tensor(x, dtype=p_part.dtype) for x in (part.domain.lower, part.domain.upper))
+    return (p_part - torch.maximum(torch.minimum(p_part, upper), lower)).norm(dim=1)
+
+
+def test_points_far_beyond_a_parts_box_get_the_spheres_bound(composite64):
+    """A point 1 m above the hand is beyond every chain's box and its band: each hand link's
+    answer is the distance to the link's bounding spheres (rndf.far_field), not the network."""
     q = configurations(composite64, 4, seed=6)
     hand = composite64.link_poses(q)[:, 8, :3, 3]
     p = hand + torch.tensor([0.0, 0.0, 1.0], dtype=q.dtype)
     d = composite64.distance(q, p)
+    want = _spheres_distance(composite64, q, p)
     _, frames, _ = composite64._chain_frames(q, False)
     for chain, frame in zip(composite64.chains, frames, strict=True):
-        p_chain = composite64._into(frame, p)  # (B, 3)
+        assert bool((_to_box(chain, composite64._into(frame, p)) > 0.3).all())
+        assert torch.allclose(d[:, chain.link_slice], want[:, chain.link_slice], rtol=0, atol=1e-9)
+    assert bool((d[:, 8:] > 0.5).all())
+
+
+def test_without_link_bounds_a_far_point_gets_the_box_bound(tmp_path):
+    """Checkpoints that record no spheres: sqrt(a^2 + b^2) in the chain's frame, a the distance
+    to the box and b the network at the point's projection on it (a + b where b < 0)."""
+    composite = load_composite(write_composite(tmp_path, with_link_bounds=False), dtype=torch.float64)
+    q = configurations(composite, 4, seed=6)
+    hand = composite.link_poses(q)[:, 8, :3, 3]
+    p = hand + torch.tensor([0.0, 0.0, 1.0], dtype=q.dtype)
+    d = composite.distance(q, p)
+    _, frames, _ = composite._chain_frames(q, False)
+    for chain, frame in zip(composite.chains, frames, strict=True):
+        assert chain.far_field is None
+        p_chain = composite._into(frame, p)
         lower, upper = (torch.tensor(x, dtype=q.dtype) for x in (chain.domain.lower, chain.domain.upper))
-        to_box = (p_chain - torch.maximum(torch.minimum(p_chain, upper), lower)).norm(dim=1)  # (B,)
-        assert bool((to_box > 0.3).all())
         c = torch.maximum(torch.minimum(p_chain, upper), lower)
         b = chain.impl.distance(q[:, chain.joint_index], c)  # (B, L_c)
-        a = to_box[:, None]
+        a = _to_box(chain, p_chain)[:, None]
         expected = torch.where(b >= 0, torch.sqrt(a**2 + b**2), a + b)
         assert torch.allclose(d[:, chain.link_slice], expected, rtol=1e-12, atol=1e-12)
+
+
+def test_jacobians_match_finite_differences_inside_in_the_band_and_beyond(composite64):
+    """Points around the hand out to 0.3 m: for every chain some rows inside its box, some in
+    the band beyond it (the box bound blending into the spheres'), some beyond the band; the
+    same for the arm's box with points around the flange reaching beyond it."""
+    q = configurations(composite64, 48, seed=11)
+    rng = np.random.default_rng(12)
+    hand = composite64.link_poses(q)[:, 8, :3, 3]
+    p = hand + torch.as_tensor(rng.uniform(-0.3, 0.3, size=(48, 3)))
+    p[:8] = torch.as_tensor(rng.uniform(-1.3, 1.3, size=(8, 3))) + torch.tensor([0.0, 0.0, 0.5])
+    _, frames, _ = composite64._chain_frames(q, False)
+    regions = {"inside": 0, "band": 0, "beyond": 0}
+    for chain, frame in zip(composite64.chains, frames, strict=True):
+        a = _to_box(chain, composite64._into(frame, p))
+        regions["inside"] += int((a == 0).sum())
+        regions["band"] += int(((a > 0) & (a < 0.05)).sum())
+        regions["beyond"] += int((a >= 0.05).sum())
+    assert min(regions.values()) >= 5, regions
+    d, dd_dq, dd_dp = composite64.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    assert torch.allclose(d, composite64.distance(q, p), rtol=0, atol=1e-12)
+    eps = 1e-6
+    distance = composite64.distance
+    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
+                        for e in torch.eye(23, dtype=q.dtype)], dim=-1)  # (B, L, m)
+    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
+                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)  # (B, L, 3)
+    assert float((dd_dq - fd_q).norm() / fd_q.norm()) < 1e-4
+    assert float((dd_dp - fd_p).norm() / fd_p.norm()) < 1e-4
+    closest = composite64.min_distance_and_gradient(q, p, wrt_q=True, wrt_p=True)
+    rows = torch.arange(q.shape[0])
+    assert torch.allclose(closest.dd_dq, dd_dq[rows, closest.link], atol=1e-10)
+    assert torch.allclose(closest.dd_dp, dd_dp[rows, closest.link], atol=1e-10)
 
 
 def test_the_system_box_holds_every_link(composite64):
@@ -186,30 +255,3 @@ def test_a_chain_checkpoint_of_another_robot_version_is_refused(composite_path, 
     path = _edited(composite_path, tmp_path, edit)
     with pytest.raises(CheckpointError, match=r"chain 'index': .* is of robot 'allegro-finger' .* expects"):
         load_composite(path)
-
-
-@pytest.mark.parametrize(("preset", "link"), [("iiwa", "lbr_iiwa_link_7"), ("allegro-thumb", "link_15.0_tip"),
-                                              ("allegro-finger", "link_3.0_tip")])
-def test_the_serial_chain_kinematics_match_the_urdfs_and_finite_differences(preset, link):
-    """SerialChainFK (every joint turned about z, axes -x, y and z in the hand's chains) against
-    pytorch-kinematics, and its geometric Jacobian against finite differences of a point's motion."""
-    from rndf.composite import SerialChainFK
-
-    robot = RobotDescription.load(preset)
-    chain = SerialChainFK.from_urdf(robot.urdf_text, link).to(dtype=torch.float64, device="cpu")
-    assert chain.joint_names == robot.joint_names
-    rng = np.random.default_rng(0)
-    lower, upper = robot.joint_limits[:, 0], robot.joint_limits[:, 1]
-    q = torch.as_tensor(rng.uniform(lower, upper, size=(6, robot.n_joints)))
-    pose, frames = chain.forward(q)
-    want = robot.forward_kinematics(q)[:, robot.link_names.index(link)]
-    assert float((pose - want).abs().max()) < 1e-6
-    point = pose[:, :3, 3] + torch.tensor([0.01, -0.02, 0.03], dtype=q.dtype)
-    jacobian = chain.jacobian(frames, point)  # (B, 6, m)
-    local = torch.linalg.solve(pose, torch.cat([point, torch.ones(6, 1, dtype=q.dtype)], 1)[:, :, None])
-    eps = 1e-6
-    for j in range(robot.n_joints):
-        step = torch.zeros_like(q)
-        step[:, j] = eps
-        moved = [(chain.forward(q + sign * step)[0] @ local)[:, :3, 0] for sign in (1, -1)]
-        assert torch.allclose(jacobian[:, :3, j], (moved[0] - moved[1]) / (2 * eps), atol=1e-7)

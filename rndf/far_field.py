@@ -1,0 +1,179 @@
+"""The answer beyond a model's trained box from its links' bounding spheres.
+
+Beyond the box its network was trained in, a model's output is an extrapolation; the box bound
+of ``rndf.domain`` (sqrt(a^2 + b^2) with the network's value b at the projection onto the box,
+a the distance to it) keeps the answer safe but loose: at least 1 / sqrt(2) of the truth, so
+a point a metre from a finger may be answered 0.3 m too close, and it still costs a network
+pass. Where the checkpoint records its links' bounding spheres (``rndf.bounds``: spheres in
+each link's frame whose union holds the link's mesh), the distance to the union,
+
+    s_l(q, x) = min_i |x - C_i(q)| - r_i,   C_i(q) = T_l(q) c_i,
+
+is an exact lower bound of x's distance to link l (the link lies inside the union), tight to
+the spheres' overshoot of the mesh (millimetres for a finger, a few centimetres for the
+iiwa's base), and costs the links' forward kinematics and a few norms.
+
+``SphereFarField`` answers a row x beyond the box (a = |x - c| > 0, c its projection) with
+
+    d = (1 - w(a)) e + w(a) s,   w(a) = smoothstep(a / band),
+
+e the box bound (needs the network at c), so that the answer is the box bound at the box's
+faces, the spheres' bound from ``band`` metres beyond, continuous with continuous
+derivatives in between, and below the truth throughout (both terms are lower bounds where
+the network's value at c is). Rows beyond the band need no network pass at all. Its
+derivatives, for the nearest sphere's unit direction u = (x - C) / |x - C|:
+
+    ds/dx = u,   ds/dq_j = -u . dC/dq_j = -u . (w_j x (C - o_j))   (prismatic: -u . w_j)
+
+for the joints that move the link (``rndf.kinematics``), and the blend's own term
+(s - e) w'(a) (x - c) / a in dd/dx.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from rndf.bounds import LinkBounds
+from rndf.kinematics import Kinematics, KinematicTree
+
+__all__ = ["BAND_M", "SphereDistances", "SphereFarField", "blend_weight"]
+
+BAND_M = 0.05  # metres beyond the box over which the answer goes from the box bound to the spheres'
+
+
+@dataclass(frozen=True)
+class SphereDistances:
+    """Rows' distances to the links' sphere unions, d (R, L), and where asked their
+    derivatives dd/dq (R, L, m) and dd/dx (R, L, 3)."""
+
+    d: Tensor
+    dd_dq: Tensor | None
+    dd_dx: Tensor | None
+
+
+@dataclass(frozen=True)
+class _Nearest:
+    """Per row and link, the nearest sphere: gap (R, L) (distance minus radius) and, where
+    asked, the unit direction from its centre to the point (R, L, 3), root frame; the pass's
+    kinematics, walked once for all rows where ``shared``."""
+
+    gap: Tensor
+    direction: Tensor | None
+    fk: Kinematics
+    shared: bool
+
+
+class SphereFarField:
+    """A model's links' bounding spheres as functions of q and x (the model's frame).
+
+    Written in components ((R, L, S) tensors per axis, no reductions over axes of 3): torch's
+    norms, crosses and small batched products over such axes cost several times the
+    arithmetic on the CPU."""
+
+    def __init__(self, tree: KinematicTree, bounds: LinkBounds, *, dtype: torch.dtype,
+                 device: torch.device | str) -> None:
+        missing = [name for name in tree.link_names if name not in bounds.links]
+        if missing:
+            raise ValueError(f"link_bounds hold no spheres for links {missing}")
+        self.tree = tree.to(dtype=dtype, device=device)
+        most = max(bounds.links[name].radii.shape[0] for name in tree.link_names)
+        centers = torch.zeros((len(tree.link_names), most, 3), dtype=torch.float64)
+        radii = torch.zeros((len(tree.link_names), most), dtype=torch.float64)
+        for index, name in enumerate(tree.link_names):
+            spheres = bounds.links[name]
+            count = spheres.radii.shape[0]
+            # pad with the link's first sphere again: the same minimum
+            centers[index] = torch.as_tensor(spheres.centers[[*range(count), *[0] * (most - count)]])
+            radii[index] = torch.as_tensor(spheres.radii[[*range(count), *[0] * (most - count)]])
+        # (L, S) per axis, link frames
+        self._centers = [centers[:, :, i].to(dtype=dtype, device=device).contiguous() for i in range(3)]
+        self.radii = radii.to(dtype=dtype, device=device)  # (L, S)
+
+    @property
+    def n_links(self) -> int:
+        return len(self.tree.link_names)
+
+    def _nearest(self, q: Tensor, x: Tensor, *, direction: bool) -> _Nearest:
+        """Each row's nearest sphere per link. A q broadcast along its rows (stride 0: one
+        configuration for a cloud) is walked once."""
+        rows = x.shape[0]
+        shared = rows > 1 and q.stride(0) == 0
+        fk = self.tree.forward(q[:1] if shared else q)
+        rotation, origin = fk.poses[:, :, :3, :3], fk.poses[:, :, :3, 3]  # (k, L, 3, 3), (k, L, 3)
+        offset = [x[:, None, i] - origin[:, :, i] for i in range(3)]  # per axis (R, L): x - t
+        # the point in each link's frame, R^T (x - t), per axis (R, L)
+        local = [offset[0] * rotation[:, :, 0, j] + offset[1] * rotation[:, :, 1, j]
+                 + offset[2] * rotation[:, :, 2, j] for j in range(3)]
+        to_center = [local[j][:, :, None] - self._centers[j] for j in range(3)]  # per axis (R, L, S)
+        length = torch.sqrt(to_center[0] * to_center[0] + to_center[1] * to_center[1]
+                            + to_center[2] * to_center[2])  # (R, L, S)
+        if length.shape[2] == 1:
+            gap, index = length[:, :, 0] - self.radii[:, 0], None
+        else:
+            gap, index = (length - self.radii).min(dim=2)  # (R, L)
+        if not direction:
+            return _Nearest(gap, None, fk, shared)
+        if index is None:
+            norm, along = length[:, :, 0], [c[:, :, 0] for c in to_center]
+        else:
+            pick = index[:, :, None]
+            norm = length.gather(2, pick)[:, :, 0]
+            along = [c.gather(2, pick)[:, :, 0] for c in to_center]  # per axis (R, L), link frame
+        norm = norm.clamp_min(torch.finfo(x.dtype).tiny)
+        unit = [a / norm for a in along]
+        world = torch.stack([rotation[:, :, i, 0] * unit[0] + rotation[:, :, i, 1] * unit[1]
+                             + rotation[:, :, i, 2] * unit[2] for i in range(3)], dim=2)  # (R, L, 3)
+        return _Nearest(gap, world, fk, shared)
+
+    def distance(self, q: Tensor, x: Tensor) -> Tensor:
+        """q (R, m), x (R, 3) -> (R, L) distances to the links' sphere unions."""
+        return self._nearest(q, x, direction=False).gap
+
+    def distance_and_derivatives(self, q: Tensor, x: Tensor, *, wrt_q: bool) -> SphereDistances:
+        """q (R, m), x (R, 3) -> d (R, L), dd/dq (R, L, m) if ``wrt_q``, dd/dx (R, L, 3)."""
+        near = self._nearest(q, x, direction=True)
+        assert near.direction is not None
+        dd_dq = self._by_joints(near, x, near.direction, self.tree.ancestors) if wrt_q else None
+        return SphereDistances(near.gap, dd_dq, near.direction)
+
+    def link_derivatives(self, q: Tensor, x: Tensor, link: Tensor, *,
+                         wrt_q: bool) -> tuple[Tensor, Tensor | None, Tensor]:
+        """One link per row (link (R,) indices): (d (R,), dd/dq (R, m) | None, dd/dx (R, 3))."""
+        near = self._nearest(q, x, direction=True)
+        assert near.direction is not None
+        rows = torch.arange(x.shape[0], device=x.device)
+        d, u = near.gap[rows, link], near.direction[rows, link]
+        dd_dq = None
+        if wrt_q:
+            dd_dq = self._by_joints(near, x, u[:, None], self.tree.ancestors[link][:, None])[:, 0]
+        return d, dd_dq, u
+
+    def _by_joints(self, near: _Nearest, x: Tensor, direction: Tensor, moves: Tensor) -> Tensor:
+        """-u . dC/dq_j for the nearest centres C and directions u (R, L', 3): (R, L', m).
+        C moves with its link, and C = x - |x - C| u, so u . dC/dq_j = u . (w_j x (x - o_j)):
+        the velocity at x of a point carried by the link, one (R, m, 3) for all links.
+        ``moves``: (L', m) or (R, L', m), the joints that move each link."""
+        rows, m = x.shape[0], self.tree.n_joints
+        if m == 0:
+            return x.new_zeros((rows, direction.shape[1], 0))
+        axes, origins = near.fk.axes, near.fk.origins  # (k, m, 3)
+        r = [x[:, None, i] - origins[:, :, i] for i in range(3)]  # per axis (R, m)
+        w = [axes[:, :, i] for i in range(3)]  # per axis (k, m)
+        velocity = [w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]]
+        prismatic = self.tree.prismatic
+        if bool(prismatic.any()):
+            velocity = [torch.where(prismatic, w[i].expand(rows, m), velocity[i]) for i in range(3)]
+        # (R, L', m): -sum_i u_i v_i
+        by_joint: Tensor = -(direction[:, :, 0, None] * velocity[0][:, None, :]
+                             + direction[:, :, 1, None] * velocity[1][:, None, :]
+                             + direction[:, :, 2, None] * velocity[2][:, None, :])
+        return by_joint * moves.to(x.dtype)
+
+
+def blend_weight(a: Tensor, band: float) -> tuple[Tensor, Tensor]:
+    """smoothstep(a / band) and its derivative by a: w = 3 t^2 - 2 t^3, t = clamp(a / band, 0, 1)."""
+    t = (a / band).clamp(0.0, 1.0)
+    return t * t * (3 - 2 * t), 6 * t * (1 - t) / band
