@@ -460,28 +460,34 @@ class CollisionWork:
     def accept(self, start: int, stop: int, out: Outputs) -> None:
         """Fold d (k, L) of samples [start, stop) into the running minima of their configurations."""
         n = self.n_points
-        d = out.d
         first, last = start // n, (stop - 1) // n + 1  # configurations [first, last) are touched
-        span = (last - first) * n
-        d_point, link = d.min(dim=1)  # (k,) over links, first link on ties
-        # Lay the samples out on a (configs, N) grid padded with +inf, so that one min over
-        # the point axis gives each configuration's closest point (the first on ties).
-        grid = d.new_full((span,), math.inf)
-        grid[start - first * n : stop - first * n] = d_point
-        grid_link = link.new_zeros(span)
-        grid_link[start - first * n : stop - first * n] = link
-        best, point = grid.view(-1, n).min(dim=1)  # (c,), (c,)
-        best_link = grid_link.view(-1, n).gather(1, point[:, None])[:, 0]
-        best, point, best_link = _numpy(best), _numpy(point), _numpy(best_link)
+        # by numpy on the host (as the culled work does): a small pass's torch dispatch costs
+        # several times more, and a device's d (k, L) is one copy
+        self._accept_host(_numpy(out.d), start, stop, first, last)
+
+    def _accept_host(self, d: np.ndarray, start: int, stop: int, first: int, last: int) -> None:
+        """``accept`` for d (k, L) on the host: the same minima and the same ties (numpy's
+        argmin, like torch's min, takes the first)."""
+        n = self.n_points
+        link = d.argmin(axis=1)  # (k,) the first link on ties
+        d_point = d[np.arange(d.shape[0]), link]  # (k,)
+        offset = start - first * n
+        grid = np.full((last - first) * n, np.inf, np.float32)  # (configs * N,) padded with +inf
+        grid[offset : offset + stop - start] = d_point
+        grid_link = np.zeros((last - first) * n, np.int64)
+        grid_link[offset : offset + stop - start] = link
+        point = grid.reshape(-1, n).argmin(axis=1)  # (c,) the first point on ties
+        rows = np.arange(last - first) * n + point
+        best, best_link = grid[rows], grid_link[rows]
         better = best < self._min[first:last]  # strict: earlier points win ties
         self._min[first:last] = np.where(better, best, self._min[first:last])
         self._point[first:last] = np.where(better, point, self._point[first:last])
         self._link[first:last] = np.where(better, best_link, self._link[first:last])
         if self._link_min is not None:
-            rows = torch.arange(start, stop, device=d.device) // n - first
-            link_min = d.new_full((last - first, d.shape[1]), math.inf)
-            link_min.scatter_reduce_(0, rows[:, None].expand_as(d), d, reduce="amin")
-            self._link_min[first:last] = np.minimum(self._link_min[first:last], _numpy(link_min))
+            # samples are in configuration order: one segment per configuration touched
+            bounds = np.maximum(np.arange(first, last) * n - start, 0)  # (c,) each one's first row
+            link_min = np.minimum.reduceat(d, bounds, axis=0)  # (c, L)
+            self._link_min[first:last] = np.minimum(self._link_min[first:last], link_min)
 
     def result(self) -> CollisionResult:
         margin = self.safety_margin

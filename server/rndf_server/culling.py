@@ -192,8 +192,12 @@ class CulledCollisionWork:
         self.q, self.points, self.candidates = q, points, candidates
         self.safety_margin, self.threshold = float(safety_margin), float(threshold)
         self.n_samples = int(candidates.config_index.size)
-        self._config = torch.from_numpy(candidates.config_index).to(q.device)
-        self._point = torch.from_numpy(candidates.point_index).to(q.device)
+        self._on_cpu = q.device.type == "cpu"
+        if self._on_cpu:  # gathered by numpy: torch's indexing of a small pass costs ~10x its dispatch
+            self._q_host, self._points_host = q.numpy(), points.numpy()
+        else:
+            self._config = torch.from_numpy(candidates.config_index).to(q.device)
+            self._point = torch.from_numpy(candidates.point_index).to(q.device)
         n_configs = q.shape[0]
         self._min = np.full(n_configs, np.inf, np.float32)
         self._link = np.full(n_configs, -1, np.int32)
@@ -202,6 +206,10 @@ class CulledCollisionWork:
 
     def inputs(self, start: int, stop: int) -> tuple[Tensor, Tensor]:
         """q (k, m), p (k, 3) of candidates [start, stop)."""
+        if self._on_cpu:
+            cand = self.candidates
+            return (torch.from_numpy(self._q_host[cand.config_index[start:stop]]),
+                    torch.from_numpy(self._points_host[cand.point_index[start:stop]]))
         return self.q[self._config[start:stop]], self.points[self._point[start:stop]]
 
     def accept(self, start: int, stop: int, out: Outputs) -> None:
