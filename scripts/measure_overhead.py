@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """The service's per-request overhead beside the gRPC floor, measured in one run.
 
-    python scripts/measure_overhead.py [--duration 8] [--scenarios all] [--json out.json]
+    python scripts/measure_overhead.py [--duration 8] [--rounds 1] [--scenarios all] [--json out.json]
+        [--server-args '...'] [--also-server-args '--processes 2'] [--connections 16]
 
 Starts two servers as subprocesses on this machine: the floor (a bare grpcio server whose
 Distance handler does no work: it returns a prepared DistanceResponse of the size a real
@@ -29,6 +30,7 @@ import contextlib
 import itertools
 import json
 import os
+import statistics
 import subprocess
 import sys
 import threading
@@ -213,6 +215,12 @@ def main() -> None:
                         "thread), to both servers alike; 1: one shared client, as rndf-loadtest")
     parser.add_argument("--model-poll-s", default="0", help="rndf-server's --model-poll-s; 0 here, so "
                         "that a checkpoint rewritten during the run does not reload models mid-scenario")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="floor and server(s) measured alternately this many times per scenario "
+                        "(--duration each); ratios also as their median over the rounds")
+    parser.add_argument("--also-server-args", default=None,
+                        help="start a second rndf-server ('rndf-b') with these extra flags, measured in "
+                        "the same rounds, e.g. '--processes 2'")
     parser.add_argument("--json", help="also write the figures as JSON")
     args = parser.parse_args()
 
@@ -222,12 +230,23 @@ def main() -> None:
         [sys.executable, "-m", "rndf_server.main", "--address", f"127.0.0.1:{rndf_port}",
          "--metrics-port", str(metrics_port), "--metrics-host", "127.0.0.1", "--log-level", "WARNING",
          "--model-poll-s", args.model_poll_s, *args.server_args.split()])
+    other = None
+    if args.also_server_args is not None:
+        other_port, other_metrics_port = free_port(), free_port()
+        other = subprocess.Popen(
+            [sys.executable, "-m", "rndf_server.main", "--address", f"127.0.0.1:{other_port}",
+             "--metrics-port", str(other_metrics_port), "--metrics-host", "127.0.0.1",
+             "--log-level", "WARNING", "--model-poll-s", args.model_poll_s, *args.server_args.split(),
+             *args.also_server_args.split()])
     results: dict = {"load_average_start": os.getloadavg(), "scenarios": {}, "server_args": args.server_args,
-                     "connections": args.connections}
+                     "also_server_args": args.also_server_args, "connections": args.connections,
+                     "rounds": args.rounds}
     stack = contextlib.ExitStack()
     try:
         evaluate = in_process_evaluator(stack)
         wait_ready(f"127.0.0.1:{rndf_port}", connections=max(args.connections, 1) * 2)
+        if other is not None:
+            wait_ready(f"127.0.0.1:{other_port}", connections=max(args.connections, 1) * 2)
         with DistanceClient(f"127.0.0.1:{rndf_port}", timeout=10) as client:
             model = client.get_model(MODEL_ID)
         limits, n_links = model.joint_limits, len(model.link_names)
@@ -240,25 +259,43 @@ def main() -> None:
         print(f"load average {os.getloadavg()[0]:.2f} at the start", flush=True)
         in_process = [in_process_samples_per_s(evaluate, limits, repeats=20)]
         print("| scenario | server | req/s | samples/s | p50 ms | p99 ms |\n|" + "---|" * 6, flush=True)
+        targets = {"rndf": (rndf_port, metrics_port)}
+        if other is not None:
+            targets["rndf-b"] = (other_port, other_metrics_port)
         for scenario in args.scenarios:
             timing = (scenario, args.duration, args.warmup, limits, args.connections)
-            floor_report = summary(load(f"127.0.0.1:{floor_port}", *timing))
-            before = batch_histogram(metrics_port)
-            rndf_report = summary(load(f"127.0.0.1:{rndf_port}", *timing))
-            histogram = histogram_delta(before, batch_histogram(metrics_port))
-            results["scenarios"][scenario] = {"floor": floor_report, "rndf": rndf_report,
-                                              "batch_size_passes": histogram}
-            for name, r in (("floor", floor_report), ("rndf", rndf_report)):
-                print(f"| {scenario} | {name} | {r['req_s']:.0f} | {r['samples_s']:,.0f} | {r['p50_ms']:.2f} "
-                      f"| {r['p99_ms']:.2f} |", flush=True)
-            print(f"|  | rndf / floor | {rndf_report['req_s'] / floor_report['req_s']:.2f} | | "
-                  f"{rndf_report['p50_ms'] / floor_report['p50_ms']:.2f} | |  batch sizes (le: passes, "
-                  f"including warm-up) {histogram}", flush=True)
+            rounds = []
+            for _ in range(args.rounds):  # interleaved: the machine's load falls on every server alike
+                reports = {"floor": summary(load(f"127.0.0.1:{floor_port}", *timing))}
+                for name, (port, mport) in targets.items():
+                    before = batch_histogram(mport)
+                    reports[name] = summary(load(f"127.0.0.1:{port}", *timing))
+                    reports[name]["batch_size_passes"] = histogram_delta(before, batch_histogram(mport))
+                rounds.append(reports)
+                for name, r in reports.items():
+                    print(f"| {scenario} | {name} | {r['req_s']:.0f} | {r['samples_s']:,.0f} "
+                          f"| {r['p50_ms']:.2f} | {r['p99_ms']:.2f} |", flush=True)
+                for name in targets:
+                    r, f = reports[name], reports["floor"]
+                    print(f"|  | {name} / floor | {r['req_s'] / f['req_s']:.2f} | | "
+                          f"{r['p50_ms'] / f['p50_ms']:.2f} | |  batch sizes (le: passes, including "
+                          f"warm-up) {r['batch_size_passes']}", flush=True)
+            entry: dict[str, Any] = {"rounds": rounds, **rounds[-1]}
+            for name in targets:
+                entry[f"{name}_over_floor_median"] = {
+                    "req_s": statistics.median(r[name]["req_s"] / r["floor"]["req_s"] for r in rounds),
+                    "p50": statistics.median(r[name]["p50_ms"] / r["floor"]["p50_ms"] for r in rounds)}
+                if args.rounds > 1:
+                    m = entry[f"{name}_over_floor_median"]
+                    print(f"|  | {name} / floor, median of {args.rounds} rounds | {m['req_s']:.2f} | | "
+                          f"{m['p50']:.2f} | |", flush=True)
+            results["scenarios"][scenario] = entry
         in_process.append(in_process_samples_per_s(evaluate, limits, repeats=20))
     finally:
-        for process in (floor, server):
+        servers = [p for p in (floor, server, other) if p is not None]
+        for process in servers:
             process.terminate()
-        for process in (floor, server):
+        for process in servers:
             process.wait()
         stack.close()
     results["in_process_samples_per_s"] = in_process  # before and after the scenarios
@@ -266,9 +303,11 @@ def main() -> None:
     print(f"in-process fast path, batch {IN_PROCESS_BATCH}, before and after the scenarios: "
           + " and ".join(f"{x:,.0f}" for x in in_process) + " samples/s")
     if "cloud-64" in results["scenarios"]:
-        samples = results["scenarios"]["cloud-64"]["rndf"]["samples_s"]
-        print("cloud-64 through the service: " + " and ".join(f"{samples / x:.0%}" for x in in_process)
-              + " of it")
+        for name in ("rndf", "rndf-b") if other is not None else ("rndf",):
+            rounds = results["scenarios"]["cloud-64"]["rounds"]
+            samples = statistics.median(r[name]["samples_s"] for r in rounds)
+            print(f"cloud-64 through {name} (median of the rounds): "
+                  + " and ".join(f"{samples / x:.0%}" for x in in_process) + " of it")
     print(f"load average {results['load_average_end'][0]:.2f} at the end")
     if args.json:
         with open(args.json, "w") as out:
