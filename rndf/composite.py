@@ -67,7 +67,7 @@ from torch import Tensor
 
 from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
 from rndf.domain import Domain
-from rndf.far_field import BAND_M, SphereFarField, blend_weight
+from rndf.far_field import BAND_M, SphereDistances, SphereFarField, blend_weight
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
 from rndf.kinematics import KinematicTree
 from rndf.meshes import origin_matrix
@@ -297,7 +297,8 @@ class _Part:
         c, outside = self.domain.project(p)
         if not bool(outside.any()):
             return None
-        a = torch.linalg.vector_norm(p - c, dim=1)  # 0 inside
+        gap = p - c
+        a = torch.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1] + gap[:, 2] * gap[:, 2])  # (K,) 0 inside
         network = torch.ones_like(outside) if self.far_field is None else a < BAND_M
         return c, outside, a, network
 
@@ -313,40 +314,55 @@ class _Part:
         c, outside, a, network = regions
         if self.far_field is None:
             return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
-        n, links, m = p.shape[0], self.n_links, q.shape[1]
-        d = p.new_empty((n, links))
-        dd_dq = p.new_empty((n, links, m)) if wrt_q else None
-        dd_dp = p.new_empty((n, links, 3)) if wrt_p else None
         near = network.nonzero().squeeze(1)
-        if near.numel():  # inside the box, or in the band: the network at c, the box bound beyond
-            near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
-                                                          *self._network(q[near], c[near], wrt_q, wrt_p))
-            d[near] = near_d
-            if dd_dq is not None:
-                assert near_dq is not None
-                dd_dq[near] = near_dq
-            if dd_dp is not None:
-                assert near_dp is not None
-                dd_dp[near] = near_dp
-        beyond = outside.nonzero().squeeze(1)  # the spheres' bound on every row beyond the box
-        spheres = self.far_field.distance_and_derivatives(q[beyond], p[beyond], wrt_q=wrt_q)
-        w, dw_da = blend_weight(a[beyond], BAND_M)  # (R,); 1 beyond the band
-        bound = d[beyond]  # the box bound where in the band (garbage beyond it: weight 0)
-        band = network[beyond][:, None]  # (R, 1)
-        keep = torch.where(band, 1 - w[:, None], 0.0)  # (R, 1): the box bound's weight
-        take = 1 - keep
-        d[beyond] = keep * torch.where(band, bound, 0.0) + take * spheres.d
+        n, links, m = p.shape[0], self.n_links, q.shape[1]
+        band = (network & outside).nonzero().squeeze(1)
+        if 2 * near.numel() <= n:  # mostly beyond the band: the spheres on every row, then the rest
+            everywhere = self.far_field.distance_and_derivatives(q, p, wrt_q=wrt_q)
+            if near.numel() == 0:
+                return DistanceJacobian(everywhere.d, everywhere.dd_dq, everywhere.dd_dx if wrt_p else None)
+            d, dd_dq, dd_dp = everywhere.d, everywhere.dd_dq, everywhere.dd_dx if wrt_p else None
+            in_band = SphereDistances(everywhere.d[band], None if everywhere.dd_dq is None
+                                      else everywhere.dd_dq[band], everywhere.dd_dx[band])
+        else:
+            d = p.new_empty((n, links))
+            dd_dq = p.new_empty((n, links, m)) if wrt_q else None
+            dd_dp = p.new_empty((n, links, 3)) if wrt_p else None
+            far = (~network).nonzero().squeeze(1)  # beyond the band: the spheres' bound
+            if far.numel():
+                spheres = self.far_field.distance_and_derivatives(q[far], p[far], wrt_q=wrt_q)
+                d[far] = spheres.d
+                if dd_dq is not None:
+                    assert spheres.dd_dq is not None
+                    dd_dq[far] = spheres.dd_dq
+                if dd_dp is not None:
+                    dd_dp[far] = spheres.dd_dx
+            in_band = self.far_field.distance_and_derivatives(q[band], p[band], wrt_q=wrt_q)
+        # inside the box, or in the band: the network at c, the box bound beyond the box
+        near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
+                                                      *self._network(q[near], c[near], wrt_q, wrt_p))
+        d[near] = near_d
         if dd_dq is not None:
-            assert spheres.dd_dq is not None
-            dd_dq[beyond] = (keep[:, :, None] * torch.where(band[:, :, None], dd_dq[beyond], 0.0)
-                             + take[:, :, None] * spheres.dd_dq)
+            assert near_dq is not None
+            dd_dq[near] = near_dq
         if dd_dp is not None:
-            assert spheres.dd_dx is not None
-            delta = (p[beyond] - c[beyond]) / a[beyond, None]  # (R, 3): d a / d p
-            # (s - e) w'(a) da/dp, only in the band
-            slope = torch.where(band, (spheres.d - bound) * dw_da[:, None], 0.0)  # (R, L)
-            dd_dp[beyond] = (keep[:, :, None] * torch.where(band[:, :, None], dd_dp[beyond], 0.0)
-                             + take[:, :, None] * spheres.dd_dx + slope[:, :, None] * delta[:, None, :])
+            assert near_dp is not None
+            dd_dp[near] = near_dp
+        if band.numel() == 0:
+            return DistanceJacobian(d, dd_dq, dd_dp)
+        # in the band: (1 - w) e + w s, e the box bound (in d now), s the spheres'
+        w, dw_da = blend_weight(a[band], BAND_M)  # (R,)
+        w = w[:, None]
+        bound = d[band]  # (R, L)
+        d[band] = bound + w * (in_band.d - bound)
+        if dd_dq is not None:
+            assert in_band.dd_dq is not None
+            dd_dq[band] = dd_dq[band] + w[:, :, None] * (in_band.dd_dq - dd_dq[band])
+        if dd_dp is not None:
+            along = (p[band] - c[band]) / a[band, None]  # (R, 3): d a / d p
+            slope = (in_band.d - bound) * dw_da[:, None]  # (R, L): (s - e) w'(a)
+            dd_dp[band] = (dd_dp[band] + w[:, :, None] * (in_band.dd_dx - dd_dp[band])
+                           + slope[:, :, None] * along[:, None, :])
         return DistanceJacobian(d, dd_dq, dd_dp)
 
     def _network(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
@@ -386,21 +402,26 @@ class _Part:
                 dd_dp[near] = bound_dp[:, 0]
         if self.far_field is None:
             return dd_dq, dd_dp
-        beyond = outside.nonzero().squeeze(1)
-        s, s_dq, s_dx = self.far_field.link_derivatives(q[beyond], p[beyond], link[beyond], wrt_q=wrt_q)
-        w, dw_da = blend_weight(a[beyond], BAND_M)
-        band = network[beyond]
-        keep = torch.where(band, 1 - w, 0.0)  # (R,)
-        take = 1 - keep
-        if dd_dq is not None:
-            assert s_dq is not None
-            dd_dq[beyond] = (keep[:, None] * torch.where(band[:, None], dd_dq[beyond], 0.0)
-                             + take[:, None] * s_dq)
-        if dd_dp is not None:
-            delta = (p[beyond] - c[beyond]) / a[beyond, None]
-            slope = torch.where(band, (s - d[beyond]) * dw_da, 0.0)
-            dd_dp[beyond] = (keep[:, None] * torch.where(band[:, None], dd_dp[beyond], 0.0)
-                             + take[:, None] * s_dx + slope[:, None] * delta)
+        for rows, in_band in (((~network).nonzero().squeeze(1), False),
+                              ((network & outside).nonzero().squeeze(1), True)):
+            if rows.numel() == 0:
+                continue
+            s, s_dq, s_dx = self.far_field.link_derivatives(q[rows], p[rows], link[rows], wrt_q=wrt_q)
+            if not in_band:  # beyond the band: the spheres' bound
+                if dd_dq is not None:
+                    assert s_dq is not None
+                    dd_dq[rows] = s_dq
+                if dd_dp is not None:
+                    dd_dp[rows] = s_dx
+                continue
+            w, dw_da = blend_weight(a[rows], BAND_M)  # (R,)
+            if dd_dq is not None:
+                assert s_dq is not None
+                dd_dq[rows] = dd_dq[rows] + w[:, None] * (s_dq - dd_dq[rows])
+            if dd_dp is not None:
+                along = (p[rows] - c[rows]) / a[rows, None]
+                slope = (s - d[rows]) * dw_da
+                dd_dp[rows] = dd_dp[rows] + w[:, None] * (s_dx - dd_dp[rows]) + slope[:, None] * along
         return dd_dq, dd_dp
 
 
@@ -460,7 +481,7 @@ class CompositeModel:
         rows = q_arm[:1] if shared else q_arm
         fk = self._mount_chain.forward(rows)
         hand = fk.poses[:, 0] @ self._hand_mount  # (k, 4, 4): the mount link's pose times the mount
-        frames = [hand @ c.mount for c in self.chains if c.mount is not None]
+        frames = [_compose(hand, c.mount) for c in self.chains if c.mount is not None]
         jacobian = self._mount_chain.geometric_jacobian(fk, hand[:, :3, 3], 0) if with_jacobian else None
         if shared:
             hand = hand.expand(n, 4, 4)
@@ -471,7 +492,7 @@ class CompositeModel:
     @staticmethod
     def _into(frame: Tensor, p: Tensor) -> Tensor:
         """p (K, 3) in the base frame -> the frame (K, 4, 4)'s coordinates: R^T (p - t)."""
-        return ((p - frame[:, :3, 3])[:, None, :] @ frame[:, :3, :3]).squeeze(1)
+        return _rotate((p - frame[:, :3, 3])[:, None, :], frame[:, :3, :3].transpose(1, 2))[:, 0]
 
     def link_poses(self, q: Tensor) -> Tensor:
         """q (B, m) -> every link's pose (B, L, 4, 4) in the base frame, from the system's URDF
@@ -523,7 +544,7 @@ class CompositeModel:
         for chain, frame in zip(self.chains, frames, strict=True):
             out = chain.outputs(q[:, chain.joint_index], self._into(frame, p), wrt_q=wrt_q, wrt_p=True)
             assert out.dd_dp is not None
-            g = out.dd_dp @ frame[:, :3, :3].transpose(1, 2)  # (K, L_c, 3): R dd/dp_c, base frame
+            g = _rotate(out.dd_dp, frame[:, :3, :3])  # (K, L_c, 3): R dd/dp_c, base frame
             d[:, chain.link_slice] = out.d
             if dd_dp is not None:
                 dd_dp[:, chain.link_slice] = g
@@ -567,7 +588,7 @@ class CompositeModel:
             g_q, g_local = part.link_gradient(
                 q_part, self._into(frame, p[rows]), local, wrt_q=wrt_q, wrt_p=True)
             assert g_local is not None
-            g = (g_local[:, None, :] @ frame[:, :3, :3].transpose(1, 2)).squeeze(1)  # (k, 3) base frame
+            g = _rotate(g_local[:, None, :], frame[:, :3, :3])[:, 0]  # (k, 3) base frame
             if dd_dp is not None:
                 dd_dp[rows] = g
             if dd_dq is not None:
@@ -584,8 +605,29 @@ def _through_mount(g: Tensor, p: Tensor, t_hand: Tensor, jacobian: Tensor) -> Te
     geometric Jacobian (v of that origin, then w) -> (K, L_c, m_a) = -g . (v_j + w_j x (p - t_hand)):
     a world point seen from the moving hand moves against the hand's velocity at that point."""
     v, w = jacobian[:, :3], jacobian[:, 3:]  # (K, 3, m_a) each
-    r = (p - t_hand)[:, :, None].expand_as(w)  # (K, 3, m_a)
-    return -(g @ (v + torch.cross(w, r, dim=1)))
+    r = p - t_hand  # (K, 3)
+    # the hand's velocity at p per joint, by axis (K, m_a): v + w x r (elementwise: the batched
+    # products and crosses over axes of 3 run far below the arithmetic's speed on the CPU)
+    moving = [v[:, 0] + w[:, 1] * r[:, 2, None] - w[:, 2] * r[:, 1, None],
+              v[:, 1] + w[:, 2] * r[:, 0, None] - w[:, 0] * r[:, 2, None],
+              v[:, 2] + w[:, 0] * r[:, 1, None] - w[:, 1] * r[:, 0, None]]
+    return -(g[:, :, 0, None] * moving[0][:, None] + g[:, :, 1, None] * moving[1][:, None]
+             + g[:, :, 2, None] * moving[2][:, None])
+
+
+def _rotate(vectors: Tensor, rotation: Tensor) -> Tensor:
+    """R v per row: vectors (K, L, 3), rotation (K, 3, 3) -> (K, L, 3), elementwise (see
+    ``_through_mount``)."""
+    return torch.stack([rotation[:, i, 0, None] * vectors[:, :, 0]
+                        + rotation[:, i, 1, None] * vectors[:, :, 1]
+                        + rotation[:, i, 2, None] * vectors[:, :, 2] for i in range(3)], dim=2)
+
+
+def _compose(pose: Tensor, constant: Tensor) -> Tensor:
+    """pose (K, 4, 4) @ constant (4, 4), elementwise: sum_l pose[:, :, l] constant[l] (see
+    ``_through_mount``)."""
+    return (pose[:, :, 0, None] * constant[0] + pose[:, :, 1, None] * constant[1]
+            + pose[:, :, 2, None] * constant[2] + pose[:, :, 3, None] * constant[3])
 
 
 def _system_box(arm: _Part, chains: Sequence[_Part], hand_mount: np.ndarray) -> Domain | None:

@@ -46,12 +46,12 @@ BAND_M = 0.05  # metres beyond the box over which the answer goes from the box b
 
 @dataclass(frozen=True)
 class SphereDistances:
-    """Rows' distances to the links' sphere unions, d (R, L), and where asked their
-    derivatives dd/dq (R, L, m) and dd/dx (R, L, 3)."""
+    """Rows' distances to the links' sphere unions, d (R, L), their derivatives dd/dx
+    (R, L, 3) and where asked dd/dq (R, L, m)."""
 
     d: Tensor
     dd_dq: Tensor | None
-    dd_dx: Tensor | None
+    dd_dx: Tensor
 
 
 @dataclass(frozen=True)
@@ -69,9 +69,9 @@ class _Nearest:
 class SphereFarField:
     """A model's links' bounding spheres as functions of q and x (the model's frame).
 
-    Written in components ((R, L, S) tensors per axis, no reductions over axes of 3): torch's
-    norms, crosses and small batched products over such axes cost several times the
-    arithmetic on the CPU."""
+    Written in components, rows last ((L, S, R) tensors per axis, no reductions over axes of
+    3): torch's norms, crosses, small batched products and broadcasts over short inner axes
+    cost several times the arithmetic on the CPU."""
 
     def __init__(self, tree: KinematicTree, bounds: LinkBounds, *, dtype: torch.dtype,
                  device: torch.device | str) -> None:
@@ -88,8 +88,8 @@ class SphereFarField:
             # pad with the link's first sphere again: the same minimum
             centers[index] = torch.as_tensor(spheres.centers[[*range(count), *[0] * (most - count)]])
             radii[index] = torch.as_tensor(spheres.radii[[*range(count), *[0] * (most - count)]])
-        # (L, S) per axis, link frames
-        self._centers = [centers[:, :, i].to(dtype=dtype, device=device).contiguous() for i in range(3)]
+        # (L, S, 1) per axis, link frames (rows last: broadcast along the rows)
+        self._centers = [centers[:, :, i, None].to(dtype=dtype, device=device).contiguous() for i in range(3)]
         self.radii = radii.to(dtype=dtype, device=device)  # (L, S)
 
     @property
@@ -98,35 +98,37 @@ class SphereFarField:
 
     def _nearest(self, q: Tensor, x: Tensor, *, direction: bool) -> _Nearest:
         """Each row's nearest sphere per link. A q broadcast along its rows (stride 0: one
-        configuration for a cloud) is walked once."""
+        configuration for a cloud) is walked once. Rows last throughout: (L, S, R) per axis."""
         rows = x.shape[0]
         shared = rows > 1 and q.stride(0) == 0
         fk = self.tree.forward(q[:1] if shared else q)
-        rotation, origin = fk.poses[:, :, :3, :3], fk.poses[:, :, :3, 3]  # (k, L, 3, 3), (k, L, 3)
-        offset = [x[:, None, i] - origin[:, :, i] for i in range(3)]  # per axis (R, L): x - t
-        # the point in each link's frame, R^T (x - t), per axis (R, L)
-        local = [offset[0] * rotation[:, :, 0, j] + offset[1] * rotation[:, :, 1, j]
-                 + offset[2] * rotation[:, :, 2, j] for j in range(3)]
-        to_center = [local[j][:, :, None] - self._centers[j] for j in range(3)]  # per axis (R, L, S)
+        frame = fk.columns  # (L, 4, 3, k): [l, j, i] = R_ij of link l, j = 3 its translation
+        x_rows = x.T.contiguous()  # (3, R)
+        offset = [x_rows[i] - frame[:, 3, i] for i in range(3)]  # per axis (L, R): x - t
+        # the point in each link's frame, R^T (x - t): (R^T v)_j = sum_i R_ij v_i, per axis (L, R)
+        local = [offset[0] * frame[:, j, 0] + offset[1] * frame[:, j, 1] + offset[2] * frame[:, j, 2]
+                 for j in range(3)]
+        to_center = [local[j][:, None, :] - self._centers[j] for j in range(3)]  # per axis (L, S, R)
         length = torch.sqrt(to_center[0] * to_center[0] + to_center[1] * to_center[1]
-                            + to_center[2] * to_center[2])  # (R, L, S)
-        if length.shape[2] == 1:
-            gap, index = length[:, :, 0] - self.radii[:, 0], None
+                            + to_center[2] * to_center[2])  # (L, S, R)
+        if length.shape[1] == 1:
+            gap, index = length[:, 0] - self.radii[:, :1], None  # (L, R)
         else:
-            gap, index = (length - self.radii).min(dim=2)  # (R, L)
+            gap, index = (length - self.radii[:, :, None]).min(dim=1)  # (L, R)
         if not direction:
-            return _Nearest(gap, None, fk, shared)
+            return _Nearest(gap.T, None, fk, shared)
         if index is None:
-            norm, along = length[:, :, 0], [c[:, :, 0] for c in to_center]
+            norm, along = length[:, 0], [c[:, 0] for c in to_center]
         else:
-            pick = index[:, :, None]
-            norm = length.gather(2, pick)[:, :, 0]
-            along = [c.gather(2, pick)[:, :, 0] for c in to_center]  # per axis (R, L), link frame
+            pick = index[:, None, :]  # (L, 1, R)
+            norm = length.gather(1, pick)[:, 0]
+            along = [c.gather(1, pick)[:, 0] for c in to_center]  # per axis (L, R), link frame
         norm = norm.clamp_min(torch.finfo(x.dtype).tiny)
         unit = [a / norm for a in along]
-        world = torch.stack([rotation[:, :, i, 0] * unit[0] + rotation[:, :, i, 1] * unit[1]
-                             + rotation[:, :, i, 2] * unit[2] for i in range(3)], dim=2)  # (R, L, 3)
-        return _Nearest(gap, world, fk, shared)
+        # back to the root frame, R u: per axis (L, R), stacked (3, L, R), served as (R, L, 3)
+        world = torch.stack([frame[:, 0, i] * unit[0] + frame[:, 1, i] * unit[1] + frame[:, 2, i] * unit[2]
+                             for i in range(3)])
+        return _Nearest(gap.T, world.permute(2, 1, 0), fk, shared)
 
     def distance(self, q: Tensor, x: Tensor) -> Tensor:
         """q (R, m), x (R, 3) -> (R, L) distances to the links' sphere unions."""
@@ -136,7 +138,7 @@ class SphereFarField:
         """q (R, m), x (R, 3) -> d (R, L), dd/dq (R, L, m) if ``wrt_q``, dd/dx (R, L, 3)."""
         near = self._nearest(q, x, direction=True)
         assert near.direction is not None
-        dd_dq = self._by_joints(near, x, near.direction, self.tree.ancestors) if wrt_q else None
+        dd_dq = self._by_joints(near, x, near.direction, self.tree.ancestors[:, :, None]) if wrt_q else None
         return SphereDistances(near.gap, dd_dq, near.direction)
 
     def link_derivatives(self, q: Tensor, x: Tensor, link: Tensor, *,
@@ -148,29 +150,31 @@ class SphereFarField:
         d, u = near.gap[rows, link], near.direction[rows, link]
         dd_dq = None
         if wrt_q:
-            dd_dq = self._by_joints(near, x, u[:, None], self.tree.ancestors[link][:, None])[:, 0]
+            moves = self.tree.ancestors[link].T[None]  # (1, m, R): the joints moving each row's link
+            dd_dq = self._by_joints(near, x, u[:, None], moves)[:, 0]
         return d, dd_dq, u
 
     def _by_joints(self, near: _Nearest, x: Tensor, direction: Tensor, moves: Tensor) -> Tensor:
         """-u . dC/dq_j for the nearest centres C and directions u (R, L', 3): (R, L', m).
         C moves with its link, and C = x - |x - C| u, so u . dC/dq_j = u . (w_j x (x - o_j)):
-        the velocity at x of a point carried by the link, one (R, m, 3) for all links.
-        ``moves``: (L', m) or (R, L', m), the joints that move each link."""
+        the velocity at x of a point carried by the link, one (m, R) per axis for all links.
+        ``moves``: (L', m, 1) or (L', m, R), the joints that move each link."""
         rows, m = x.shape[0], self.tree.n_joints
         if m == 0:
             return x.new_zeros((rows, direction.shape[1], 0))
-        axes, origins = near.fk.axes, near.fk.origins  # (k, m, 3)
-        r = [x[:, None, i] - origins[:, :, i] for i in range(3)]  # per axis (R, m)
-        w = [axes[:, :, i] for i in range(3)]  # per axis (k, m)
+        axes, origins = near.fk.joint_axes, near.fk.joint_origins  # (m, 3, k)
+        x_rows = x.T.contiguous()  # (3, R)
+        r = [x_rows[i] - origins[:, i] for i in range(3)]  # per axis (m, R)
+        w = [axes[:, i] for i in range(3)]  # per axis (m, k)
         velocity = [w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]]
-        prismatic = self.tree.prismatic
+        prismatic = self.tree.prismatic[:, None]  # (m, 1)
         if bool(prismatic.any()):
-            velocity = [torch.where(prismatic, w[i].expand(rows, m), velocity[i]) for i in range(3)]
-        # (R, L', m): -sum_i u_i v_i
-        by_joint: Tensor = -(direction[:, :, 0, None] * velocity[0][:, None, :]
-                             + direction[:, :, 1, None] * velocity[1][:, None, :]
-                             + direction[:, :, 2, None] * velocity[2][:, None, :])
-        return by_joint * moves.to(x.dtype)
+            velocity = [torch.where(prismatic, w[i].expand(m, rows), velocity[i]) for i in range(3)]
+        u = direction.permute(2, 1, 0)  # (3, L', R)
+        # (L', m, R): -sum_i u_i v_i
+        by_joint = -(u[0][:, None] * velocity[0] + u[1][:, None] * velocity[1] + u[2][:, None] * velocity[2])
+        masked: Tensor = (by_joint * moves.to(x.dtype)).permute(2, 0, 1)  # (R, L', m)
+        return masked
 
 
 def blend_weight(a: Tensor, band: float) -> tuple[Tensor, Tensor]:

@@ -68,13 +68,33 @@ class _Link:
 
 @dataclass(frozen=True)
 class Kinematics:
-    """One pass's forward kinematics of k samples: the links' poses (k, L, 4, 4) in the root's
-    frame, and each moving joint's axis w (k, m, 3) and origin o (k, m, 3) in that frame (in
-    q's column order)."""
+    """One pass's forward kinematics of k samples, rows last (what elementwise consumers such
+    as ``rndf.far_field`` want: every axis-of-3 slice is a contiguous row of k values):
+    ``columns`` (L, 4, 3, k), each link's pose as its rotation's x, y, z columns and its
+    translation, in the root's frame; ``joint_axes`` and ``joint_origins`` (m, 3, k), each
+    moving joint's axis w and origin o (in q's column order). ``poses`` (k, L, 4, 4),
+    ``axes`` and ``origins`` (k, m, 3) are the same in the rows-first layout."""
 
-    poses: Tensor
-    axes: Tensor
-    origins: Tensor
+    columns: Tensor
+    joint_axes: Tensor
+    joint_origins: Tensor
+
+    @property
+    def poses(self) -> Tensor:
+        """(k, L, 4, 4) link frame -> root frame."""
+        links, k = self.columns.shape[0], self.columns.shape[3]
+        poses = self.columns.new_zeros((k, links, 4, 4))
+        poses[:, :, :3] = self.columns.permute(3, 0, 2, 1)  # [k, l, i, j] = columns[l, j, i, k]
+        poses[:, :, 3, 3] = 1.0
+        return poses
+
+    @property
+    def axes(self) -> Tensor:
+        return self.joint_axes.permute(2, 0, 1)  # (k, m, 3)
+
+    @property
+    def origins(self) -> Tensor:
+        return self.joint_origins.permute(2, 0, 1)  # (k, m, 3)
 
 
 class KinematicTree:
@@ -210,33 +230,35 @@ class KinematicTree:
                              f"{self._joints[0].constant.dtype} on {self._joints[0].constant.device}: "
                              "use .to(dtype=..., device=...)")
         k = q.shape[0]
-        ones = q.new_ones((k, 3))
-        # a pose as its four columns (k, 3) each: the rotation's x, y, z and the translation
-        identity = (ones * q.new_tensor([1.0, 0.0, 0.0]), ones * q.new_tensor([0.0, 1.0, 0.0]),
-                    ones * q.new_tensor([0.0, 0.0, 1.0]), q.new_zeros((k, 3)))
+        rows = q.T  # (m, k): a joint's values as one row
+        ones = q.new_ones((1, k))
+        zeros = q.new_zeros((1, k))
+        # a pose as its four columns, (3, k) each (rows last): the rotation's x, y, z and the translation
+        identity = (torch.cat([ones, zeros, zeros]), torch.cat([zeros, ones, zeros]),
+                    torch.cat([zeros, zeros, ones]), q.new_zeros((3, k)))
         turned: list[tuple[Tensor, ...]] = []  # per joint: its pose after its motion, axis still z
         frames: list[tuple[Tensor, ...] | None] = [None] * self.n_joints  # per q column: before the motion
         for joint in self._joints:
             base = identity if joint.parent < 0 else turned[joint.parent]
             frame = _times(base, joint.coefficients)  # z the joint's axis, origin on it
             frames[joint.column] = frame
-            value = q[:, joint.column, None]  # (k, 1)
+            value = rows[joint.column, None]  # (1, k)
             x, y, z, t = frame
             if joint.prismatic:
                 turned.append((x, y, z, t + value * z))
             else:
                 c, s = torch.cos(value), torch.sin(value)
                 turned.append((c * x + s * y, c * y - s * x, z, t))
-        poses = q.new_zeros((k, len(self._links), 4, 4))
-        poses[:, :, 3, 3] = 1.0
-        for index, link in enumerate(self._links):
+        columns: list[Tensor] = []
+        for link in self._links:
             base = identity if link.after < 0 else turned[link.after]
-            columns = base if link.identity else _times(base, link.coefficients)
-            poses[:, index, :3] = torch.stack(columns, dim=2)
+            columns.extend(base if link.identity else _times(base, link.coefficients))
+        stacked = (torch.stack(columns).view(len(self._links), 4, 3, k) if columns
+                   else q.new_zeros((0, 4, 3, k)))
         filled = [identity if f is None else f for f in frames]  # None: a column moving none of the links
-        axes = torch.stack([f[2] for f in filled], dim=1) if filled else q.new_zeros((k, 0, 3))
-        origins = torch.stack([f[3] for f in filled], dim=1) if filled else q.new_zeros((k, 0, 3))
-        return Kinematics(poses, axes, origins)
+        axes = torch.stack([f[2] for f in filled]) if filled else q.new_zeros((0, 3, k))
+        origins = torch.stack([f[3] for f in filled]) if filled else q.new_zeros((0, 3, k))
+        return Kinematics(stacked, axes, origins)
 
     def point_jacobian(self, fk: Kinematics, points: Tensor, link: Tensor | int) -> Tensor:
         """dx/dq (k, 3, m) of points x (k, 3), root frame, rigidly attached to ``link`` (an index
@@ -265,7 +287,7 @@ def _coefficients(constant: Tensor) -> tuple[tuple[float, ...], ...]:
 
 
 def _times(pose: tuple[Tensor, ...], constant: tuple[tuple[float, ...], ...]) -> tuple[Tensor, ...]:
-    """A pose's columns (x, y, z, t; (k, 3) each) times a constant transform (rows 0-2 of a 4 x 4,
+    """A pose's columns (x, y, z, t; (3, k) each) times a constant transform (rows 0-2 of a 4 x 4,
     as floats): column j of the product is sum_l pose_l C[l][j], plus t for j = 3. Elementwise,
     skipping the zeros and ones of the constant (most URDF origins turn by right angles): a
     (k x 4, 4) x (4, 4) product runs at a fraction of the arithmetic's speed on the CPU."""
