@@ -6,7 +6,7 @@
         [--no-grpc] [--out docs/bench/composite]
 
 In process, per batch size B (paired samples: a configuration and a point each, points uniform
-in the composite's box): the arm model's values (what the ratios divide by), its values + dd/dq,
+in the composite's box, then uniform within 0.15 m of the palm): the arm model's values (what the ratios divide by), its values + dd/dq,
 the composite's values, its values + dd/dq over all 23 joints and 29 links, and its
 min-over-links with the closest link's dd/dq. Each repeat times them side by side
 (``timing.measure_side_by_side``); figures are medians over repeats, microseconds per sample.
@@ -46,11 +46,22 @@ MODES = ("arm values", "arm values + dd/dq", "composite values", "composite valu
          "composite closest link + dd/dq")
 
 
-def _inputs(composite: CompositeModel, n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """q (n, 23) within the limits, p (n, 3) uniform in the composite's box."""
+POINTS = ("workspace", "hand")
+HAND_REACH_M = 0.15  # "hand" points: uniform in the cube of this half-width about the palm's origin
+
+
+def _inputs(composite: CompositeModel, n: int, seed: int,
+            points: str = "workspace") -> tuple[torch.Tensor, torch.Tensor]:
+    """q (n, 23) within the limits, p (n, 3): "workspace" uniform in the composite's box (an
+    obstacle cloud: most points far from the hand, where the chains answer from their links'
+    spheres), "hand" uniform within HAND_REACH_M of the palm (a grasp: every chain's network
+    runs on every point, the worst case)."""
     g = torch.Generator().manual_seed(seed)
     lower, upper = torch.tensor(composite.robot.joint_limits, dtype=torch.float32).T
     q = lower + torch.rand(n, lower.shape[0], generator=g) * (upper - lower)
+    if points == "hand":
+        palm = composite.link_poses(q)[:, composite.arm.n_links, :3, 3]  # (n, 3): the first hand link
+        return q, palm + (torch.rand(n, 3, generator=g) * 2 - 1) * HAND_REACH_M
     assert composite.domain is not None
     box_lower, box_upper = torch.tensor(composite.domain.lower), torch.tensor(composite.domain.upper)
     p = (box_lower + torch.rand(n, 3, generator=g) * (box_upper - box_lower)).float()
@@ -70,10 +81,10 @@ def _calls(composite: CompositeModel, q: torch.Tensor, p: torch.Tensor) -> dict[
 
 
 def measure_in_process(composite: CompositeModel, batches: list[int], repeats: int,
-                       seed: int = 0) -> list[dict]:
+                       seed: int = 0, points: tuple[str, ...] = POINTS) -> list[dict]:
     rows = []
-    for batch in batches:
-        q, p = _inputs(composite, batch, seed)
+    for where, batch in ((where, batch) for where in points for batch in batches):
+        q, p = _inputs(composite, batch, seed, where)
         calls = _calls(composite, q, p)
         per_repeat: dict[str, list[float]] = {mode: [] for mode in MODES}
         for _ in range(repeats):
@@ -81,9 +92,9 @@ def measure_in_process(composite: CompositeModel, batches: list[int], repeats: i
             for mode in MODES:
                 per_repeat[mode].append(timed[mode]["median_s"] / batch * 1e6)
         us = {mode: statistics.median(values) for mode, values in per_repeat.items()}
-        rows.append({"batch": batch, "us_per_sample": us,
+        rows.append({"points": where, "batch": batch, "us_per_sample": us,
                      "ratio_to_arm_values": {mode: us[mode] / us["arm values"] for mode in MODES}})
-        logger.info("B=%d: %s", batch, ", ".join(f"{m} {us[m]:.2f} us" for m in MODES))
+        logger.info("%s B=%d: %s", where, batch, ", ".join(f"{m} {us[m]:.2f} us" for m in MODES))
     return rows
 
 
@@ -163,12 +174,17 @@ def markdown(results: dict) -> str:
         "",
         "## In process (paired samples, microseconds per sample; ratio to the arm's values)",
         "",
-        "| B | " + " | ".join(MODES) + " |",
-        "|---" * (len(MODES) + 1) + "|",
+        "Points: *workspace*, uniform in the composite's box (an obstacle cloud; most points are",
+        "beyond the hand chains' boxes, where the chains answer from their links' bounding spheres);",
+        f"*hand*, uniform within {HAND_REACH_M} m of the palm (a grasp; every chain's network runs on",
+        "every point: the worst case).",
+        "",
+        "| points | B | " + " | ".join(MODES) + " |",
+        "|---" * (len(MODES) + 2) + "|",
     ]
     for row in results["in_process"]:
         cells = [f"{row['us_per_sample'][m]:.2f} ({row['ratio_to_arm_values'][m]:.1f}x)" for m in MODES]
-        lines.append(f"| {row['batch']:,} | " + " | ".join(cells) + " |")
+        lines.append(f"| {row.get('points', 'workspace')} | {row['batch']:,} | " + " | ".join(cells) + " |")
     grpc = results.get("grpc")
     if grpc:
         lines += ["", f"## Through gRPC (one configuration against {grpc['cloud_points']:,} points, cloud "
