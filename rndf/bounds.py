@@ -6,13 +6,16 @@ min_s (|p - c_s| - r_s), is an exact lower bound of p's distance to the link: th
 inside the union. The server uses it to skip points that are certainly farther from every
 link than a query needs (``rndf_server.culling``).
 
-Fitting (``fit_spheres``): the mesh's convex hull (which contains the solid) is cut along
-its principal axis into k slabs of equal width; each slab's piece of the hull is a convex
-polytope whose corners are the hull's vertices inside the slab and the points where hull
-edges cross the slab's two planes, so a sphere holding those corners holds the piece. The
-sphere's centre is the middle of the corners' box in the principal frame, its radius the
-farthest corner (plus 1e-6 m for rounding). k = 1 .. ``max_spheres`` is chosen by the
-least total sphere volume.
+Fitting (``fit_spheres``): the mesh's convex hull (which contains the solid) is cut by a grid
+of n0 x n1 x n2 equal cells along its principal axes (n0 along the longest; n0 n1 n2 <=
+``max_spheres``: slabs for a long link, a grid in the plane of a flat one such as a palm); each
+cell's piece of the hull is a convex polytope, the intersection of two, whose corners are
+among the hull's vertices inside the cell, the points where hull edges cross the cell's faces,
+the points where the cell's edges cross the hull's facets and the cell's corners inside the
+hull, so a sphere holding those points holds the piece. The sphere's centre is the middle of
+the points' box in the principal frame, its radius the farthest point (plus 1e-6 m for
+rounding); a cell the hull misses gets none. The grid is chosen by the least total sphere
+volume.
 
 Checkpoint record (metadata key ``link_bounds``)::
 
@@ -111,33 +114,90 @@ def _hull(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return vertices[keep], edges
 
 
-def _slab_spheres(
-    hull_v: np.ndarray, edges: np.ndarray, axes: np.ndarray, k: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """k spheres holding the hull cut into k slabs along axes[0]: centers (k, 3), radii (k,)."""
-    local = hull_v @ axes.T  # (H, 3) in the principal frame
-    t = local[:, 0]
-    planes = np.linspace(t.min(), t.max(), k + 1)
-    ta, tb = t[edges[:, 0]], t[edges[:, 1]]
-    crossings = []  # per plane: the points where hull edges cross it, principal frame
-    for plane in planes:
-        crosses = (np.minimum(ta, tb) < plane) & (np.maximum(ta, tb) > plane)
-        a, b = local[edges[crosses, 0]], local[edges[crosses, 1]]
-        w = ((plane - ta[crosses]) / (tb[crosses] - ta[crosses]))[:, None]
-        crossings.append(a + w * (b - a))
+_TOLERANCE_M = 1e-9
+
+
+def _segment_plane_points(a: np.ndarray, b: np.ndarray, normal: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Where segments a -> b (E, 3) cross planes normal . x + offset = 0 (normal (F, 3),
+    offset (F,)): the (E x F) crossings within the segments, as points (N, 3)."""
+    fa = a @ normal.T + offset  # (E, F)
+    fb = b @ normal.T + offset
+    crosses = (fa * fb) < 0
+    e, f = np.nonzero(crosses)
+    w = (fa[e, f] / (fa[e, f] - fb[e, f]))[:, None]
+    crossings: np.ndarray = a[e] + w * (b[e] - a[e])
+    return crossings
+
+
+def _cell_piece(local: np.ndarray, edges: np.ndarray, normal: np.ndarray, offset: np.ndarray,
+                lower: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The corners of the hull's piece in the box cell ``lower``-``upper`` (principal frame),
+    or a superset of them: (N, 3), empty where the hull misses the cell."""
+    def in_cell(points: np.ndarray) -> np.ndarray:
+        keep = ((points >= lower - _TOLERANCE_M) & (points <= upper + _TOLERANCE_M)).all(axis=1)
+        kept: np.ndarray = points[keep]
+        return kept
+
+    def in_hull(points: np.ndarray) -> np.ndarray:
+        kept: np.ndarray = points[(points @ normal.T + offset <= _TOLERANCE_M).all(axis=1)]
+        return kept
+
+    parts = [in_cell(local)]
+    faces_n, faces_o = [], []
+    for axis in range(3):
+        for bound, sign in ((lower[axis], -1.0), (upper[axis], 1.0)):
+            n = np.zeros(3)
+            n[axis] = sign
+            faces_n.append(n)
+            faces_o.append(-sign * bound)
+    # hull edges through the cell's faces
+    parts.append(in_cell(_segment_plane_points(local[edges[:, 0]], local[edges[:, 1]],
+                                               np.array(faces_n), np.array(faces_o))))
+    corners = np.array(np.meshgrid(*zip(lower, upper, strict=True), indexing="ij")).reshape(3, -1).T  # (8, 3)
+    parts.append(in_hull(corners))
+    # the cell's edges through the hull's facets
+    starts, ends = [], []
+    for i, c in enumerate(corners):
+        for j in range(i + 1, 8):
+            if np.count_nonzero(c != corners[j]) == 1:  # one axis apart: an edge of the cell
+                starts.append(c)
+                ends.append(corners[j])
+    parts.append(in_hull(_segment_plane_points(np.array(starts), np.array(ends), normal, offset)))
+    return np.concatenate(parts)
+
+
+def _grid_spheres(local: np.ndarray, edges: np.ndarray, normal: np.ndarray, offset: np.ndarray,
+                  counts: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """One sphere per cell of a counts grid over the hull's box that the hull meets, in the
+    principal frame: centers (k, 3), radii (k,)."""
+    low, high = local.min(axis=0), local.max(axis=0)
+    planes = [np.linspace(low[a], high[a], counts[a] + 1) for a in range(3)]
     centers, radii = [], []
-    for i in range(k):
-        inside = local[(t >= planes[i]) & (t <= planes[i + 1])]
-        corners = np.concatenate([inside, crossings[i], crossings[i + 1]])
-        middle = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
-        radii.append(float(np.linalg.norm(corners - middle, axis=1).max()) + _ROUNDING_M)
-        centers.append(middle @ axes)  # back to the link frame
+    for i in range(counts[0]):
+        for j in range(counts[1]):
+            for k in range(counts[2]):
+                lower = np.array([planes[0][i], planes[1][j], planes[2][k]])
+                upper = np.array([planes[0][i + 1], planes[1][j + 1], planes[2][k + 1]])
+                piece = _cell_piece(local, edges, normal, offset, lower, upper)
+                if piece.shape[0] == 0:
+                    continue
+                middle = 0.5 * (piece.min(axis=0) + piece.max(axis=0))
+                radii.append(float(np.linalg.norm(piece - middle, axis=1).max()) + _ROUNDING_M)
+                centers.append(middle)
     return np.array(centers), np.array(radii)
+
+
+def _grids(max_spheres: int) -> list[tuple[int, int, int]]:
+    """Every n0 >= n1 >= n2 >= 1 with n0 n1 n2 <= max_spheres (n0 along the longest axis)."""
+    return [(a, b, c) for a in range(1, max_spheres + 1) for b in range(1, a + 1) for c in range(1, b + 1)
+            if a * b * c <= max_spheres]
 
 
 def fit_spheres(vertices: np.ndarray, max_spheres: int = 6) -> LinkSpheres:
     """Spheres (at most ``max_spheres``) whose union holds the convex hull of ``vertices``
-    (V, 3), metres: the fewest-volume choice of k slabs."""
+    (V, 3), metres: the fewest-volume choice of grid."""
+    from scipy.spatial import ConvexHull
+
     vertices = np.asarray(vertices, dtype=np.float64)
     try:
         hull_v, edges = _hull(vertices)
@@ -145,16 +205,19 @@ def fit_spheres(vertices: np.ndarray, max_spheres: int = 6) -> LinkSpheres:
         middle = 0.5 * (vertices.min(axis=0) + vertices.max(axis=0))
         radius = float(np.linalg.norm(vertices - middle, axis=1).max()) + _ROUNDING_M
         return LinkSpheres(middle[None], np.array([radius]))
-    centered = hull_v - hull_v.mean(axis=0)
-    _, _, axes = np.linalg.svd(centered, full_matrices=False)  # rows: principal axes
+    mean = hull_v.mean(axis=0)
+    _, _, axes = np.linalg.svd(hull_v - mean, full_matrices=False)  # rows: principal axes, longest first
+    local = (hull_v - mean) @ axes.T  # (H, 3) in the principal frame
+    equations = ConvexHull(local).equations  # (F, 4): n . x + b <= 0 inside
+    normal, offset = equations[:, :3], equations[:, 3]
     best: tuple[float, np.ndarray, np.ndarray] | None = None
-    for k in range(1, max_spheres + 1):
-        centers, radii = _slab_spheres(hull_v, edges, axes, k)
+    for counts in _grids(max_spheres):
+        centers, radii = _grid_spheres(local, edges, normal, offset, counts)
         volume = float((radii**3).sum())
         if best is None or volume < best[0]:
             best = (volume, centers, radii)
     assert best is not None
-    return LinkSpheres(best[1], best[2])
+    return LinkSpheres(best[1] @ axes + mean, best[2])  # back to the link frame
 
 
 def default_slack(evaluation: Mapping[str, Any]) -> float:

@@ -41,10 +41,10 @@ p moved into its base frame by (T M_hand M_c)^-1 and its own joints. Every part 
 network inside its own trained box (``rndf.domain``, in its own frame) and beyond it by its
 links' bounding spheres (``rndf.far_field``: an exact lower bound, blended in from the box bound
 over ``BAND_M``), so that a point far from the hand costs no finger network pass and gets
-neither the network's extrapolation nor the box bound's loose answer. Derivatives: a chain's dd/dq over its own joints
-from its network; over the arm's joints through the mount: a point fixed in the world seen
-from a frame that moves with twist (v, w) of the mount link (its geometric Jacobian column for
-joint j) moves in that frame as -R^T (v + w x (p - t)), so
+neither the network's extrapolation nor the box bound's loose answer. Derivatives: a chain's
+dd/dq over its own joints from its network; over the arm's joints through the mount: a point
+fixed in the world seen from a frame that moves with twist (v, w) of the mount link (its
+geometric Jacobian column for joint j) moves in that frame as -R^T (v + w x (p - t)), so
 
     dd/dq_j = -g . (v_j + w_j x (p - t)),   g = R_c dd/dp_c  (the gradient in the base frame),
 

@@ -6,10 +6,11 @@
         [--no-grpc] [--out docs/bench/composite]
 
 In process, per batch size B (paired samples: a configuration and a point each, points uniform
-in the composite's box, then uniform within 0.15 m of the palm): the arm model's values (what the ratios divide by), its values + dd/dq,
-the composite's values, its values + dd/dq over all 23 joints and 29 links, and its
-min-over-links with the closest link's dd/dq. Each repeat times them side by side
-(``timing.measure_side_by_side``); figures are medians over repeats, microseconds per sample.
+in the composite's box, then uniform within 0.15 m of the palm): the arm model's values (what
+the ratios divide by), its values + dd/dq, the composite's values, its values + dd/dq over all
+23 joints and 29 links, and its min-over-links with the closest link's dd/dq. Each repeat times
+them side by side (``timing.measure_side_by_side``); figures are medians over repeats,
+microseconds per sample.
 
 Through gRPC, one configuration against ``--cloud-points`` points (cloud mode, what a planner
 sends), p50 of the call's latency for the same five, and paired B = 64.
