@@ -1,8 +1,8 @@
 """ForwardKinematics: link poses and geometric Jacobians of a served model's robot.
 
 Every model is served with the kinematics of the robot description it was trained for:
-the pytorch-kinematics chain built from ``ServedModel.robot.urdf_text`` (built once per
-loaded model, cached here). Poses and Jacobians are computed in float64 on the CPU and
+``ServedModel.robot.urdf_text`` walked by ``rndf_server.chain_poses`` (built once per loaded
+model, cached here). Poses and Jacobians are computed in float64 on the CPU and
 sent as float32. Validation is ``rndf_client.kinematics``'s (the fake server applies it
 too). Pure: knows nothing of gRPC.
 """
@@ -14,14 +14,13 @@ import threading
 import weakref
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
-import torch
 
 from rndf_client import kinematics as wire_kinematics
 from rndf_client import wire
 from rndf_client._gen.rndf.v1 import kinematics_pb2
+from rndf_server.chain_poses import ChainPoses
 from rndf_server.errors import InvalidArgument, ResourceExhausted, ServiceError
 from rndf_server.registry import ModelRegistry, ServedModel
 
@@ -77,65 +76,51 @@ class ModelKinematics:
     """Forward kinematics of one model's robot: the links of ``Model.robot.link_names`` as
     functions of the m joints of ``Model.robot.joints``.
 
-    Poses are pytorch-kinematics' (one pass over the tree); geometric Jacobians are built from
-    the same pass: the column of joint j for link l is (z_j x (p_l - p_j), z_j) for a revolute
-    joint and (z_j, 0) for a prismatic one, z_j and p_j the joint's axis and origin (its child
-    link's frame) in the base frame, and zero where j is not between the root and l.
+    Poses are ``rndf_server.chain_poses``' (the URDF's tree walked in float64 numpy, what
+    culling uses: tens of microseconds for a few configurations, where a torch walk pays its
+    dispatch per joint); geometric Jacobians are built from the same pass: the column of joint
+    j for link l is (z_j x (p_l - p_j), z_j) for a revolute joint and (z_j, 0) for a prismatic
+    one, z_j and p_j the joint's axis and origin (its child link's frame) in the base frame, and
+    zero where j is not between the root and l.
     """
 
     def __init__(self, urdf_text: str, joint_names: tuple[str, ...], link_names: tuple[str, ...]) -> None:
-        from rndf.robot import _build_chain
-
-        self.chain = _build_chain(urdf_text).to(dtype=torch.float64)
-        self.link_names = link_names
-        chain_joints = list(self.chain.get_joint_parameter_names())
-        missing = [name for name in joint_names if name not in chain_joints]
+        joints, parent_of = _movable_joints(urdf_text, joint_names)
+        missing = [name for name in joint_names if name not in joints]
         if missing:
             raise ValueError(f"the robot's URDF has no joints {missing}")
-        self._chain_order = np.array([joint_names.index(name) for name in chain_joints])  # q -> chain
-        frames = set(self.chain.get_frame_names(exclude_fixed=False))
-        absent = [name for name in link_names if name not in frames]
-        if absent:
-            raise ValueError(f"the robot's URDF has no links {absent}")
-        joints, parent_of = _movable_joints(urdf_text, joint_names)
+        self.link_names = link_names
         self._joints = [joints[name] for name in joint_names]  # (m,) in the column order of q
+        # every link, then every joint's child link: one pass gives both
+        self._chain = ChainPoses(urdf_text, joint_names, [*link_names, *(j.child for j in self._joints)])
         # (L, m) True where joint j moves link l
         self._moves = np.zeros((len(link_names), len(joint_names)), dtype=bool)
         for index, link in enumerate(link_names):
             for joint in _ancestors(link, joints, parent_of):
                 self._moves[index, joints[joint].column] = True
         self.n_joints = len(joint_names)
-
-    def _frames(self, q: np.ndarray) -> dict[str, Any]:
-        q_chain = torch.from_numpy(np.asarray(q, np.float64)[:, self._chain_order])  # (B, m) chain order
-        return self.chain.forward_kinematics(q_chain)
+        self._axes = np.stack([j.axis for j in self._joints]) if self._joints else np.zeros((0, 3))
+        self._prismatic = np.array([j.prismatic for j in self._joints], dtype=bool)
 
     def poses(self, q: np.ndarray) -> np.ndarray:
         """q (B, m) -> link poses (B, L, 4, 4) float64, base frame."""
         if q.shape[0] == 0:
             return np.empty((0, len(self.link_names), 4, 4))
-        frames = self._frames(q)
-        # L x (B, 4, 4) -> (B, L, 4, 4)
-        return torch.stack([frames[name].get_matrix() for name in self.link_names], dim=1).numpy()
+        return self._chain(q)[:, : len(self.link_names)]
 
     def poses_and_jacobians(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """q (B, m) -> poses (B, L, 4, 4) and geometric Jacobians (B, L, 6, m), float64."""
         n, n_links = q.shape[0], len(self.link_names)
         if n == 0:
             return np.empty((0, n_links, 4, 4)), np.zeros((0, n_links, 6, self.n_joints))
-        frames = self._frames(q)
-        poses = torch.stack([frames[name].get_matrix() for name in self.link_names], dim=1).numpy()
-        joint_poses = torch.stack(
-            [frames[j.child].get_matrix() for j in self._joints], dim=1
-        ).numpy()  # (B, m, 4, 4)
-        axes = np.einsum(
-            "bjik,jk->bji", joint_poses[..., :3, :3], np.stack([j.axis for j in self._joints])
-        )  # (B, m, 3)
+        frames = self._chain(q)
+        poses, joint_poses = frames[:, :n_links], frames[:, n_links:]  # (B, L, 4, 4), (B, m, 4, 4)
+        axes = np.einsum("bjik,jk->bji", joint_poses[..., :3, :3], self._axes)  # (B, m, 3)
         origins = joint_poses[..., :3, 3]  # (B, m, 3)
-        prismatic = np.array([j.prismatic for j in self._joints])
+        prismatic = self._prismatic[None, None, :, None]
         lever = poses[:, :, None, :3, 3] - origins[:, None]  # (B, L, m, 3)
-        linear = np.where(prismatic[None, None, :, None], axes[:, None], np.cross(axes[:, None], lever))
-        angular = np.where(prismatic[None, None, :, None], 0.0, np.broadcast_to(axes[:, None], lever.shape))
+        linear = np.where(prismatic, axes[:, None], np.cross(axes[:, None], lever))
+        angular = np.where(prismatic, 0.0, np.broadcast_to(axes[:, None], lever.shape))
         jacobian = np.concatenate([linear, angular], axis=-1) * self._moves[None, :, :, None]  # (B, L, m, 6)
         return poses, np.ascontiguousarray(jacobian.transpose(0, 1, 3, 2))
 
@@ -166,7 +151,7 @@ def kinematics_of(model: ServedModel) -> ModelKinematics:
             )
         try:
             built = ModelKinematics(text, tuple(model.robot.joint_names), tuple(model.robot.link_names))
-        except Exception as exc:  # a checkpoint's URDF that pytorch-kinematics refuses
+        except Exception as exc:  # a checkpoint's URDF that the tree walk refuses
             logger.warning("model %s: no forward kinematics (%s)", model.id, exc)
             raise InvalidArgument(
                 f"model_id: the robot description of model {model.id!r} gives no kinematic chain: {exc}"

@@ -104,7 +104,15 @@ def test_tree_kinematics_of_the_arm_with_the_hand():
     rng = np.random.default_rng(1)
     q = rng.uniform(robot.joint_limits[:, 0], robot.joint_limits[:, 1], (2, robot.n_joints))
     poses = kinematics.poses(q)
-    np.testing.assert_allclose(poses, robot.forward_kinematics(q).numpy(), atol=1e-12)
+    import torch
+
+    from rndf.kinematics import KinematicTree  # the composite's walk of the same URDF, torch float64
+
+    tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names)
+    tree = tree.to(dtype=torch.float64, device="cpu")
+    np.testing.assert_allclose(poses, tree.forward(torch.from_numpy(q)).poses.numpy(), atol=1e-12)
+    # pytorch-kinematics keeps the URDF's origins in float32
+    np.testing.assert_allclose(poses, robot.forward_kinematics(q).numpy(), atol=1e-6)
     jacobian = kinematics.jacobians(q)
     fd = _finite_difference_jacobian(kinematics.poses, q)
     np.testing.assert_allclose(jacobian, fd, atol=1e-6, rtol=0)
