@@ -1,16 +1,22 @@
 """Where the planner's distances and kinematics come from.
 
-A backend answers two questions about the robot at one configuration q (m,):
+A backend answers these questions about the robot at one configuration q (m,):
 
 * ``kinematics(q)``: link poses (L, 4, 4) and geometric Jacobians (L, 6, m), base frame;
-* ``closest(q, clouds)``: for each point cloud (N_k, 3) and each link, the link's signed
-  distance to its closest point of the cloud (L,), which point that is (L,), and the
-  distance's gradient dd/dq (L, m) at that point.
+* ``distances(q, points)``: every point's (N, 3) signed distance to every link, (N, L);
+  ``distances_batch(qs, points)`` the same for B configurations at once, (B, N, L);
+* ``point_jacobians(q, points, links)``: dd/dq (K, m) of link ``links[k]``'s distance to
+  ``points[k]``, for K (point, link) pairs;
+* ``closest(q, clouds)``: both composed: for each point cloud (N_k, 3) and each link, the
+  link's signed distance to its closest point of the cloud (L,), which point that is (L,),
+  and the distance's gradient dd/dq (L, m) at that point.
 
-`ServiceBackend` asks the rndf server (two Distance calls per ``closest``: every point's
-distance to every link, then the Jacobian of each link at its closest point only; one
-ForwardKinematics call per ``kinematics``). The exact backend (`rndf_grasp.exact`) answers
-the same from the robot's meshes.
+The planner asks ``distances`` at every point SLSQP tries and ``point_jacobians`` only where
+SLSQP wants gradients (its line search's trial points need values only).
+`ServiceBackend` asks the rndf server (one Distance call in cloud mode for ``distances``, one
+in paired mode with Jacobians for ``point_jacobians``; one ForwardKinematics call per
+``kinematics``). The exact backend (`rndf_grasp.exact`) answers the same from the robot's
+meshes.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import numpy as np
 
 from rndf_grasp.errors import ModelMissing
 
-__all__ = ["MODEL_ID", "Backend", "Closest", "ServiceBackend"]
+__all__ = ["MODEL_ID", "Backend", "Closest", "ServiceBackend", "closest_points", "split_closest"]
 
 logger = logging.getLogger(__name__)
 
@@ -50,6 +56,12 @@ class Backend(Protocol):
     def kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
 
     def kinematics_batch(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def distances(self, q: np.ndarray, points: np.ndarray) -> np.ndarray: ...
+
+    def distances_batch(self, qs: np.ndarray, points: np.ndarray) -> np.ndarray: ...
+
+    def point_jacobians(self, q: np.ndarray, points: np.ndarray, links: np.ndarray) -> np.ndarray: ...
 
     def closest(self, q: np.ndarray, clouds: list[np.ndarray]) -> list[Closest]: ...
 
@@ -113,32 +125,52 @@ class ServiceBackend:
         result = self.client.forward_kinematics(np.asarray(q, np.float64), jacobian=True)
         return np.asarray(result.link_poses, np.float64), np.asarray(result.jacobian, np.float64)
 
-    def closest(self, q: np.ndarray, clouds: list[np.ndarray]) -> list[Closest]:
-        sizes = [len(c) for c in clouds]
-        points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 3) for c in clouds])
-        n_links = len(self.link_names)
-        if len(points) == 0:
-            return [Closest(np.full(n_links, np.inf), np.zeros(n_links, int), np.zeros((n_links, len(q))))]
-        self.calls += 2
-        d = np.asarray(self.client.distance(q, points, mode="cloud").d, np.float64)  # (N, L)
-        per_cloud = split_closest(d, sizes)
-        # the Jacobian of each link at its closest point of each cloud: K * L paired rows
-        offsets = np.cumsum([0, *sizes[:-1]])
-        rows = np.concatenate(  # (K*L,); an empty cloud's rows are any valid point, zeroed below
-            [
-                offsets[k] + index if sizes[k] else np.zeros_like(index)
-                for k, (_, index) in enumerate(per_cloud)
-            ]
+    def distances(self, q: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(N, L) signed distances of every point to every link at q (one Distance call)."""
+        self.calls += 1
+        return np.asarray(self.client.distance(q, points, mode="cloud").d, np.float64)
+
+    def distances_batch(self, qs: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(B, N, L) for B configurations qs (B, m) (one Distance call)."""
+        self.calls += 1
+        qs = np.asarray(qs, np.float64).reshape(-1, len(self.joint_names))
+        return np.asarray(self.client.distance(qs, points, mode="cloud").d, np.float64).reshape(
+            len(qs), len(points), len(self.link_names)
         )
-        q_rows = np.repeat(np.asarray(q, np.float64)[None], len(rows), axis=0)
-        result = self.client.distance(q_rows, points[rows], mode="paired", jacobian=True)
-        jac = np.asarray(result.jacobian, np.float64)  # (K*L, L, m)
-        link = np.tile(np.arange(n_links), len(clouds))
-        own = jac[np.arange(len(rows)), link]  # (K*L, m): row r's own link
-        out = []
-        for k, (value, index) in enumerate(per_cloud):
-            block = own[k * n_links : (k + 1) * n_links]
-            if sizes[k] == 0:
-                block = np.zeros_like(block)
-            out.append(Closest(value, index, block))
-        return out
+
+    def point_jacobians(self, q: np.ndarray, points: np.ndarray, links: np.ndarray) -> np.ndarray:
+        """(K, m) dd/dq of link ``links[k]`` at ``points[k]`` (one paired Distance call)."""
+        self.calls += 1
+        q_rows = np.repeat(np.asarray(q, np.float64)[None], len(points), axis=0)
+        result = self.client.distance(q_rows, points, mode="paired", jacobian=True)
+        jac = np.asarray(result.jacobian, np.float64)  # (K, L, m)
+        return jac[np.arange(len(points)), np.asarray(links)]
+
+    def closest(self, q: np.ndarray, clouds: list[np.ndarray]) -> list[Closest]:
+        return closest_points(self, q, clouds)
+
+
+def closest_points(backend: Backend, q: np.ndarray, clouds: list[np.ndarray]) -> list[Closest]:
+    """Each link's closest point of each cloud and its dd/dq, from ``distances`` (every
+    point) and ``point_jacobians`` (each link at its closest point of each cloud only)."""
+    sizes = [len(c) for c in clouds]
+    points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 3) for c in clouds])
+    n_links = len(backend.link_names)
+    if len(points) == 0:
+        return [Closest(np.full(n_links, np.inf), np.zeros(n_links, int), np.zeros((n_links, len(q))))] * len(
+            clouds
+        )
+    per_cloud = split_closest(backend.distances(q, points), sizes)
+    offsets = np.cumsum([0, *sizes[:-1]])
+    filled = [k for k in range(len(clouds)) if sizes[k]]
+    rows = np.concatenate([offsets[k] + per_cloud[k][1] for k in filled])  # (K*L,)
+    links = np.tile(np.arange(n_links), len(filled))
+    own = backend.point_jacobians(q, points[rows], links)  # (K*L, m)
+    out = []
+    for k, (value, index) in enumerate(per_cloud):
+        if sizes[k]:
+            j = filled.index(k)
+            out.append(Closest(value, index, own[j * n_links : (j + 1) * n_links]))
+        else:
+            out.append(Closest(value, index, np.zeros((n_links, len(q)))))
+    return out

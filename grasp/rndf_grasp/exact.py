@@ -5,8 +5,8 @@ each link mesh by libigl's AABB tree, sign by winding number) for the ``iiwa-all
 robot description (rndf/robots/iiwa_allegro.urdf, the hand's visual meshes); kinematics are
 the server's own (``rndf_server.kinematics``, pytorch-kinematics on the same URDF).
 Gradients dd/dq are forward finite differences (step 1e-4 rad) of each link's distance to
-its closest point. This module imports torch (through rndf); the service path never imports
-it.
+each point asked. This module imports torch (through rndf); the service path never
+imports it.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import logging
 
 import numpy as np
 
-from rndf_grasp.backend import MODEL_ID, Closest, split_closest
+from rndf_grasp.backend import MODEL_ID, Closest, closest_points
 
 __all__ = ["ExactBackend"]
 
@@ -65,30 +65,33 @@ class ExactBackend:
             out[:, link] = field.signed_distance((points - t) @ R)  # R^T (p - t), row-wise
         return out
 
-    def closest(self, q: np.ndarray, clouds: list[np.ndarray]) -> list[Closest]:
-        q = np.asarray(q, np.float64)
-        m, n_links = len(q), len(self.fields)
-        sizes = [len(c) for c in clouds]
-        points = np.concatenate([np.asarray(c, np.float64).reshape(-1, 3) for c in clouds])
+    def distances(self, q: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(N, L) exact signed distances of every point to every link at q."""
         self.calls += 1
-        poses = self.poses(q[None])[0]
-        offsets = np.cumsum([0, *sizes[:-1]])
-        d = self.link_distances(poses, points) if len(points) else np.zeros((0, n_links))  # (N, L)
-        per_cloud = split_closest(d, sizes)
-        # forward differences: each link's distance to its closest point of every cloud at
-        # q + h e_j, one query per link for all clouds
-        shifted = self.poses(q[None] + FD_STEP * np.eye(m))  # (m, L, 4, 4)
-        filled = [k for k in range(len(clouds)) if sizes[k]]
-        targets = np.stack([points[offsets[k] + per_cloud[k][1]] for k in filled], axis=1)  # (L, K, 3)
-        values = np.stack([per_cloud[k][0] for k in filled], axis=1)  # (L, K)
-        jac = np.zeros((n_links, len(filled), m))
-        for link, field in enumerate(self.fields):
-            R, t = shifted[:, link, :3, :3], shifted[:, link, :3, 3]  # (m, 3, 3), (m, 3)
-            local = np.einsum("jba,jkb->jka", R, targets[link][None] - t[:, None])  # (m, K, 3) link frame
-            moved = field.signed_distance(local.reshape(-1, 3)).reshape(m, len(filled))
-            jac[link] = ((moved - values[link]) / FD_STEP).T  # (K, m)
-        out = []
-        for k, (value, index) in enumerate(per_cloud):
-            block = jac[:, filled.index(k)] if sizes[k] else np.zeros((n_links, m))
-            out.append(Closest(value, index, block))
+        poses = self.poses(np.asarray(q, np.float64)[None])[0]
+        return self.link_distances(poses, np.asarray(points, np.float64))
+
+    def distances_batch(self, qs: np.ndarray, points: np.ndarray) -> np.ndarray:
+        """(B, N, L) for B configurations qs (B, m)."""
+        self.calls += 1
+        poses = self.poses(np.asarray(qs, np.float64).reshape(-1, len(self.joint_names)))
+        return np.stack([self.link_distances(P, np.asarray(points, np.float64)) for P in poses])
+
+    def point_jacobians(self, q: np.ndarray, points: np.ndarray, links: np.ndarray) -> np.ndarray:
+        """(K, m) forward differences of link ``links[k]``'s distance to ``points[k]``."""
+        self.calls += 1
+        q = np.asarray(q, np.float64)
+        points, links = np.asarray(points, np.float64), np.asarray(links)
+        m = len(q)
+        poses = self.poses(np.concatenate([q[None], q[None] + FD_STEP * np.eye(m)]))  # (1 + m, L, 4, 4)
+        out = np.zeros((len(points), m))
+        for link in np.unique(links):
+            rows = np.flatnonzero(links == link)
+            R, t = poses[:, link, :3, :3], poses[:, link, :3, 3]  # (1 + m, 3, 3), (1 + m, 3)
+            local = np.einsum("jba,jkb->jka", R, points[rows][None] - t[:, None])  # (1 + m, K_l, 3)
+            d = self.fields[link].signed_distance(local.reshape(-1, 3)).reshape(m + 1, len(rows))
+            out[rows] = ((d[1:] - d[0]) / FD_STEP).T  # (K_l, m)
         return out
+
+    def closest(self, q: np.ndarray, clouds: list[np.ndarray]) -> list[Closest]:
+        return closest_points(self, q, clouds)

@@ -11,6 +11,8 @@ import numpy as np
 
 __all__ = [
     "ARM_JOINTS",
+    "FINGER_FIRST_JOINT",
+    "FINGER_LINKS",
     "HAND_LINKS",
     "PALM",
     "contact_links",
@@ -27,6 +29,7 @@ FINGER_LINKS = {
     "thumb": ("link_12.0", "link_13.0", "link_14.0", "link_15.0", "link_15.0_tip"),
 }
 HAND_LINKS = (PALM, *(link for links in FINGER_LINKS.values() for link in links))
+FINGER_FIRST_JOINT = {"index": 0, "middle": 4, "ring": 8, "thumb": 12}  # hand joint of each digit's base
 FOREARM_LINKS = ("lbr_iiwa_link_5", "lbr_iiwa_link_6")
 
 

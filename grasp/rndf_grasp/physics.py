@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rndf_grasp.hand import ARM_JOINTS, FINGER_LINKS, HAND_LINKS
+from rndf_grasp.hand import ARM_JOINTS, FINGER_FIRST_JOINT, FINGER_LINKS, HAND_LINKS
 from rndf_grasp.scene import Scene, Shape
 
 __all__ = ["PhysicsResult", "physics_check", "render_png", "robot_urdf_path"]
@@ -176,10 +176,9 @@ def squeezed(
     """q with the contact fingers' flexion joints closed by ``squeeze`` rad (within limits)."""
     out = np.array(q, dtype=np.float64)
     fingers = ("index", "thumb") if grasp_type == "pinch" else tuple(FINGER_LINKS)
-    first = {"index": 0, "middle": 4, "ring": 8, "thumb": 12}
     for finger in fingers:
         for k in (1, 2, 3):
-            j = ARM_JOINTS + first[finger] + k
+            j = ARM_JOINTS + FINGER_FIRST_JOINT[finger] + k
             out[j] = min(out[j] + squeeze, upper[j])
     del joint_names
     return out

@@ -27,10 +27,18 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rndf_grasp.backend import Backend, Closest
+from rndf_grasp.backend import Backend
 from rndf_grasp.closure import ClosureResult, force_closure
 from rndf_grasp.errors import OutOfReach
-from rndf_grasp.hand import ARM_JOINTS, PALM, contact_links, object_offset, preshape
+from rndf_grasp.hand import (
+    ARM_JOINTS,
+    FINGER_FIRST_JOINT,
+    FINGER_LINKS,
+    PALM,
+    contact_links,
+    object_offset,
+    preshape,
+)
 from rndf_grasp.ik import approach_targets, solve_palm_ik
 from rndf_grasp.meshes import farthest_points, interior_points, sample_surface
 from rndf_grasp.scene import Scene
@@ -51,15 +59,20 @@ class PlannerConfig:
     obstacle_clearance: float = 0.01  # d_min, m
     free_clearance: float = 0.005  # free links from the object, m (the clouds' gaps: > 0)
     tau: float = 0.002  # smooth max temperature, m
-    restarts: int = 2
-    max_iterations: int = 50
+    restarts: int = 3
+    max_iterations: int = 25
+    ftol: float = 1e-4  # SLSQP's tolerance on the objective (centimetres)
     object_points: int = 300
     interior_points: int = 200
-    obstacle_points: int = 100  # per obstacle shape
+    obstacle_points: int = 80  # per obstacle shape
     table_spacing: float = 0.02  # m
-    table_radius: float = 0.3  # table points within this of the object, m
+    table_radius: float = 0.18  # table points within this of the object, m
+    active_radius: float = 0.2  # obstacle points SLSQP sees: this near the robot at its start, m
     contact_tolerance: float = 0.005  # a contact link within this of the surface is in contact
     mu: float = 0.5
+    closing_steps: int = 3  # finger-closing steps after SLSQP (`close_hand`)
+    closing_target: float = 0.0005  # m from the surface where a closed finger's first link stops
+    closing_max_step: float = 0.4  # rad per closing step
     seed: int = 0
 
 
@@ -171,58 +184,101 @@ class PlanResult:
             "restarts": self.restarts,
             "start": self.start,
             "iterations": self.iterations,
+            "history": self.history,
             "q": [float(x) for x in self.q],
         }
 
 
 class _Evaluation:
-    """Objective, constraints and their gradients at q, computed once per q for SLSQP."""
+    """Objective, constraints and their gradients at q for SLSQP: the values (one
+    ``distances`` query over every cloud point) once per q, the gradients (one
+    ``point_jacobians`` query at each link's closest object point and closest obstacle
+    point) only where SLSQP asks for them."""
 
-    def __init__(self, backend: Backend, problem: PlanningProblem, config: PlannerConfig) -> None:
+    def __init__(
+        self,
+        backend: Backend,
+        problem: PlanningProblem,
+        config: PlannerConfig,
+        obstacle_mask: np.ndarray | None = None,
+    ) -> None:
         self.backend, self.problem, self.config = backend, problem, config
-        self._x: np.ndarray | None = None
         self.scale = 0.01  # objective and constraints in centimetres, for SLSQP's tolerances
-        finite_obstacles = len(problem.obstacle_points) > 0
-        self.use_obstacles = finite_obstacles
+        obstacles = (
+            problem.obstacle_points if obstacle_mask is None else problem.obstacle_points[obstacle_mask]
+        )
+        self.use_obstacles = len(obstacles) > 0
+        # the object: its surface and interior points as one cloud (a link sunk into the
+        # object is far from the surface but holds interior points), then the obstacles
+        self.n_surface = len(problem.object_points)
+        self.n_object = self.n_surface + len(problem.object_interior)
+        parts = [problem.object_points, problem.object_interior]
+        if self.use_obstacles:
+            parts.append(obstacles)
+        self.points = np.concatenate(parts)  # (N, 3)
+        self._x: np.ndarray | None = None
+        self._gx: np.ndarray | None = None
+        self.evaluations = 0
+        self.gradient_evaluations = 0
 
     def at(self, x: np.ndarray) -> None:
+        """The values at x: f, g, and each link's closest points."""
         if self._x is not None and np.array_equal(x, self._x):
             return
         q = np.clip(x, self.backend.lower, self.backend.upper)
         p, c = self.problem, self.config
-        clouds = [p.object_points, p.object_interior] + ([p.obstacle_points] if self.use_obstacles else [])
-        results = self.backend.closest(q, clouds)
-        surface, inner = results[0], results[1]
-        # the object: its surface and interior points together (a link inside the object is
-        # far from the surface but holds interior points)
-        deeper = inner.d < surface.d  # (L,)
-        obj = Closest(
-            np.where(deeper, inner.d, surface.d),
-            surface.index,
-            np.where(deeper[:, None], inner.jacobian, surface.jacobian),
-        )
-        dc, Jc = obj.d[p.contact], obj.jacobian[p.contact]
-        pull, w_pull = smooth_max(dc, c.tau)
-        push, w_push = smooth_max(-dc - c.penetration_allowance, c.tau)
+        d = self.backend.distances(q, self.points)  # (N, L)
+        self.last_distances = d
+        self.evaluations += 1
+        links = np.arange(d.shape[1])
+        self.object_index = np.argmin(d[: self.n_object], axis=0)  # (L,) into surface + interior
+        obj = d[self.object_index, links]  # (L,)
+        self.surface_index = np.argmin(d[: self.n_surface], axis=0)  # (L,) for the closure check
+        dc = obj[p.contact]
+        pull, self._w_pull = smooth_max(dc, c.tau)
+        push, self._w_push = smooth_max(-dc - c.penetration_allowance, c.tau)
         self.f = (c.lambda1 * pull + c.lambda2 * push) / self.scale
-        self.gf = (c.lambda1 * w_pull @ Jc - c.lambda2 * w_push @ Jc) / self.scale
-        g, G = [obj.d[p.free] - c.free_clearance], [obj.jacobian[p.free]]
+        g = [obj[p.free] - c.free_clearance]
         if self.use_obstacles:
-            g.append(results[2].d - c.obstacle_clearance)
-            G.append(results[2].jacobian)
-        self.g, self.G = np.concatenate(g) / self.scale, np.concatenate(G) / self.scale
+            self.obstacle_index = self.n_object + np.argmin(d[self.n_object :], axis=0)  # (L,)
+            obstacle = d[self.obstacle_index, links]
+            g.append(obstacle - c.obstacle_clearance)
+            self.obstacle_d = float(obstacle.min())
+        else:
+            self.obstacle_d = math.inf
+        self.g = np.concatenate(g) / self.scale
+        self.object_d = obj
         self.contact_d = dc
-        self.contact_index = obj.index[p.contact]
-        self.free_d = float(obj.d[p.free].min()) if len(p.free) else math.inf
-        self.obstacle_d = float(results[2].d.min()) if self.use_obstacles else math.inf
+        self.contact_index = self.surface_index[p.contact]
+        self.free_d = float(obj[p.free].min()) if len(p.free) else math.inf
+        self.q = q
         self._x = np.array(x, copy=True)
+
+    def gradients(self, x: np.ndarray) -> None:
+        """dd/dq at x of each link's distance to its closest object and obstacle points."""
+        self.at(x)
+        if self._gx is not None and np.array_equal(x, self._gx):
+            return
+        p, c = self.problem, self.config
+        n_links = len(self.object_d)
+        rows = [self.object_index] + ([self.obstacle_index] if self.use_obstacles else [])
+        jac = self.backend.point_jacobians(
+            self.q, self.points[np.concatenate(rows)], np.tile(np.arange(n_links), len(rows))
+        )  # (K * L, m)
+        self.gradient_evaluations += 1
+        self.object_jacobian = jac[:n_links]  # (L, m)
+        Jc = self.object_jacobian[p.contact]
+        self.gf = (c.lambda1 * self._w_pull @ Jc - c.lambda2 * self._w_push @ Jc) / self.scale
+        G = [self.object_jacobian[p.free]] + ([jac[n_links:]] if self.use_obstacles else [])
+        self.G = np.concatenate(G) / self.scale
+        self._gx = np.array(x, copy=True)
 
     def fun(self, x: np.ndarray) -> float:
         self.at(x)
         return self.f
 
     def jac(self, x: np.ndarray) -> np.ndarray:
-        self.at(x)
+        self.gradients(x)
         return self.gf
 
     def cons(self, x: np.ndarray) -> np.ndarray:
@@ -230,12 +286,156 @@ class _Evaluation:
         return self.g
 
     def cons_jac(self, x: np.ndarray) -> np.ndarray:
-        self.at(x)
+        self.gradients(x)
         return self.G
+
+    def start_scores(self, qs: np.ndarray) -> np.ndarray:
+        """(B,) how bad each start q (B, m) is, from one batched ``distances_batch`` query:
+        the sum of its constraint violations (cm), plus its objective / 1000 (ties)."""
+        qs = np.clip(qs, self.backend.lower, self.backend.upper)
+        p, c = self.problem, self.config
+        d = self.backend.distances_batch(qs, self.points)  # (B, N, L)
+        obj = d[:, : self.n_object].min(axis=1)  # (B, L)
+        violation = np.maximum(0.0, c.free_clearance - obj[:, p.free]).sum(axis=1)
+        if self.use_obstacles:
+            obstacle = d[:, self.n_object :].min(axis=1)  # (B, L)
+            violation += np.maximum(0.0, c.obstacle_clearance - obstacle).sum(axis=1)
+        objective = np.array(
+            [
+                c.lambda1 * smooth_max(dc, c.tau)[0]
+                + c.lambda2 * smooth_max(-dc - c.penetration_allowance, c.tau)[0]
+                for dc in obj[:, p.contact]
+            ]
+        )
+        return (violation + 1e-3 * objective) / self.scale
+
+    def obstacles_near(self, radius: float) -> np.ndarray:
+        """(M,) bool over the problem's obstacle points: within ``radius`` of some link at
+        the last q evaluated (the nearest one at least)."""
+        d = self.last_distances[self.n_object :].min(axis=1)  # (M,)
+        near = d < radius
+        near[np.argmin(d)] = True
+        return near
 
     @property
     def feasible(self) -> bool:
         return bool(np.all(self.g >= -1e-3 / self.scale * 0.1))  # within 0.1 mm
+
+
+def digits_touching(evaluation: _Evaluation, tolerance: float) -> int:
+    """How many of the hand's digits (index, middle, ring, thumb) have a contact link within
+    ``tolerance`` of the object (by the backend)."""
+    names = list(evaluation.backend.link_names)
+    contact = set(evaluation.problem.contact.tolist())
+    count = 0
+    for links in FINGER_LINKS.values():
+        own = [names.index(n) for n in links if names.index(n) in contact]
+        if own and float(evaluation.object_d[own].min()) <= tolerance:
+            count += 1
+    return count
+
+
+def grasp_closure(evaluation: _Evaluation, problem: PlanningProblem, config: PlannerConfig) -> ClosureResult:
+    """Force closure of the contact links within the contact tolerance (by the backend's
+    distances), at the object's surface points nearest to them, with their normals."""
+    in_contact = evaluation.contact_d <= config.contact_tolerance
+    index = evaluation.contact_index[in_contact]
+    return force_closure(problem.object_points[index], problem.object_normals[index], config.mu)
+
+
+def good_enough(
+    evaluation: _Evaluation, touching: int, closure: ClosureResult, config: PlannerConfig
+) -> bool:
+    """A feasible restart that ends the search: pinch, both fingertips within twice the
+    contact tolerance (two point contacts are never in force closure); power and wrap,
+    force closure with at least three digits touching (`digits_touching`)."""
+    if evaluation.problem.grasp_type == "pinch":
+        return float(evaluation.contact_d.max()) <= 2 * config.contact_tolerance
+    return closure.closure and touching >= 3
+
+
+def close_hand(evaluation: _Evaluation, q: np.ndarray, config: PlannerConfig) -> np.ndarray:
+    """The contact fingers closed onto the object, the arm kept.
+
+    Each finger with a contact link, not yet touching: its three flexion joints (the ones
+    the physics check squeezes) turned together by the angle t at which, to first order in
+    the backend's dd/dq, its first contact link comes to ``closing_target`` from the
+    surface. Every finger's trial, at t and at t / 2, one finger at a time, is checked in
+    one batched ``distances_batch`` query against the object and the obstacle points near
+    the hand (a finger turned by at most ``closing_max_step`` cannot reach the others): a
+    trial is kept where it breaks no constraint of the finger's links (obstacles, the
+    table, free links off the object) and sinks no contact link deeper than before (or than
+    the allowed penetration). The kept trials together are the next q, evaluated in full;
+    ``closing_steps`` such rounds. Returns the closed q (``evaluation`` holds its values).
+    """
+    p, c = evaluation.problem, config
+    names = list(evaluation.backend.link_names)
+    contact = set(p.contact.tolist())
+    upper = evaluation.backend.upper
+    fingers = []
+    for finger, links in FINGER_LINKS.items():
+        own = [names.index(n) for n in links if names.index(n) in contact]
+        if own:
+            joints = ARM_JOINTS + FINGER_FIRST_JOINT[finger] + np.array([1, 2, 3])
+            fingers.append((np.array(own), np.array([names.index(n) for n in links]), joints))
+    is_contact = np.isin(np.arange(len(names)), p.contact)
+    q = np.array(q, dtype=np.float64)
+    for _ in range(c.closing_steps):
+        evaluation.gradients(q)
+        if not evaluation.feasible:
+            break
+        deepest = min(float(evaluation.contact_d.min()), -c.penetration_allowance)
+        trials, owners = [], []
+        for own, moving, joints in fingers:
+            d = evaluation.object_d[own]  # (k,)
+            rate = evaluation.object_jacobian[own][:, joints].sum(axis=1)  # (k,) dd/dt, m/rad
+            closing = rate < -1e-3
+            if float(d.min()) <= c.closing_target + 0.5e-3 or not closing.any():
+                continue  # touching, or no closing motion brings it nearer
+            t = min(float(np.min((d[closing] - c.closing_target) / -rate[closing])), c.closing_max_step)
+            for fraction in (1.0, 0.5):
+                trial = q.copy()
+                trial[joints] = np.minimum(q[joints] + fraction * t, upper[joints])
+                trials.append(trial)
+                owners.append(moving)
+        if not trials:
+            break
+        d_now = evaluation.last_distances  # (N, L) at q
+        n_obj = evaluation.n_object
+        hand = np.unique(np.concatenate([f[1] for f in fingers]))
+        near = n_obj + np.flatnonzero(d_now[n_obj:, hand].min(axis=1) < 0.06)  # obstacle points near
+        points = np.concatenate([evaluation.points[:n_obj], evaluation.points[near]])
+        d = evaluation.backend.distances_batch(np.stack(trials), points)  # (T, N', L)
+        obj = d[:, :n_obj].min(axis=1)  # (T, L)
+        obstacle = d[:, n_obj:].min(axis=1) if len(near) else np.full_like(obj, np.inf)
+        step = q.copy()
+        accepted = set()
+        for trial, moving, o, ob in zip(trials, owners, obj, obstacle):
+            key = int(moving[0])
+            if key in accepted:
+                continue  # its full step was kept; the half step is not needed
+            ok = (
+                np.all(ob[moving] >= c.obstacle_clearance - 1e-4)
+                and np.all(o[moving][is_contact[moving]] >= deepest - 1e-4)
+                and np.all(o[moving][~is_contact[moving]] >= c.free_clearance - 1e-4)
+            )
+            if ok:
+                step[moving_joints(trial, q)] = trial[moving_joints(trial, q)]
+                accepted.add(key)
+        if not accepted:
+            break
+        evaluation.at(step)
+        if not evaluation.feasible:  # the fingers together break what each alone did not
+            evaluation.at(q)
+            break
+        q = step
+    evaluation.at(q)
+    return q
+
+
+def moving_joints(trial: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Indices where ``trial`` differs from ``q``."""
+    return np.flatnonzero(trial != q)
 
 
 def initial_poses(
@@ -277,41 +477,62 @@ def plan_grasp(
     started, calls0 = time.perf_counter(), backend.calls
     problem = PlanningProblem.build(scene, grasp_type, backend.link_names, config)
     starts = initial_poses(backend, problem, config, scene)
+    if len(starts) > 1 and config.restarts > 1:
+        # the starts ranked by how far they break the constraints (an approach with the arm
+        # in an obstacle or the fingers in the table first seldom ends feasible): one
+        # batched query for all of them
+        scores = _Evaluation(backend, problem, config).start_scores(np.stack([s[0] for s in starts]))
+        starts = [starts[i] for i in np.argsort(scores, kind="stable")]
     bounds = list(zip(backend.lower, backend.upper))
     best: tuple | None = None
     history = []
     for q_start, label, _residual in starts[: config.restarts]:
-        evaluation = _Evaluation(backend, problem, config)
+        # SLSQP sees the obstacle points within ``active_radius`` of the robot at the start
+        # (the far table and obstacles cannot become the closest within one restart's
+        # moves); the result is then evaluated, closed and judged against every point
+        reduced = None
+        if len(problem.obstacle_points):
+            start = _Evaluation(backend, problem, config)
+            start.at(q_start)
+            reduced = start.obstacles_near(config.active_radius)
+        search = _Evaluation(backend, problem, config, obstacle_mask=reduced)
         result = minimize(
-            evaluation.fun,
+            search.fun,
             q_start,
-            jac=evaluation.jac,
+            jac=search.jac,
             method="SLSQP",
             bounds=bounds,
-            constraints=[{"type": "ineq", "fun": evaluation.cons, "jac": evaluation.cons_jac}],
-            options={"maxiter": config.max_iterations, "ftol": 1e-4},
+            constraints=[{"type": "ineq", "fun": search.cons, "jac": search.cons_jac}],
+            options={"maxiter": config.max_iterations, "ftol": config.ftol},
         )
-        q = np.clip(result.x, backend.lower, backend.upper)
-        evaluation.at(q)
+        evaluation = _Evaluation(backend, problem, config)
+        q = close_hand(evaluation, np.clip(result.x, backend.lower, backend.upper), config)
+        touching = digits_touching(evaluation, config.contact_tolerance)
+        closure = grasp_closure(evaluation, problem, config)
         entry = {
             "start": label,
             "objective": evaluation.f * evaluation.scale,
             "feasible": evaluation.feasible,
+            "digits_touching": touching,
+            "force_closure": closure.closure,
+            "epsilon": closure.epsilon,
             "iterations": int(result.nit),
+            "evaluations": search.evaluations + evaluation.evaluations,
+            "gradient_evaluations": search.gradient_evaluations + evaluation.gradient_evaluations,
+            "obstacle_points_searched": int(reduced.sum()) if reduced is not None else 0,
             "message": str(result.message),
         }
         history.append(entry)
         logger.debug("restart %s: %s", label, entry)
-        key = (not evaluation.feasible, evaluation.f)
+        # feasible first, then force closure (by the backend's contacts), the most digits on
+        # the object, the objective
+        key = (not evaluation.feasible, not closure.closure, -touching, evaluation.f)
         if best is None or key < best[0]:
-            best = (key, q, evaluation, label, int(result.nit))
-        if evaluation.feasible and float(evaluation.contact_d.max()) <= 2 * config.contact_tolerance:
-            break  # every contact link at the surface: good enough, no further restart
+            best = (key, q, evaluation, label, int(result.nit), closure)
+        if evaluation.feasible and good_enough(evaluation, touching, closure, config):
+            break  # no further restart
     assert best is not None
-    _, q, evaluation, label, nit = best
-    in_contact = evaluation.contact_d <= config.contact_tolerance
-    index = evaluation.contact_index[in_contact]
-    closure = force_closure(problem.object_points[index], problem.object_normals[index], config.mu)
+    _, q, evaluation, label, nit, closure = best
     return PlanResult(
         grasp_type=grasp_type,
         q=q,

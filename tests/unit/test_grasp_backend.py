@@ -49,3 +49,20 @@ def test_a_server_without_the_arm_hand_model(tmp_path, capsys):
         assert main(["plan", str(scene), "--address", server.address]) == 2
         err = capsys.readouterr().err
         assert "iiwa-allegro" in err and "Traceback" not in err
+
+
+def test_batched_distances_and_point_jacobians_match_single_queries():
+    service = FakeRndfService(model_id="iiwa-allegro")
+    rng = np.random.default_rng(1)
+    points = rng.uniform(-0.5, 0.5, (30, 3))
+    qs = np.array([[0.3, -0.2, 0.5], [0.0, 0.4, -0.3]])
+    with FakeRndfServer(service) as server:
+        backend = ServiceBackend(server.address)
+        batch = backend.distances_batch(qs, points)  # (B, N, L)
+        assert batch.shape == (2, 30, len(service.robot.link_names)) and backend.calls == 1
+        for b, q in enumerate(qs):
+            np.testing.assert_allclose(batch[b], backend.distances(q, points), atol=1e-6)
+        links = np.arange(len(points)) % batch.shape[2]
+        rows = backend.point_jacobians(qs[0], points, links)  # (N, m)
+    _, dd_dq, _ = service.robot.evaluate(qs[:1], points, "cloud")  # (1, N, L, m)
+    np.testing.assert_allclose(rows, dd_dq[0][np.arange(len(points)), links], atol=1e-5)
