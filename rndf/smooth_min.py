@@ -14,11 +14,14 @@ so it is never farther than the hard minimum (a constraint d_T >= margin keeps e
 least that margin away) and at most T log L closer (with L = 8 links and T = 1 cm, 2.1 cm; the
 links beyond a few T of the closest weigh nothing). T -> 0 gives the hard minimum.
 
-The gradient takes the links whose weight is at least ``WEIGHT_FLOOR`` (the rest change it by
-less than L x WEIGHT_FLOOR of a link's gradient): a row's k-th heaviest link's derivatives come
-from one reverse pass seeded at that link (the evaluator's ``min_distance_and_gradient(link=)``),
-so the cost is the values plus one seeded pass per rank that any row needs (one or two where
-the closest link is clear of the next by a few T), not the full Jacobian of every link.
+The gradient takes one of two routes, whichever costs less for the pass. Where few links weigh
+anything (the closest link clear of the next by several T: about one link per sample), a row's
+k-th heaviest link's derivatives come from one reverse pass seeded at that link (the
+evaluator's ``min_distance_and_gradient(link=)``) for the links whose weight is at least
+``WEIGHT_FLOOR`` (the rest change the gradient by less than L x WEIGHT_FLOOR of a link's); each
+such pass costs about half the full Jacobian of every link. Where more than
+``SEEDED_PAIRS_PER_SAMPLE`` links per sample weigh in, the full Jacobian, contracted with the
+weights (exact, no floor).
 
     out = smooth_min_distance_and_gradient(evaluator, q, p, temperature=0.01, wrt_q=True)
     out.d_smooth (B,), out.weights (B, L), out.dd_dq (B, m)
@@ -32,15 +35,23 @@ from typing import NamedTuple, Protocol
 import torch
 from torch import Tensor
 
-from rndf.networks import MinDistanceGradient
+from rndf.networks import DistanceJacobian, MinDistanceGradient
 
-__all__ = ["WEIGHT_FLOOR", "SmoothMinGradient", "check_temperature", "smooth_min_distance_and_gradient"]
+__all__ = ["SEEDED_PAIRS_PER_SAMPLE", "WEIGHT_FLOOR", "SmoothMinGradient", "check_temperature",
+           "smooth_from_distances", "smooth_min_distance_and_gradient"]
 
-WEIGHT_FLOOR = 1e-7  # links lighter than this leave the gradient out
+WEIGHT_FLOOR = 1e-7  # links lighter than this leave the seeded route's gradient out
+# above this many weighted links per sample, the full Jacobian costs less than the seeded passes
+# (a seeded pass with its forward is about 1.9x the values, the full Jacobian about 4x, on the
+# fast path)
+SEEDED_PAIRS_PER_SAMPLE = 2.0
 
 
 class _Evaluator(Protocol):
     def distance(self, q: Tensor, p: Tensor) -> Tensor: ...
+
+    def distance_and_jacobian(self, q: Tensor, p: Tensor, *, wrt_q: bool = True,
+                              wrt_p: bool = False) -> DistanceJacobian: ...
 
     def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
                                   link: Tensor | None = None) -> MinDistanceGradient: ...
@@ -81,6 +92,14 @@ def smooth_min_distance_and_gradient(evaluator: _Evaluator, q: Tensor, p: Tensor
     dd_dq = q.new_zeros((rows_total, q.shape[1])) if wrt_q else None
     dd_dp = q.new_zeros((rows_total, 3)) if wrt_p else None
     if not (wrt_q or wrt_p) or rows_total == 0:
+        return SmoothMinGradient(d, d_smooth, weights, dd_dq, dd_dp)
+    if float((weights >= WEIGHT_FLOOR).sum()) > SEEDED_PAIRS_PER_SAMPLE * rows_total:
+        full = evaluator.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+        _, weights = smooth_from_distances(full.d, temperature)  # the weights of this pass's d
+        if dd_dq is not None and full.dd_dq is not None:
+            dd_dq = (weights[:, :, None] * full.dd_dq).sum(dim=1)
+        if dd_dp is not None and full.dd_dp is not None:
+            dd_dp = (weights[:, :, None] * full.dd_dp).sum(dim=1)
         return SmoothMinGradient(d, d_smooth, weights, dd_dq, dd_dp)
     heaviest, order = weights.sort(dim=1, descending=True)  # (B, L) each
     for rank in range(d.shape[1]):

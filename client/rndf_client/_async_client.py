@@ -88,6 +88,7 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
         jacobian: bool = False,
         point_gradient: bool = False,
         min_over_links: bool = False,
+        smooth_min_temperature: float = 0.0,
         strict_joint_limits: bool = False,
         model_id: str | None = None,
         timeout: float | None = None,
@@ -98,6 +99,7 @@ class AsyncDistanceClient(BaseClient[grpc.aio.Channel]):
             jacobian=jacobian,
             point_gradient=point_gradient,
             min_over_links=min_over_links,
+            smooth_min_temperature=smooth_min_temperature,
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )
@@ -248,6 +250,7 @@ class AsyncDistanceStream:
         jacobian: bool = False,
         point_gradient: bool = False,
         min_over_links: bool = False,
+        smooth_min_temperature: float = 0.0,
         strict_joint_limits: bool = False,
         model_id: str | None = None,
     ) -> asyncio.Future[DistanceResult]:
@@ -257,6 +260,7 @@ class AsyncDistanceStream:
             jacobian=jacobian,
             point_gradient=point_gradient,
             min_over_links=min_over_links,
+            smooth_min_temperature=smooth_min_temperature,
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )

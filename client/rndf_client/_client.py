@@ -96,6 +96,7 @@ class DistanceClient(BaseClient[grpc.Channel]):
         jacobian: bool = False,
         point_gradient: bool = False,
         min_over_links: bool = False,
+        smooth_min_temperature: float = 0.0,
         strict_joint_limits: bool = False,
         model_id: str | None = None,
         timeout: float | None = None,
@@ -118,6 +119,11 @@ class DistanceClient(BaseClient[grpc.Channel]):
             jacobian: also return dd/dq.
             point_gradient: also return dd/dp.
             min_over_links: return only the minimum over links and its link index.
+            smooth_min_temperature: with ``min_over_links``, a temperature T > 0
+                (metres) returns the smooth minimum -T log sum_l exp(-d_l / T) and its
+                gradient (softmax-weighted over the links) instead of the hard one,
+                for gradient-based optimisers; never farther than the hard minimum,
+                at most T log L closer. ``closest_link`` stays the hard minimum's.
             strict_joint_limits: have the server reject (INVALID_ARGUMENT)
                 configurations outside the joint limits instead of evaluating them.
             model_id: the model; None means the client's, else the server's, default.
@@ -139,6 +145,7 @@ class DistanceClient(BaseClient[grpc.Channel]):
             jacobian=jacobian,
             point_gradient=point_gradient,
             min_over_links=min_over_links,
+            smooth_min_temperature=smooth_min_temperature,
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )
@@ -327,6 +334,7 @@ class DistanceStream:
         jacobian: bool = False,
         point_gradient: bool = False,
         min_over_links: bool = False,
+        smooth_min_temperature: float = 0.0,
         strict_joint_limits: bool = False,
         model_id: str | None = None,
     ) -> Future[DistanceResult]:
@@ -340,6 +348,7 @@ class DistanceStream:
             jacobian=jacobian,
             point_gradient=point_gradient,
             min_over_links=min_over_links,
+            smooth_min_temperature=smooth_min_temperature,
             strict_joint_limits=strict_joint_limits,
             model_id=model_id,
         )

@@ -13,6 +13,7 @@ knows its place in a StreamDistance message: the stream dispatches on its type.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Protocol, TypeVar
@@ -170,6 +171,13 @@ def build_distance(q: npt.ArrayLike, points: npt.ArrayLike, options: DistanceOpt
             f"for q of shape {_shape(q32)}; got {_shape(p32)} (use mode='cloud' to evaluate "
             "every point at every configuration)"
         )
+    temperature = float(options.smooth_min_temperature)
+    if not math.isfinite(temperature) or temperature < 0:
+        raise ValueError(f"smooth_min_temperature: must be finite and >= 0 metres (0: the hard minimum), "
+                         f"got {options.smooth_min_temperature!r}")
+    if temperature > 0 and not options.min_over_links:
+        raise ValueError("smooth_min_temperature: applies to the minimum over links; "
+                         "pass min_over_links=True")
     request = rndf_service_pb2.DistanceRequest(
         model_id=options.model_id or "",
         q=encode(q32, dtype=F32),
@@ -179,6 +187,7 @@ def build_distance(q: npt.ArrayLike, points: npt.ArrayLike, options: DistanceOpt
         return_point_gradient=options.point_gradient,
         min_over_links=options.min_over_links,
         strict_joint_limits=options.strict_joint_limits,
+        smooth_min_temperature=temperature,
     )
     plan = DistancePlan(
         mode=mode,

@@ -26,6 +26,7 @@ class DistanceOptions:
     min_over_links: bool = False
     strict_joint_limits: bool = False
     model_id: str | None = None  # None: the stream's, the client's, else the server's default
+    smooth_min_temperature: float = 0.0  # metres, with min_over_links; 0: the hard minimum
 
     def with_default_model(self, model_id: str | None) -> DistanceOptions:
         """These options with ``model_id`` where they name no model."""

@@ -309,7 +309,19 @@ class FakeRndfService(rndf_service_pb2_grpc.RndfServiceServicer):
         response = rndf_service_pb2.DistanceResponse(
             model_id=self.model_id, model_version=self.version, q_clamped=inputs.q_clamped
         )
-        if request.min_over_links:
+        if request.min_over_links and inputs.smooth_min_temperature > 0:  # the smooth minimum
+            t = inputs.smooth_min_temperature
+            closest = d.argmin(axis=-1)  # (*P,): the hard minimum's link
+            scaled = -d / t
+            top = scaled.max(axis=-1, keepdims=True)
+            weights = np.exp(scaled - top)
+            total = weights.sum(axis=-1, keepdims=True)
+            d = -t * (np.log(total) + top)[..., 0]
+            weights = weights / total  # (*P, L) softmax(-d / T)
+            grad_q = (weights[..., None] * grad_q).sum(axis=-2)
+            grad_p = (weights[..., None] * grad_p).sum(axis=-2)
+            response.closest_link.CopyFrom(encode(closest, dtype=_I32))
+        elif request.min_over_links:
             closest = d.argmin(axis=-1)  # (*P,)
             pick = closest[..., None]
             d = np.take_along_axis(d, pick, axis=-1)[..., 0]

@@ -271,6 +271,7 @@ class DistanceInputs:
     point_gradient: bool
     min_over_links: bool
     q_clamped: bool
+    smooth_min_temperature: float = 0.0  # metres; 0: the hard minimum
 
 
 @dataclass(frozen=True)
@@ -434,13 +435,20 @@ def check_distance(
     floats = per_sample * (1 + m * request.return_jacobian + 3 * request.return_point_gradient)
     n_bytes = samples * (floats * 4 + 4 * request.min_over_links)
     _check_response_bytes(n_bytes, limits, "ask for fewer configurations or points, or min_over_links")
+    temperature = request.smooth_min_temperature
+    if not math.isfinite(temperature) or temperature < 0:
+        raise _invalid(f"{prefix}smooth_min_temperature: must be finite and >= 0 metres (0: the hard "
+                       f"minimum), got {temperature}")
+    if temperature > 0 and not request.min_over_links:
+        raise _invalid(f"{prefix}smooth_min_temperature: applies to the minimum over links; set "
+                       f"min_over_links too (got smooth_min_temperature {temperature} without it)")
     _check_finite(q, prefix + "q")
     _check_points(points, prefix + "points")
     strict = request.strict_joint_limits or limits.strict_joint_limits
     clamped = _check_joints(q, model, prefix + "q", strict, limits)
     return DistanceInputs(
         q, points, mode == _CLOUD, request.return_jacobian, request.return_point_gradient,
-        request.min_over_links, clamped,
+        request.min_over_links, clamped, float(temperature),
     )
 
 

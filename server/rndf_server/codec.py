@@ -88,6 +88,7 @@ def decode_distance(
         jacobian=inputs.jacobian,
         point_gradient=inputs.point_gradient,
         min_over_links=inputs.min_over_links,
+        smooth_min_temperature=inputs.smooth_min_temperature,
     )
     return DistanceQuery(model, work, inputs.q_clamped)
 

@@ -30,7 +30,8 @@ from torch import Tensor
 from rndf.composite import CompositeModel
 from rndf.domain import Domain
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
-from rndf.networks import DistanceNetwork
+from rndf.networks import DistanceJacobian, DistanceNetwork, MinDistanceGradient
+from rndf.smooth_min import smooth_from_distances, smooth_min_distance_and_gradient
 from rndf_server.errors import NonFiniteOutput
 
 __all__ = [
@@ -55,6 +56,9 @@ class Kind(NamedTuple):
     # the derivatives of each sample's closest link only: dd/dq (K, m), dd/dp (K, 3), from
     # one reverse pass seeded at that link (min_over_links with derivatives)
     closest_only: bool = False
+    # with closest_only: the smooth minimum's derivatives at this temperature (metres; 0: the
+    # hard minimum's), one seeded pass per rank of weighted link (rndf.smooth_min)
+    smooth_temperature: float = 0.0
 
 
 class Outputs(NamedTuple):
@@ -82,6 +86,25 @@ class ClosestOutputs(NamedTuple):
     def rows(self, start: int, stop: int) -> ClosestOutputs:
         """Rows [start, stop) of every output."""
         return ClosestOutputs(*(None if t is None else t[start:stop] for t in self))
+
+
+class SmoothOutputs(NamedTuple):
+    """A smooth-minimum pass's outputs for K samples: d (K, L) every link's distance, d_smooth
+    (K,) the smooth minimum, link (K,) int64 the hard minimum's link, and the smooth minimum's
+    dd_dq (K, m) | None and dd_dp (K, 3) | None."""
+
+    d: Tensor
+    d_smooth: Tensor
+    link: Tensor
+    dd_dq: Tensor | None
+    dd_dp: Tensor | None
+
+    def rows(self, start: int, stop: int) -> SmoothOutputs:
+        """Rows [start, stop) of every output."""
+        return SmoothOutputs(*(None if t is None else t[start:stop] for t in self))
+
+
+PassOutputs = Outputs | ClosestOutputs | SmoothOutputs
 
 
 def _numpy(t: Tensor) -> np.ndarray:
@@ -167,8 +190,12 @@ class Evaluator:
         own_threads = fast and self.device.type == "cpu" and self.workers > 1
         self.caller_intra_op_threads = 1 if own_threads else torch.get_num_threads()
 
-    def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
-        outputs = self._bounded_outputs(kind, q, p)
+    def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> PassOutputs:
+        outputs: PassOutputs
+        if kind.smooth_temperature > 0:
+            outputs = self._smooth_outputs(kind, q, p)
+        else:
+            outputs = self._bounded_outputs(kind, q, p)
         if not _all_finite(outputs):
             bad = _nonfinite_samples(outputs)
             if self.on_nonfinite is not None:
@@ -190,6 +217,30 @@ class Evaluator:
                     return self._bounded_closest(kind, q, p, c, outside)
                 return Outputs(*self.domain.extend(p, c, outside, *self._network_outputs(kind, q, c)))
         return self._network_outputs(kind, q, p)
+
+    def _smooth_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> SmoothOutputs:
+        """The smooth minimum over the links' bounded distances and its gradient
+        (``rndf.smooth_min``), through the evaluator's one-link passes with the box bound."""
+        out = smooth_min_distance_and_gradient(_BoundedLinks(self), q, p, temperature=kind.smooth_temperature,
+                                               wrt_q=kind.wrt_q, wrt_p=kind.wrt_p)
+        return SmoothOutputs(out.d, out.d_smooth, out.d.min(dim=1).indices, out.dd_dq, out.dd_dp)
+
+    def bounded_link_gradient(self, q: Tensor, p: Tensor, link: Tensor, *, wrt_q: bool,
+                              wrt_p: bool) -> MinDistanceGradient:
+        """Every link's bounded distance and ``link`` (K,)'s derivatives, as the full per-link
+        path gives them beyond the box (the bound's chain rule on the network's at c)."""
+        if self.domain is None:
+            return self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+        c, outside = self.domain.project(p)
+        if not _count(outside):
+            return self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+        at_c = self.impl.min_distance_and_gradient(q, c, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+        d, _, _ = self.domain.extend(p, c, outside, at_c.d)
+        _, dd_dq, dd_dp = self.domain.extend(p, c, outside, at_c.d.gather(1, link[:, None]),
+                                             None if at_c.dd_dq is None else at_c.dd_dq[:, None],
+                                             None if at_c.dd_dp is None else at_c.dd_dp[:, None])
+        return MinDistanceGradient(d, link, None if dd_dq is None else dd_dq[:, 0],
+                                   None if dd_dp is None else dd_dp[:, 0])
 
     def _bounded_closest(
         self, kind: Kind, q: Tensor, p: Tensor, c: Tensor, outside: Tensor
@@ -228,6 +279,26 @@ class Evaluator:
 
     def _closest_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> ClosestOutputs:
         return ClosestOutputs(*self.impl.min_distance_and_gradient(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
+
+
+class _BoundedLinks:
+    """An Evaluator seen as ``rndf.smooth_min`` wants it: every link's bounded distance, and one
+    link's bounded derivatives per row."""
+
+    def __init__(self, evaluator: Evaluator) -> None:
+        self._evaluator = evaluator
+
+    def distance(self, q: Tensor, p: Tensor) -> Tensor:
+        return self._evaluator._bounded_outputs(Kind(), q, p).d
+
+    def distance_and_jacobian(self, q: Tensor, p: Tensor, *, wrt_q: bool = True,
+                              wrt_p: bool = False) -> DistanceJacobian:
+        return DistanceJacobian(*self._evaluator._bounded_outputs(Kind(wrt_q, wrt_p), q, p))
+
+    def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
+                                  link: Tensor | None = None) -> MinDistanceGradient:
+        assert link is not None
+        return self._evaluator.bounded_link_gradient(q, p, link, wrt_q=wrt_q, wrt_p=wrt_p)
 
 
 def _count(mask: Tensor) -> int:
@@ -314,6 +385,8 @@ class DistanceWork:
         jacobian, point_gradient: also compute dd/dq, dd/dp.
         min_over_links: keep only the minimum over links, its link and its derivatives (with
             derivatives, a ``closest_only`` kind: those of the closest link alone are computed).
+        smooth_min_temperature: with min_over_links, > 0 keeps the smooth minimum and its
+            gradient instead (``rndf.smooth_min``); the link is still the hard minimum's.
     """
 
     def __init__(
@@ -326,6 +399,7 @@ class DistanceWork:
         jacobian: bool = False,
         point_gradient: bool = False,
         min_over_links: bool = False,
+        smooth_min_temperature: float = 0.0,
     ) -> None:
         n_configs, n_joints = q.shape
         if not cloud and points.shape[0] != n_configs:
@@ -334,8 +408,13 @@ class DistanceWork:
         self.n_points = points.shape[0]
         self.batch_shape = (n_configs, self.n_points) if cloud else (n_configs,)
         self.n_samples = math.prod(self.batch_shape)
-        self.kind = Kind(jacobian, point_gradient, min_over_links and (jacobian or point_gradient))
+        if smooth_min_temperature and not min_over_links:
+            raise ValueError("smooth_min_temperature needs min_over_links")
+        derivatives = min_over_links and (jacobian or point_gradient)
+        self.kind = Kind(jacobian, point_gradient, derivatives,
+                         smooth_min_temperature if derivatives else 0.0)
         self.min_over_links = min_over_links
+        self.smooth_min_temperature = smooth_min_temperature
         self._sizes = (n_links, n_joints)
         # the results, (n_samples, ...): allocated by the first accept of a part, or taken
         # over from a pass that computed all of this work's samples at once (no copy)
@@ -360,7 +439,7 @@ class DistanceWork:
             return self.q[start:stop], self.points[start:stop]
         return grid_inputs(self.q, self.points, start, stop)
 
-    def accept(self, start: int, stop: int, out: Outputs | ClosestOutputs) -> None:
+    def accept(self, start: int, stop: int, out: PassOutputs) -> None:
         """Store the outputs of samples [start, stop): d (k, L), dd_dq (k, L, m), dd_dp (k, L, 3),
         or for a closest_only kind ClosestOutputs (link (k,), dd_dq (k, m), dd_dp (k, 3))."""
         if self._distance is None:
@@ -370,6 +449,14 @@ class DistanceWork:
                 self._gradient = _numpy(out.dd_dp) if self.kind.wrt_p else None
                 return
             self._allocate()
+        if isinstance(out, SmoothOutputs):  # the smooth minimum, its gradient, the hard minimum's link
+            self._distance[start:stop] = _numpy(out.d_smooth)
+            self._closest[start:stop] = _numpy(out.link)
+            if self._jacobian is not None:
+                self._jacobian[start:stop] = _numpy(out.dd_dq)  # (k, m)
+            if self._gradient is not None:
+                self._gradient[start:stop] = _numpy(out.dd_dp)  # (k, 3)
+            return
         if isinstance(out, ClosestOutputs):  # closest_only: the derivatives are the closest link's already
             self._distance[start:stop] = _numpy(out.d.gather(1, out.link[:, None])[:, 0])  # (k,)
             self._closest[start:stop] = _numpy(out.link)
@@ -377,6 +464,11 @@ class DistanceWork:
                 self._jacobian[start:stop] = _numpy(out.dd_dq)  # (k, m)
             if self._gradient is not None:
                 self._gradient[start:stop] = _numpy(out.dd_dp)  # (k, 3)
+            return
+        if self.min_over_links and self.smooth_min_temperature > 0:  # values alone: smooth them here
+            smooth, _ = smooth_from_distances(out.d, self.smooth_min_temperature)
+            self._distance[start:stop] = _numpy(smooth)
+            self._closest[start:stop] = _numpy(out.d.min(dim=1).indices)
             return
         if self.min_over_links:
             d, link = out.d.min(dim=1)  # (k,), (k,): the first link on ties

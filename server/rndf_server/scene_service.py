@@ -369,5 +369,6 @@ def decode_scene_distance(
     if model.device.type != "cpu":
         q, points = q.to(model.device), points.to(model.device)
     work = DistanceWork(q, points, n_links=model.n_links, cloud=True, jacobian=inputs.jacobian,
-                        point_gradient=inputs.point_gradient, min_over_links=inputs.min_over_links)
+                        point_gradient=inputs.point_gradient, min_over_links=inputs.min_over_links,
+                        smooth_min_temperature=inputs.smooth_min_temperature)
     return model, work, inputs.q_clamped

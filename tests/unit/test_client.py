@@ -184,6 +184,20 @@ def test_min_over_links_gives_the_closest_link(client, service):
     np.testing.assert_allclose(result.jacobian, picked, rtol=1e-5, atol=1e-6)
 
 
+def test_the_smooth_minimum_is_the_softmax_weighted_answer(client, service):
+    q, points = random_inputs(3, 4, seed=5)
+    t = 0.05
+    result = client.distance(q, points, mode="cloud", min_over_links=True, smooth_min_temperature=t,
+                             jacobian=True)
+    d, jac, _ = reference(service, q, points, "cloud")
+    weights = np.exp(-(d - d.min(axis=-1, keepdims=True)) / t)
+    weights /= weights.sum(axis=-1, keepdims=True)
+    smooth = d.min(axis=-1) - t * np.log(np.exp(-(d - d.min(axis=-1, keepdims=True)) / t).sum(axis=-1))
+    np.testing.assert_allclose(result.d, smooth, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(result.closest_link, d.argmin(axis=-1))
+    np.testing.assert_allclose(result.jacobian, (weights[..., None] * jac).sum(axis=-2), rtol=1e-5, atol=1e-6)
+
+
 def test_mode_is_inferred_only_where_the_shapes_allow_one_reading(client, service):
     q, points = random_inputs(3, 3)
     assert client.distance(q, points, mode="paired").d.shape == (3, 4)

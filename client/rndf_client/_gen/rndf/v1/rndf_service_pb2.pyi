@@ -45,7 +45,7 @@ class GetModelResponse(_message.Message):
     def __init__(self, model: _Optional[_Union[_model_pb2.Model, _Mapping]] = ...) -> None: ...
 
 class DistanceRequest(_message.Message):
-    __slots__ = ("model_id", "q", "points", "point_mode", "return_jacobian", "return_point_gradient", "min_over_links", "strict_joint_limits", "scene_id")
+    __slots__ = ("model_id", "q", "points", "point_mode", "return_jacobian", "return_point_gradient", "min_over_links", "strict_joint_limits", "scene_id", "smooth_min_temperature")
     MODEL_ID_FIELD_NUMBER: _ClassVar[int]
     Q_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
@@ -55,6 +55,7 @@ class DistanceRequest(_message.Message):
     MIN_OVER_LINKS_FIELD_NUMBER: _ClassVar[int]
     STRICT_JOINT_LIMITS_FIELD_NUMBER: _ClassVar[int]
     SCENE_ID_FIELD_NUMBER: _ClassVar[int]
+    SMOOTH_MIN_TEMPERATURE_FIELD_NUMBER: _ClassVar[int]
     model_id: str
     q: _tensor_pb2.Tensor
     points: _tensor_pb2.Tensor
@@ -64,7 +65,8 @@ class DistanceRequest(_message.Message):
     min_over_links: bool
     strict_joint_limits: bool
     scene_id: str
-    def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_mode: _Optional[_Union[PointMode, str]] = ..., return_jacobian: _Optional[bool] = ..., return_point_gradient: _Optional[bool] = ..., min_over_links: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ..., scene_id: _Optional[str] = ...) -> None: ...
+    smooth_min_temperature: float
+    def __init__(self, model_id: _Optional[str] = ..., q: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., points: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., point_mode: _Optional[_Union[PointMode, str]] = ..., return_jacobian: _Optional[bool] = ..., return_point_gradient: _Optional[bool] = ..., min_over_links: _Optional[bool] = ..., strict_joint_limits: _Optional[bool] = ..., scene_id: _Optional[str] = ..., smooth_min_temperature: _Optional[float] = ...) -> None: ...
 
 class DistanceResponse(_message.Message):
     __slots__ = ("model_id", "model_version", "distance", "closest_link", "jacobian", "point_gradient", "q_clamped")
