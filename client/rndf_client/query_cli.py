@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
     distance.add_argument("--jacobian", action="store_true", help="also dd/dq")
     distance.add_argument("--point-gradient", action="store_true", help="also dd/dp")
     distance.add_argument("--min-over-links", action="store_true", help="only the closest link")
+    distance.add_argument("--smooth-min-temperature", type=float, default=0.0, metavar="T",
+                          help="with --min-over-links: the smooth minimum -T log sum exp(-d/T) and its "
+                               "gradient (metres; 0, the default: the hard minimum)")
 
     collision = commands.add_parser(
         "collision", help="whether q comes within a margin of obstacle points", parents=[connection]
@@ -168,6 +171,7 @@ def _run(
             jacobian=args.jacobian,
             point_gradient=args.point_gradient,
             min_over_links=args.min_over_links,
+            smooth_min_temperature=args.smooth_min_temperature,
             strict_joint_limits=args.strict,
         )
         links = _link_names(client, result.model_id)
