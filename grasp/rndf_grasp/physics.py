@@ -1,7 +1,8 @@
 """The physics check of a planned grasp in PyBullet (headless), and its pictures.
 
 The arm with the hand (rndf/robots/iiwa_allegro.urdf, meshes resolved to absolute paths),
-the object (mass from the scene; a mesh object is its convex hull in PyBullet), the
+the object (mass from the scene; a mesh object is its convex hull in PyBullet, its centre of
+mass the hull's), the
 obstacles and the table (static). Steps, at 240 Hz:
 
 1. without gravity, the joints are set to the planned q and driven there by position
@@ -74,7 +75,29 @@ def _quaternion(R: np.ndarray) -> list[float]:
     return [float(x), float(y), float(z), float(w)]
 
 
+def hull_centroid(vertices: np.ndarray) -> np.ndarray:
+    """(3,) the centre of mass of the convex hull of ``vertices`` (N, 3) at uniform density
+    (the solid PyBullet makes of a mesh)."""
+    from scipy.spatial import ConvexHull
+
+    hull = ConvexHull(vertices)
+    inside = vertices[hull.vertices].mean(axis=0)
+    corners = vertices[hull.simplices]  # (F, 3, 3): each facet with the inside point, a tetrahedron
+    volume = np.abs(
+        np.einsum(
+            "ij,ij->i", corners[:, 0] - inside, np.cross(corners[:, 1] - inside, corners[:, 2] - inside)
+        )
+    )
+    centres = (corners.sum(axis=1) + inside) / 4.0  # (F, 3)
+    return (volume[:, None] * centres).sum(axis=0) / volume.sum()
+
+
 def _body(p, shape: Shape, *, mass: float, color: list[float], friction: float) -> int:
+    """A rigid body of ``shape``. A mesh's body frame is put at its convex hull's centre of
+    mass (PyBullet puts the centre of mass at the body frame: a mesh file's own origin can
+    lie centimetres outside the object, e.g. pybullet_data's lego brick and teddy, which
+    made a lopsided body that tipped out of any grasp)."""
+    position = shape.pose[:3, 3]
     if shape.shape == "sphere":
         col = p.createCollisionShape(p.GEOM_SPHERE, radius=shape.radius)
         vis = p.createVisualShape(p.GEOM_SPHERE, radius=shape.radius, rgbaColor=color)
@@ -87,16 +110,18 @@ def _body(p, shape: Shape, *, mass: float, color: list[float], friction: float) 
         vis = p.createVisualShape(p.GEOM_CYLINDER, radius=shape.radius, length=shape.height, rgbaColor=color)
     else:
         assert shape.local_mesh is not None
-        vertices = shape.local_mesh.vertices.tolist()
+        centre = hull_centroid(shape.local_mesh.vertices)
+        vertices = (shape.local_mesh.vertices - centre).tolist()
         col = p.createCollisionShape(p.GEOM_MESH, vertices=vertices)  # its convex hull
         vis = p.createVisualShape(
             p.GEOM_MESH, vertices=vertices, indices=shape.local_mesh.faces.ravel().tolist(), rgbaColor=color
         )
+        position = shape.pose[:3, :3] @ centre + shape.pose[:3, 3]
     body = p.createMultiBody(
         baseMass=mass,
         baseCollisionShapeIndex=col,
         baseVisualShapeIndex=vis,
-        basePosition=shape.pose[:3, 3].tolist(),
+        basePosition=position.tolist(),
         baseOrientation=_quaternion(shape.pose[:3, :3]),
     )
     p.changeDynamics(body, -1, lateralFriction=friction)

@@ -70,6 +70,7 @@ class PlannerConfig:
     active_radius: float = 0.2  # obstacle points SLSQP sees: this near the robot at its start, m
     contact_tolerance: float = 0.005  # a contact link within this of the surface is in contact
     mu: float = 0.5
+    good_epsilon: float = 0.05  # Q1 of a restart that ends the search (power, wrap)
     closing_steps: int = 3  # finger-closing steps after SLSQP (`close_hand`)
     closing_target: float = 0.0005  # m from the surface where a closed finger's first link stops
     closing_max_step: float = 0.4  # rad per closing step
@@ -348,10 +349,11 @@ def good_enough(
 ) -> bool:
     """A feasible restart that ends the search: pinch, both fingertips within twice the
     contact tolerance (two point contacts are never in force closure); power and wrap,
-    force closure with at least three digits touching (`digits_touching`)."""
+    force closure of epsilon ``good_epsilon`` or more with at least three digits touching
+    (`digits_touching`)."""
     if evaluation.problem.grasp_type == "pinch":
         return float(evaluation.contact_d.max()) <= 2 * config.contact_tolerance
-    return closure.closure and touching >= 3
+    return closure.closure and closure.epsilon >= config.good_epsilon and touching >= 3
 
 
 def close_hand(evaluation: _Evaluation, q: np.ndarray, config: PlannerConfig) -> np.ndarray:
@@ -524,9 +526,11 @@ def plan_grasp(
         }
         history.append(entry)
         logger.debug("restart %s: %s", label, entry)
-        # feasible first, then force closure (by the backend's contacts), the most digits on
-        # the object, the objective
-        key = (not evaluation.feasible, not closure.closure, -touching, evaluation.f)
+        # feasible first, then force closure (by the backend's contacts; an epsilon of at
+        # least ``good_epsilon`` above a smaller one), the most digits on the object, the
+        # objective
+        quality = 2 if closure.epsilon >= config.good_epsilon else int(closure.closure)
+        key = (not evaluation.feasible, -quality, -touching, evaluation.f)
         if best is None or key < best[0]:
             best = (key, q, evaluation, label, int(result.nit), closure)
         if evaluation.feasible and good_enough(evaluation, touching, closure, config):
