@@ -33,7 +33,8 @@ __all__ = ["MODES", "main", "measure_closest_link"]
 
 logger = logging.getLogger(__name__)
 
-MODES = ("values", "full_jacobian_then_min", "closest_link")
+MODES = ("values", "full_jacobian_then_min", "closest_link", "smooth_min")
+SMOOTH_MIN_TEMPERATURE_M = 0.01  # the smooth minimum's temperature (rndf.smooth_min)
 DEFAULT_MODEL = "iiwa-rndf-k64.safetensors"
 
 
@@ -60,10 +61,14 @@ def _calls(
         link = d.min(dim=1).indices  # (B,)
         return dd_dq[rows, link]  # (B, m)
 
+    from rndf.smooth_min import smooth_min_distance_and_gradient
+
     return {
         "values": lambda: evaluator.distance(q, p),
         "full_jacobian_then_min": full_then_min,
         "closest_link": lambda: evaluator.min_distance_and_gradient(q, p, wrt_q=True, wrt_p=False),
+        "smooth_min": lambda: smooth_min_distance_and_gradient(
+            evaluator, q, p, temperature=SMOOTH_MIN_TEMPERATURE_M, wrt_q=True),
     }
 
 
@@ -77,10 +82,10 @@ def _compute_calls(
 
     n_links = checkpoint.network.n_links
 
-    def query(jacobian: bool, closest_only: bool) -> Callable[[], Any]:
+    def query(jacobian: bool, closest_only: bool, temperature: float = 0.0) -> Callable[[], Any]:
         def run() -> Any:
             work = compute.DistanceWork(q, p, n_links=n_links, cloud=False, jacobian=jacobian,
-                                        min_over_links=True)
+                                        min_over_links=True, smooth_min_temperature=temperature)
             if jacobian and not closest_only:
                 work.kind = compute.Kind(True, False)  # every link's dd/dq, then the closest's row
             return compute.run(work, evaluator, max_samples=q.shape[0])
@@ -88,7 +93,7 @@ def _compute_calls(
         return run
 
     return {"values": query(False, False), "full_jacobian_then_min": query(True, False),
-            "closest_link": query(True, True)}
+            "closest_link": query(True, True), "smooth_min": query(True, True, SMOOTH_MIN_TEMPERATURE_M)}
 
 
 def measure_closest_link(
@@ -148,13 +153,16 @@ def measure_closest_link(
 
 def _table(rows: list[dict[str, Any]]) -> str:
     lines = ["| path (kernel) | batch | values us/sample | + full dd/dq, then min "
-             "| min + dd/dq (closest link) | full / values | closest / values |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+             f"| min + dd/dq (closest link) | smooth min (T = {SMOOTH_MIN_TEMPERATURE_M} m) + dd/dq "
+             "| full / values | closest / values | smooth / values |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for row in rows:
         us, ratio = row["us_per_sample"], row["ratio_to_values"]
         lines.append(f"| {row['path']} ({row['kernel']}) | {row['batch']:,} | {us['values']:.2f} | "
                      f"{us['full_jacobian_then_min']:.2f} | {us['closest_link']:.2f} | "
-                     f"{ratio['full_jacobian_then_min']:.2f}x | {ratio['closest_link']:.2f}x |")
+                     f"{us['smooth_min']:.2f} | "
+                     f"{ratio['full_jacobian_then_min']:.2f}x | {ratio['closest_link']:.2f}x | "
+                     f"{ratio['smooth_min']:.2f}x |")
     return "\n".join(lines)
 
 
