@@ -39,6 +39,15 @@ def children(pid: int) -> list[int]:
     return found
 
 
+def start_time(pid: int) -> str | None:
+    """The process's start time (clock ticks after boot), None once it is gone: a pid alone
+    may be reused by another process."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[19]
+    except OSError:
+        return None
+
+
 def socket_table(port: int, state: str) -> set[str]:
     """Socket inodes of the TCP sockets in ``state`` ("01" established, "0A" listening)
     whose local port is ``port``."""
@@ -118,14 +127,16 @@ def test_two_processes_share_one_port_and_one_metrics_view(model_dir):
             np.testing.assert_array_equal(answer, answers[0])
 
         workers = children(supervisor.pid)
-        assert len(workers) == 2
+        assert len(workers) == 2, f"children of the supervisor: {workers}"
+        started = {pid: start_time(pid) for pid in workers}
         connections = socket_table(port, "01")
         per_worker = [len(socket_inodes(pid) & connections) for pid in workers]
-        assert sum(per_worker) == CONNECTIONS
+        assert sum(per_worker) == CONNECTIONS, f"per worker {per_worker}, on the port {len(connections)}"
         assert min(per_worker) >= 1, f"connections per worker: {per_worker}"
 
         text = urllib.request.urlopen(f"http://127.0.0.1:{metrics_port}/metrics", timeout=10).read().decode()
-        assert counter(text, "rndf_requests_total", method="Distance", code="OK") == calls
+        served = [line for line in text.splitlines() if line.startswith("rndf_requests_total")]
+        assert counter(text, "rndf_requests_total", method="Distance", code="OK") == calls, (calls, served)
         assert counter(text, "rndf_samples_total", model="arm") >= calls * 4
         assert counter(text, "rndf_model_info", model="arm") == 1.0  # the max over the workers
     finally:
@@ -134,8 +145,7 @@ def test_two_processes_share_one_port_and_one_metrics_view(model_dir):
         supervisor.send_signal(signal.SIGTERM)
         code = supervisor.wait(timeout=60)
     assert code == 0
-    assert all(not Path(f"/proc/{pid}").exists() or "Z" in Path(f"/proc/{pid}/stat").read_text().split()[2]
-               for pid in workers)
+    assert all(start_time(pid) != started[pid] for pid in workers)  # the workers are gone (reaped)
 
 
 def test_a_port_in_use_is_an_error_before_any_worker_starts(model_dir, caplog):
