@@ -19,7 +19,7 @@ from rndf_server.app import run_server
 from rndf_server.config import config_from_args
 from rndf_server.errors import StartupError
 from rndf_server.logs import setup_logging
-from rndf_server.processes import supervise
+from rndf_server.processes import follow_supervisor, supervise
 
 __all__ = ["main", "run"]
 
@@ -76,6 +76,8 @@ def main(
     stop = stop or threading.Event()
     received: list[int] = []
     restore_signals = _install_signal_handlers(received)
+    if config.reuse_port:  # a worker of --processes: stop when the supervisor dies
+        follow_supervisor()
     try:
         if config.processes > 1:  # a supervisor of worker processes on the shared port
             code = supervise(config, list(sys.argv[1:] if argv is None else argv),

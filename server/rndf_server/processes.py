@@ -22,7 +22,10 @@ gauge summed over the live workers, ``rndf_model_info`` the maximum (0 for a mod
 worker unloaded). The supervisor checks that the port is free before starting the
 workers (a port in use stays an error), passes a stop signal on to every worker (each
 drains as a single server does) and, if a worker dies, stops the others and exits 1, so
-that the orchestrator restarts the whole server.
+that the orchestrator restarts the whole server. A supervisor that dies without passing a
+stop on (SIGKILL, a crash) takes its workers with it: on Linux each worker asks the kernel for
+a SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``, ``follow_supervisor``) and drains
+as on any stop, so no orphan keeps the port; elsewhere the workers outlive it.
 """
 
 from __future__ import annotations
@@ -42,11 +45,13 @@ from typing import Any
 from rndf_server.config import ServerConfig
 from rndf_server.errors import StartupError
 
-__all__ = ["MULTIPROC_ENV", "supervise"]
+__all__ = ["MULTIPROC_ENV", "SUPERVISOR_ENV", "follow_supervisor", "supervise"]
 
 logger = logging.getLogger(__name__)
 
 MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"  # prometheus_client reads it when it is imported
+SUPERVISOR_ENV = "RNDF_SUPERVISOR_PID"  # a worker's supervisor, whose death stops the worker
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 _POLL_S = 0.1
 _KILL_AFTER_S = 5.0  # beyond a worker's own drain (drain_notice_s + grace_s)
 
@@ -106,7 +111,7 @@ def supervise(config: ServerConfig, argv: Sequence[str], should_stop: Callable[[
     port = _claim_port(host, port)
     address = f"{host}:{port}"
     directory = tempfile.mkdtemp(prefix="rndf-metrics-")
-    env = {**os.environ, MULTIPROC_ENV: directory}
+    env = {**os.environ, MULTIPROC_ENV: directory, SUPERVISOR_ENV: str(os.getpid())}
     httpd = None
     workers: list[subprocess.Popen[bytes]] = []
     code = 0
@@ -135,6 +140,30 @@ def supervise(config: ServerConfig, argv: Sequence[str], should_stop: Callable[[
             httpd.server_close()
         shutil.rmtree(directory, ignore_errors=True)
     return code
+
+
+def follow_supervisor() -> bool:
+    """In a worker (``SUPERVISOR_ENV`` set): have the kernel send this process SIGTERM when
+    its parent dies, and send it now if the parent already has (the supervisor died before
+    the request took effect). Call it once the stop signals' handlers are installed. Returns
+    whether the request took (Linux); False elsewhere or outside a worker."""
+    supervisor = os.environ.get(SUPERVISOR_ENV)
+    if not supervisor or not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+            logger.warning("prctl(PR_SET_PDEATHSIG) failed (errno %d): this worker outlives its "
+                           "supervisor", ctypes.get_errno())
+            return False
+    except (OSError, AttributeError) as exc:
+        logger.warning("no prctl (%s): this worker outlives its supervisor", exc)
+        return False
+    if os.getppid() != int(supervisor):  # the supervisor is gone already
+        os.kill(os.getpid(), signal.SIGTERM)
+    return True
 
 
 def _stop_workers(workers: list[subprocess.Popen[bytes]], timeout_s: float) -> None:

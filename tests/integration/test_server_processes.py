@@ -48,6 +48,14 @@ def start_time(pid: int) -> str | None:
         return None
 
 
+def process_state(pid: int) -> str | None:
+    """R, S, Z (a zombie, gone but not yet reaped)...; None once it is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return None
+
+
 def socket_table(port: int, state: str) -> set[str]:
     """Socket inodes of the TCP sockets in ``state`` ("01" established, "0A" listening)
     whose local port is ``port``."""
@@ -159,3 +167,32 @@ def test_a_port_in_use_is_an_error_before_any_worker_starts(model_dir, caplog):
     assert code == 1
     assert time.monotonic() - started < 10
     assert any(re.search(rf"cannot listen on 127\.0\.0\.1:{port}", r.getMessage()) for r in caplog.records)
+
+
+def test_the_workers_stop_when_the_supervisor_is_killed(model_dir):
+    """SIGKILL leaves the supervisor no chance to stop its workers: the kernel's parent-death
+    signal does (Linux), so no orphan keeps the port."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("PR_SET_PDEATHSIG is Linux's")
+    port = free_port()
+    supervisor = subprocess.Popen(
+        [sys.executable, "-m", "rndf_server.main", "--processes", "2", "--address", f"127.0.0.1:{port}",
+         "--model-dir", str(model_dir), "--drain-notice-s", "0", "--grace-s", "1", "--model-poll-s", "0",
+         "--log-level", "WARNING"])
+    deadline = time.monotonic() + 120
+    while len(socket_table(port, "0A")) < 2:  # both workers listening
+        assert supervisor.poll() is None and time.monotonic() < deadline
+        time.sleep(0.1)
+    workers = children(supervisor.pid)
+    assert len(workers) == 2
+    started = {pid: start_time(pid) for pid in workers}
+    supervisor.kill()
+    supervisor.wait(timeout=10)
+    deadline = time.monotonic() + 30
+    while True:
+        alive = [pid for pid in workers if start_time(pid) == started[pid] and process_state(pid) != "Z"]
+        if not alive:
+            break
+        assert time.monotonic() < deadline, f"workers {alive} outlived their supervisor"
+        time.sleep(0.2)
+    assert not socket_table(port, "0A")  # nobody listens on the port any more
