@@ -16,6 +16,10 @@ COLUMNS = [
     ("held (PyBullet)", lambda s: "not run" if s["held"] is None else f"{100 * s['held']:.0f} %"),
     ("collision-free (exact)", lambda s: f"{100 * s['collision_free']:.0f} %"),
     ("force closure (exact)", lambda s: f"{100 * s['force_closure']:.0f} %"),
+    (
+        "antipodal tips (exact, pinch)",
+        lambda s: f"{100 * s['antipodal']:.0f} %" if s["grasp_type"] == "pinch" and "antipodal" in s else "-",
+    ),
     ("all contacts within 5 mm", lambda s: f"{100 * s['all_contacts_within_5mm']:.0f} %"),
     ("contact links within 5 mm (mean)", lambda s: f"{100 * s['contacts_within_5mm_mean']:.0f} %"),
     ("penetration, mean (mm)", lambda s: f"{s['penetration_mm_mean']:.1f}"),

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ClosureResult", "force_closure", "friction_cone_wrenches"]
+__all__ = ["ClosureResult", "antipodal", "force_closure", "friction_cone_wrenches"]
 
 logger = logging.getLogger(__name__)
 
@@ -70,3 +70,22 @@ def force_closure(
     if np.all(offsets < -1e-9):
         return ClosureResult(True, float(np.min(-offsets)), k)
     return ClosureResult(False, 0.0, k)
+
+
+def antipodal(points: np.ndarray, normals: np.ndarray, mu: float = 0.5) -> bool:
+    """Whether two contacts at ``points`` (2, 3) with outward object normals ``normals``
+    (2, 3) are antipodal: the line between them lies inside both friction cones (half
+    angle atan(mu)), so that two fingers squeezing along it hold the object by friction.
+    (Two point contacts are never in force closure: nothing resists a torque about that
+    line; a soft finger's patch does.)"""
+    points, normals = np.asarray(points, np.float64), np.asarray(normals, np.float64)
+    if len(points) != 2:
+        return False
+    line = points[1] - points[0]
+    length = float(np.linalg.norm(line))
+    if length < 1e-6:
+        return False
+    line /= length
+    inward = -normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    cos_cone = 1.0 / np.sqrt(1.0 + mu**2)  # cos(atan(mu))
+    return bool(inward[0] @ line >= cos_cone and inward[1] @ -line >= cos_cone)

@@ -95,6 +95,7 @@ def summarise(records: Iterable[dict[str, Any]], grasp_type: str, backend: str) 
         "held": sum(bool(r["held"]) for r in with_physics) / len(with_physics) if with_physics else None,
         "collision_free": share("collision_free"),
         "force_closure": share("force_closure"),
+        "antipodal": sum(bool(r["exact"].get("antipodal")) for r in planned) / n if n else float("nan"),
         "all_contacts_within_5mm": sum(r["exact"]["all_contacts"] for r in planned) / n
         if n
         else float("nan"),

@@ -8,7 +8,8 @@ points sampled densely on the solid's surface (which catches a solid's corner in
 face). Negative is penetration. The table is its top plane over its rectangle: the height
 of the link's lowest vertex above it. Force closure takes the object's nearest surface
 points to the contact links within the contact tolerance, with the normals of the object's
-faces there.
+faces there; for a two-link pinch, whether the two contacts are antipodal (the line between
+them inside both friction cones), which two point contacts need to hold by friction.
 
 Imports torch (through rndf); it is the evaluation's reference, not the planner's path.
 """
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rndf_grasp.closure import ClosureResult, force_closure
+from rndf_grasp.closure import ClosureResult, antipodal, force_closure
 from rndf_grasp.exact import ExactBackend
 from rndf_grasp.hand import contact_links
 from rndf_grasp.meshes import TriangleMesh, sample_surface
@@ -45,6 +46,7 @@ class Verdict:
     all_contacts: bool
     penetration: float  # deepest of any link into the object, m (>= 0)
     closure: ClosureResult
+    antipodal: bool = False  # two contact links (pinch), both within the tolerance, antipodal
 
     @property
     def geometric_success(self) -> bool:
@@ -66,6 +68,7 @@ class Verdict:
             "penetration_mm": 1e3 * self.penetration,
             "force_closure": self.closure.closure,
             "epsilon": self.closure.epsilon,
+            "antipodal": self.antipodal,
             "geometric_success": self.geometric_success,
         }
 
@@ -150,6 +153,7 @@ class ExactJudge:
         within = contact_d <= CONTACT_TOLERANCE_M
         points, normals = target.nearest(nearest_vertex[contact][within])
         closure = force_closure(points, normals, self.mu)
+        pair = len(contact) == 2 and bool(within.all()) and antipodal(points, normals, self.mu)
         free_d = float(d_object[free].min()) if len(free) else np.inf
         collision_free = bool(np.all(obstacle >= 0) and np.all(table >= 0) and free_d >= 0)
         return Verdict(
@@ -162,4 +166,5 @@ class ExactJudge:
             all_contacts=bool(within.all()),
             penetration=max(0.0, -float(d_object.min())),
             closure=closure,
+            antipodal=pair,
         )

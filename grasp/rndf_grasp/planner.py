@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from rndf_grasp.backend import Backend
-from rndf_grasp.closure import ClosureResult, force_closure
+from rndf_grasp.closure import ClosureResult, antipodal, force_closure
 from rndf_grasp.errors import OutOfReach
 from rndf_grasp.hand import (
     ARM_JOINTS,
@@ -344,16 +344,34 @@ def grasp_closure(evaluation: _Evaluation, problem: PlanningProblem, config: Pla
     return force_closure(problem.object_points[index], problem.object_normals[index], config.mu)
 
 
-def good_enough(
-    evaluation: _Evaluation, touching: int, closure: ClosureResult, config: PlannerConfig
-) -> bool:
-    """A feasible restart that ends the search: pinch, both fingertips within twice the
-    contact tolerance (two point contacts are never in force closure); power and wrap,
-    force closure of epsilon ``good_epsilon`` or more with at least three digits touching
-    (`digits_touching`)."""
+def pinch_antipodal(evaluation: _Evaluation, problem: PlanningProblem, config: PlannerConfig) -> bool:
+    """Both fingertips within the contact tolerance and antipodal (`antipodal`) at the
+    object's surface points nearest to them."""
+    if float(evaluation.contact_d.max()) > config.contact_tolerance:
+        return False
+    index = evaluation.contact_index
+    return antipodal(problem.object_points[index], problem.object_normals[index], config.mu)
+
+
+def grasp_quality(
+    evaluation: _Evaluation, problem: PlanningProblem, closure: ClosureResult, config: PlannerConfig
+) -> int:
+    """2, 1 or 0, best first. Power and wrap: force closure of epsilon ``good_epsilon`` or
+    more, force closure, none. Pinch (two point contacts are never in force closure):
+    both tips within the tolerance and antipodal, both tips within it, else."""
+    if problem.grasp_type == "pinch":
+        if pinch_antipodal(evaluation, problem, config):
+            return 2
+        return int(float(evaluation.contact_d.max()) <= config.contact_tolerance)
+    return 2 if closure.epsilon >= config.good_epsilon else int(closure.closure)
+
+
+def good_enough(evaluation: _Evaluation, touching: int, quality: int) -> bool:
+    """A feasible restart that ends the search: the best quality (`grasp_quality`), and
+    for power and wrap at least three digits on the object (`digits_touching`)."""
     if evaluation.problem.grasp_type == "pinch":
-        return float(evaluation.contact_d.max()) <= 2 * config.contact_tolerance
-    return closure.closure and closure.epsilon >= config.good_epsilon and touching >= 3
+        return quality == 2
+    return quality == 2 and touching >= 3
 
 
 def close_hand(evaluation: _Evaluation, q: np.ndarray, config: PlannerConfig) -> np.ndarray:
@@ -526,14 +544,14 @@ def plan_grasp(
         }
         history.append(entry)
         logger.debug("restart %s: %s", label, entry)
-        # feasible first, then force closure (by the backend's contacts; an epsilon of at
-        # least ``good_epsilon`` above a smaller one), the most digits on the object, the
-        # objective
-        quality = 2 if closure.epsilon >= config.good_epsilon else int(closure.closure)
+        # feasible first, then the grasp's quality by the backend's contacts (force closure;
+        # for a pinch antipodal tips), the most digits on the object, the objective
+        quality = grasp_quality(evaluation, problem, closure, config)
+        entry["quality"] = quality
         key = (not evaluation.feasible, -quality, -touching, evaluation.f)
         if best is None or key < best[0]:
             best = (key, q, evaluation, label, int(result.nit), closure)
-        if evaluation.feasible and good_enough(evaluation, touching, closure, config):
+        if evaluation.feasible and good_enough(evaluation, touching, quality):
             break  # no further restart
     assert best is not None
     _, q, evaluation, label, nit, closure = best

@@ -67,3 +67,17 @@ def test_force_closure_known_cases():
     assert not frictionless.closure  # a sphere's normals all pass through its centre: no torque
     more = force_closure(*_sphere_points(tetra), mu=0.9)
     assert more.epsilon > result.epsilon
+
+
+def test_antipodal_pairs():
+    from rndf_grasp.closure import antipodal
+
+    x = np.array([1.0, 0.0, 0.0])
+    opposite = np.stack([x, -x]) * 0.03  # points on a sphere of 3 cm, normals outward
+    assert antipodal(opposite, opposite / 0.03, mu=0.5)
+    tilted = np.array([[0.03, 0.0, 0.0], [-0.03, 0.0, 0.02]])  # the line 18 degrees off the normals
+    assert antipodal(tilted, np.stack([x, -x]), mu=0.5)
+    assert not antipodal(tilted, np.stack([x, -x]), mu=0.2)  # beyond a 11 degree cone
+    side = np.array([[0.03, 0.0, 0.0], [0.0, 0.03, 0.0]])
+    assert not antipodal(side, side / 0.03, mu=0.5)
+    assert not antipodal(opposite[:1], opposite[:1] / 0.03)  # one contact
