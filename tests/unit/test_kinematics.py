@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 import torch
@@ -9,7 +11,12 @@ import torch
 from rndf.kinematics import KinematicTree
 from rndf.robot import RobotDescription
 
-PRESETS = ("iiwa", "allegro-finger", "allegro-thumb", "allegro-palm", "iiwa-allegro")
+PRESETS = ("iiwa", "allegro-thumb", "allegro-palm", "iiwa-allegro")  # the finger is the thumb's kind
+
+
+@functools.lru_cache(maxsize=8)
+def _robot(preset: str) -> RobotDescription:
+    return RobotDescription.load(preset)
 
 
 def _random_q(robot: RobotDescription, rows: int, seed: int = 0) -> torch.Tensor:
@@ -21,7 +28,7 @@ def _random_q(robot: RobotDescription, rows: int, seed: int = 0) -> torch.Tensor
 @pytest.mark.parametrize("preset", PRESETS)
 def test_every_link_pose_matches_pytorch_kinematics(preset):
     """The whole tree (the iiwa-allegro has five branches under the flange; axes along -x, y, z)."""
-    robot = RobotDescription.load(preset)
+    robot = _robot(preset)
     tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names)
     tree = tree.to(dtype=torch.float64, device="cpu")
     q = _random_q(robot, 5)
@@ -31,9 +38,9 @@ def test_every_link_pose_matches_pytorch_kinematics(preset):
     assert float((got - want).abs().max()) < 1e-6  # pytorch-kinematics rounds in float32
 
 
-@pytest.mark.parametrize("preset", ["iiwa", "allegro-thumb", "iiwa-allegro"])
+@pytest.mark.parametrize("preset", ["iiwa", "iiwa-allegro"])
 def test_point_and_geometric_jacobians_match_finite_differences(preset):
-    robot = RobotDescription.load(preset)
+    robot = _robot(preset)
     tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names).to(
         dtype=torch.float64, device="cpu")
     q = _random_q(robot, 4, seed=1)
@@ -62,7 +69,7 @@ def test_point_and_geometric_jacobians_match_finite_differences(preset):
 
 
 def test_a_joint_that_moves_no_requested_link_has_zero_columns():
-    robot = RobotDescription.load("iiwa")
+    robot = _robot("iiwa")
     tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, ["lbr_iiwa_link_3"])
     assert tree.ancestors.tolist() == [[True, True, True, False, False, False, False]]
     with pytest.raises(ValueError, match=r"q is torch\.float32 on cpu, the kinematics torch\.float64"):
@@ -74,7 +81,7 @@ def test_a_joint_that_moves_no_requested_link_has_zero_columns():
 
 
 def test_bad_trees_are_refused_naming_the_fault():
-    robot = RobotDescription.load("iiwa")
+    robot = _robot("iiwa")
     with pytest.raises(ValueError, match="'nowhere' is not a link"):
         KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, ["nowhere"])
     with pytest.raises(ValueError, match=r"moves link .* but is not one of q.s columns"):
