@@ -59,14 +59,14 @@ class PlannerConfig:
     obstacle_clearance: float = 0.01  # d_min, m
     free_clearance: float = 0.005  # free links from the object, m (the clouds' gaps: > 0)
     tau: float = 0.002  # smooth max temperature, m
-    restarts: int = 3
-    max_iterations: int = 25
+    restarts: int = 1
+    max_iterations: int = 40
     ftol: float = 1e-4  # SLSQP's tolerance on the objective (centimetres)
     object_points: int = 300
     interior_points: int = 200
     obstacle_points: int = 80  # per obstacle shape
     table_spacing: float = 0.02  # m
-    table_radius: float = 0.18  # table points within this of the object, m
+    table_radius: float = 0.3  # table points within this of the object, m
     active_radius: float = 0.2  # obstacle points SLSQP sees: this near the robot at its start, m
     contact_tolerance: float = 0.005  # a contact link within this of the surface is in contact
     mu: float = 0.5
