@@ -64,6 +64,7 @@ class _Nearest:
     direction: Tensor | None
     fk: Kinematics
     shared: bool
+    x_rows: Tensor  # (3, R): the points, rows last
 
 
 class SphereFarField:
@@ -116,7 +117,7 @@ class SphereFarField:
         else:
             gap, index = (length - self.radii[:, :, None]).min(dim=1)  # (L, R)
         if not direction:
-            return _Nearest(gap.T, None, fk, shared)
+            return _Nearest(gap.T, None, fk, shared, x_rows)
         if index is None:
             norm, along = length[:, 0], [c[:, 0] for c in to_center]
         else:
@@ -128,7 +129,7 @@ class SphereFarField:
         # back to the root frame, R u: per axis (L, R), stacked (3, L, R), served as (R, L, 3)
         world = torch.stack([frame[:, 0, i] * unit[0] + frame[:, 1, i] * unit[1] + frame[:, 2, i] * unit[2]
                              for i in range(3)])
-        return _Nearest(gap.T, world.permute(2, 1, 0), fk, shared)
+        return _Nearest(gap.T, world.permute(2, 1, 0), fk, shared, x_rows)
 
     def distance(self, q: Tensor, x: Tensor) -> Tensor:
         """q (R, m), x (R, 3) -> (R, L) distances to the links' sphere unions."""
@@ -163,8 +164,7 @@ class SphereFarField:
         if m == 0:
             return x.new_zeros((rows, direction.shape[1], 0))
         axes, origins = near.fk.joint_axes, near.fk.joint_origins  # (m, 3, k)
-        x_rows = x.T.contiguous()  # (3, R)
-        r = [x_rows[i] - origins[:, i] for i in range(3)]  # per axis (m, R)
+        r = [near.x_rows[i] - origins[:, i] for i in range(3)]  # per axis (m, R)
         w = [axes[:, i] for i in range(3)]  # per axis (m, k)
         velocity = [w[1] * r[2] - w[2] * r[1], w[2] * r[0] - w[0] * r[2], w[0] * r[1] - w[1] * r[0]]
         prismatic = self.tree.prismatic[:, None]  # (m, 1)

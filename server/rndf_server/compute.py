@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -61,6 +61,9 @@ class Kind(NamedTuple):
     smooth_temperature: float = 0.0
 
 
+_Outputs = TypeVar("_Outputs", "Outputs", "ClosestOutputs", "SmoothOutputs")
+
+
 class Outputs(NamedTuple):
     """One pass's outputs for K samples: d (K, L), dd_dq (K, L, m) | None, dd_dp (K, L, 3) | None."""
 
@@ -70,7 +73,7 @@ class Outputs(NamedTuple):
 
     def rows(self, start: int, stop: int) -> Outputs:
         """Rows [start, stop) of every output."""
-        return Outputs(*(None if t is None else t[start:stop] for t in self))
+        return _rows(self, start, stop)
 
 
 class ClosestOutputs(NamedTuple):
@@ -85,7 +88,7 @@ class ClosestOutputs(NamedTuple):
 
     def rows(self, start: int, stop: int) -> ClosestOutputs:
         """Rows [start, stop) of every output."""
-        return ClosestOutputs(*(None if t is None else t[start:stop] for t in self))
+        return _rows(self, start, stop)
 
 
 class SmoothOutputs(NamedTuple):
@@ -101,10 +104,15 @@ class SmoothOutputs(NamedTuple):
 
     def rows(self, start: int, stop: int) -> SmoothOutputs:
         """Rows [start, stop) of every output."""
-        return SmoothOutputs(*(None if t is None else t[start:stop] for t in self))
+        return _rows(self, start, stop)
 
 
 PassOutputs = Outputs | ClosestOutputs | SmoothOutputs
+
+
+def _rows(outputs: _Outputs, start: int, stop: int) -> _Outputs:
+    """Rows [start, stop) of every output of a pass (None stays None)."""
+    return type(outputs)(*(None if t is None else t[start:stop] for t in outputs))
 
 
 def _numpy(t: Tensor) -> np.ndarray:

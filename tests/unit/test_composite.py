@@ -43,6 +43,17 @@ def points_near_links(composite, q: torch.Tensor, seed: int = 1) -> torch.Tensor
     return poses[torch.arange(q.shape[0]), links, :3, 3] + offset
 
 
+def finite_differences(composite, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences of the composite's distances: by q (B, L, m) and by p (B, L, 3)."""
+    eps = 1e-6
+    distance = composite.distance
+    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
+                        for e in torch.eye(q.shape[1], dtype=q.dtype)], dim=-1)
+    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
+                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)
+    return fd_q, fd_p
+
+
 def test_names_order_and_kinematics_match_the_system_urdf(composite64):
     system = RobotDescription.load("iiwa-allegro")
     assert composite64.robot.joint_names == system.joint_names  # 7 arm joints, then joint_0.0..15.0
@@ -58,12 +69,7 @@ def test_jacobians_match_finite_differences_of_the_forward(composite64):
     p = points_near_links(composite64, q)
     d, dd_dq, dd_dp = composite64.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
     assert torch.allclose(d, composite64.distance(q, p), rtol=0, atol=1e-12)
-    eps = 1e-6
-    distance = composite64.distance
-    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
-                        for e in torch.eye(23, dtype=q.dtype)], dim=-1)  # (B, L, m)
-    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
-                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)  # (B, L, 3)
+    fd_q, fd_p = finite_differences(composite64, q, p)
     assert float((dd_dq - fd_q).norm() / fd_q.norm()) < 1e-4
     assert float((dd_dp - fd_p).norm() / fd_p.norm()) < 1e-4
     hand_on_arm = fd_q[:, 8:, :7]  # the arm joints' effect on hand links, through the mount
@@ -174,12 +180,7 @@ def test_jacobians_match_finite_differences_inside_in_the_band_and_beyond(compos
     assert min(regions.values()) >= 5, regions
     d, dd_dq, dd_dp = composite64.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
     assert torch.allclose(d, composite64.distance(q, p), rtol=0, atol=1e-12)
-    eps = 1e-6
-    distance = composite64.distance
-    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
-                        for e in torch.eye(23, dtype=q.dtype)], dim=-1)  # (B, L, m)
-    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
-                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)  # (B, L, 3)
+    fd_q, fd_p = finite_differences(composite64, q, p)
     assert float((dd_dq - fd_q).norm() / fd_q.norm()) < 1e-4
     assert float((dd_dp - fd_p).norm() / fd_p.norm()) < 1e-4
     closest = composite64.min_distance_and_gradient(q, p, wrt_q=True, wrt_p=True)
