@@ -67,9 +67,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
 from rndf.domain import Domain
-from rndf.far_field import BAND_M, SphereDistances, SphereFarField, blend_weight
+from rndf.far_field import SphereFarField
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
 from rndf.kinematics import KinematicTree
 from rndf.meshes import origin_matrix
@@ -270,9 +271,9 @@ class CompositeDescription:
 # ------------------------------------------------------------------------------ evaluation
 @dataclass(eq=False)
 class _Part:
-    """One network of a composite: its evaluator, its trained box (in its own frame), its links'
-    bounding spheres for the answer beyond the box (None: the box bound alone), and where its
-    joints and links go in the composite's."""
+    """One network of a composite: its evaluator held to its trained box (in its own frame),
+    beyond it its links' bounding spheres (``rndf.bounded``), and where its joints and links go
+    in the composite's."""
 
     name: str
     checkpoint: Checkpoint
@@ -282,149 +283,29 @@ class _Part:
     link_slice: slice  # the composite's links of this part
     mount: Tensor | None  # (4, 4) base frame in the hand frame; None: the arm (base frame)
     far_field: SphereFarField | None = None
+    bounded: BoundedNetwork = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.bounded = BoundedNetwork(self.impl, self.domain, self.far_field)
 
     @property
     def n_links(self) -> int:
         return int(self.link_slice.stop) - int(self.link_slice.start)
 
     def values(self, q: Tensor, p: Tensor) -> Tensor:
-        """q (K, m_c), p (K, 3) in the part's frame -> d (K, L_c), beyond the box bounded."""
-        return self.outputs(q, p, wrt_q=False, wrt_p=False).d
-
-    def _regions(self, p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
-        """Where each row is against the box: (c (K, 3) p projected on it, outside (K,) bool,
-        a (K,) the distance to it, network (K,) bool: rows that need the network, those
-        inside the box or within the far field's band beyond it); None: every row is inside."""
-        assert self.domain is not None
-        c, outside = self.domain.project(p)
-        if not bool(outside.any()):
-            return None
-        gap = p - c
-        a = torch.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1] + gap[:, 2] * gap[:, 2])  # (K,) 0 inside
-        network = torch.ones_like(outside) if self.far_field is None else a < BAND_M
-        return c, outside, a, network
+        """q (K, m_c), p (K, 3) in the part's frame -> d (K, L_c), bounded beyond the box."""
+        return self.bounded.distance(q, p)
 
     def outputs(self, q: Tensor, p: Tensor, *, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
-        """q (K, m_c), p (K, 3) -> d (K, L_c), dd_dq (K, L_c, m_c) | None, dd_dp (K, L_c, 3) |
-        None: the network inside the box; beyond it the box bound, going over to the
-        spheres' bound through the band (``rndf.far_field``)."""
-        if self.domain is None:
-            return self._network(q, p, wrt_q, wrt_p)
-        regions = self._regions(p)
-        if regions is None:
-            return self._network(q, p, wrt_q, wrt_p)
-        c, outside, a, network = regions
-        if self.far_field is None:
-            return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
-        near = network.nonzero().squeeze(1)
-        n, links, m = p.shape[0], self.n_links, q.shape[1]
-        band = (network & outside).nonzero().squeeze(1)
-        if 2 * near.numel() <= n:  # mostly beyond the band: the spheres on every row, then the rest
-            everywhere = self.far_field.distance_and_derivatives(q, p, wrt_q=wrt_q)
-            if near.numel() == 0:
-                return DistanceJacobian(everywhere.d, everywhere.dd_dq, everywhere.dd_dx if wrt_p else None)
-            d, dd_dq, dd_dp = everywhere.d, everywhere.dd_dq, everywhere.dd_dx if wrt_p else None
-            in_band = SphereDistances(everywhere.d[band], None if everywhere.dd_dq is None
-                                      else everywhere.dd_dq[band], everywhere.dd_dx[band])
-        else:
-            d = p.new_empty((n, links))
-            dd_dq = p.new_empty((n, links, m)) if wrt_q else None
-            dd_dp = p.new_empty((n, links, 3)) if wrt_p else None
-            far = (~network).nonzero().squeeze(1)  # beyond the band: the spheres' bound
-            if far.numel():
-                spheres = self.far_field.distance_and_derivatives(q[far], p[far], wrt_q=wrt_q)
-                d[far] = spheres.d
-                if dd_dq is not None:
-                    assert spheres.dd_dq is not None
-                    dd_dq[far] = spheres.dd_dq
-                if dd_dp is not None:
-                    dd_dp[far] = spheres.dd_dx
-            in_band = self.far_field.distance_and_derivatives(q[band], p[band], wrt_q=wrt_q)
-        # inside the box, or in the band: the network at c, the box bound beyond the box
-        near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
-                                                      *self._network(q[near], c[near], wrt_q, wrt_p))
-        d[near] = near_d
-        if dd_dq is not None:
-            assert near_dq is not None
-            dd_dq[near] = near_dq
-        if dd_dp is not None:
-            assert near_dp is not None
-            dd_dp[near] = near_dp
-        if band.numel() == 0:
-            return DistanceJacobian(d, dd_dq, dd_dp)
-        # in the band: (1 - w) e + w s, e the box bound (in d now), s the spheres'
-        w, dw_da = blend_weight(a[band], BAND_M)  # (R,)
-        w = w[:, None]
-        bound = d[band]  # (R, L)
-        d[band] = bound + w * (in_band.d - bound)
-        if dd_dq is not None:
-            assert in_band.dd_dq is not None
-            dd_dq[band] = dd_dq[band] + w[:, :, None] * (in_band.dd_dq - dd_dq[band])
-        if dd_dp is not None:
-            along = (p[band] - c[band]) / a[band, None]  # (R, 3): d a / d p
-            slope = (in_band.d - bound) * dw_da[:, None]  # (R, L): (s - e) w'(a)
-            dd_dp[band] = (dd_dp[band] + w[:, :, None] * (in_band.dd_dx - dd_dp[band])
-                           + slope[:, :, None] * along[:, None, :])
-        return DistanceJacobian(d, dd_dq, dd_dp)
-
-    def _network(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
-        if not (wrt_q or wrt_p):
-            return DistanceJacobian(self.impl.distance(q, p), None, None)
-        return self.impl.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+        """q (K, m_c), p (K, 3) -> d (K, L_c), dd_dq (K, L_c, m_c) | None, dd_dp (K, L_c, 3) | None."""
+        return self.bounded.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
 
     def link_gradient(self, q: Tensor, p: Tensor, link: Tensor, *, wrt_q: bool,
                       wrt_p: bool) -> tuple[Tensor | None, Tensor | None]:
         """The derivatives of one link per sample (link (K,) local indices), as ``outputs``
         gives them: (dd_dq (K, m_c) | None, dd_dp (K, 3) | None)."""
-        if self.domain is None:
-            out = self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
-            return out.dd_dq, out.dd_dp
-        regions = self._regions(p)
-        if regions is None:
-            out = self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
-            return out.dd_dq, out.dd_dp
-        c, outside, a, network = regions
-        n, m = p.shape[0], q.shape[1]
-        d = p.new_empty(n)
-        dd_dq = p.new_empty((n, m)) if wrt_q else None
-        dd_dp = p.new_empty((n, 3)) if wrt_p else None
-        near = network.nonzero().squeeze(1)
-        if near.numel():
-            at_c = self.impl.min_distance_and_gradient(q[near], c[near], wrt_q=wrt_q, wrt_p=wrt_p,
-                                                       link=link[near])
-            # the box bound on the chosen link's column: (k, 1), (k, 1, m_c), (k, 1, 3)
-            bound, bound_dq, bound_dp = self.domain.extend(
-                p[near], c[near], outside[near], at_c.d.gather(1, link[near, None]),
-                None if at_c.dd_dq is None else at_c.dd_dq[:, None],
-                None if at_c.dd_dp is None else at_c.dd_dp[:, None])
-            d[near] = bound[:, 0]
-            if dd_dq is not None and bound_dq is not None:
-                dd_dq[near] = bound_dq[:, 0]
-            if dd_dp is not None and bound_dp is not None:
-                dd_dp[near] = bound_dp[:, 0]
-        if self.far_field is None:
-            return dd_dq, dd_dp
-        for rows, in_band in (((~network).nonzero().squeeze(1), False),
-                              ((network & outside).nonzero().squeeze(1), True)):
-            if rows.numel() == 0:
-                continue
-            s, s_dq, s_dx = self.far_field.link_derivatives(q[rows], p[rows], link[rows], wrt_q=wrt_q)
-            if not in_band:  # beyond the band: the spheres' bound
-                if dd_dq is not None:
-                    assert s_dq is not None
-                    dd_dq[rows] = s_dq
-                if dd_dp is not None:
-                    dd_dp[rows] = s_dx
-                continue
-            w, dw_da = blend_weight(a[rows], BAND_M)  # (R,)
-            if dd_dq is not None:
-                assert s_dq is not None
-                dd_dq[rows] = dd_dq[rows] + w[:, None] * (s_dq - dd_dq[rows])
-            if dd_dp is not None:
-                along = (p[rows] - c[rows]) / a[rows, None]
-                slope = (s - d[rows]) * dw_da
-                dd_dp[rows] = dd_dp[rows] + w[:, None] * (s_dx - dd_dp[rows]) + slope[:, None] * along
-        return dd_dq, dd_dp
+        out = self.bounded.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+        return out.dd_dq, out.dd_dp
 
 
 class CompositeModel:
@@ -757,14 +638,9 @@ def load_composite(path: str | os.PathLike[str], *, device: torch.device | str =
 
 def _far_field(what: str, checkpoint: Checkpoint, path: Path, dtype: torch.dtype,
                device: torch.device) -> SphereFarField | None:
-    """The part's far field from its checkpoint's link_bounds (None where none are recorded,
-    or where the part has no trained box: then it answers beyond the box by the box bound)."""
-    if checkpoint.link_bounds is None or checkpoint.domain is None:
-        return None
-    robot = checkpoint.robot
+    """The part's far field from its checkpoint's link_bounds (``rndf.bounded.far_field_of``)."""
     try:
-        tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names)
-        return SphereFarField(tree, checkpoint.link_bounds, dtype=dtype, device=device)
+        return far_field_of(checkpoint, dtype=dtype, device=device)
     except ValueError as exc:
         raise _fail(path, f"{what}: the far field of its link_bounds: {exc}") from exc
 

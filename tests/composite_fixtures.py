@@ -64,3 +64,15 @@ def write_composite(directory: Path, *, model_id: str = "iiwa-allegro", arm_file
     path = directory / f"{model_id}.composite.json"
     description.write(path)
     return path
+
+
+def finite_differences(model, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences of a model's distances (anything with ``distance(q, p)``): by q
+    (B, L, m) and by p (B, L, 3)."""
+    eps = 1e-6
+    distance = model.distance
+    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
+                        for e in torch.eye(q.shape[1], dtype=q.dtype)], dim=-1)
+    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
+                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)
+    return fd_q, fd_p

@@ -27,10 +27,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rndf.bounded import BoundedNetwork
 from rndf.composite import CompositeModel
 from rndf.domain import Domain
+from rndf.far_field import SphereFarField
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
-from rndf.networks import DistanceJacobian, DistanceNetwork, MinDistanceGradient
+from rndf.networks import DistanceNetwork
 from rndf.smooth_min import smooth_from_distances, smooth_min_distance_and_gradient
 from rndf_server.errors import NonFiniteOutput
 
@@ -141,9 +143,12 @@ class Evaluator:
     Chunk sizes: rows per network call for values (``chunk_samples``) and for derivatives
     (``jacobian_chunk_samples``); 0 picks the defaults for the path and the device
     (``rndf.fast``'s defaults for each path).
-    ``domain`` (the checkpoint's, ``rndf.domain``): points outside the box the model was
-    trained in get the bound computed from the network at their projection on the box,
-    not the network's extrapolation; None (a checkpoint without one) evaluates every point.
+    ``domain`` (the checkpoint's, ``rndf.domain``) and ``far_field`` (its links' bounding
+    spheres, ``rndf.bounded.far_field_of``): points outside the box the model was trained in
+    get the box bound from the network at their projection on the box, going over to the
+    spheres' bound beyond it, never the network's extrapolation (``rndf.bounded``); a domain
+    of None (a checkpoint without one) evaluates every point. A composite holds each of its
+    parts to its own box (``rndf.composite``), so its ``domain`` (the system's box) only counts.
     ``on_beyond_box(n)`` is told how many samples of a pass were beyond it (metrics).
     Every pass's outputs are checked: a non-finite value anywhere (a corrupt or diverged
     model) fails the whole pass with ``NonFiniteOutput`` (INTERNAL) instead of an answer, so
@@ -159,6 +164,7 @@ class Evaluator:
         compute_path: str = "fast",
         workers: int = 0,
         domain: Domain | None = None,
+        far_field: SphereFarField | None = None,
         on_beyond_box: Callable[[int], None] | None = None,
         on_nonfinite: Callable[[int], None] | None = None,
     ) -> None:
@@ -170,11 +176,12 @@ class Evaluator:
         self.on_nonfinite = on_nonfinite
         chunks = {"chunk_samples": chunk_samples, "jacobian_chunk_samples": jacobian_chunk_samples}
         self.impl: FastRNDF | EagerEvaluator | CompositeModel
+        self.bounded: BoundedNetwork | CompositeModel  # what a pass calls: the answers held to the box
         if isinstance(network, CompositeModel):
             # built with its parts' evaluators (rndf.composite.load_composite: compute path,
-            # chunks and workers); each part applies its own trained box
+            # chunks and workers); each part applies its own trained box and far field
             self.device = network.device
-            self.impl = network
+            self.impl = self.bounded = network
             parts = {type(part.impl) for part in network.parts}
             self.compute_path = "fast" if parts <= {FastRNDF} else "eager"
         else:
@@ -183,6 +190,7 @@ class Evaluator:
                 self.impl = fast_evaluator(network, **chunks, workers=workers)
             else:
                 self.impl = EagerEvaluator(network, **chunks)
+            self.bounded = BoundedNetwork(self.impl, domain, far_field)
             self.compute_path = "fast" if isinstance(self.impl, FastRNDF) else "eager"  # what runs
         # what computes values on the fast path: "native" (rndf.native's C kernel) or "torch"
         self.values_kernel = getattr(self.impl, "values_kernel", "torch")
@@ -200,10 +208,14 @@ class Evaluator:
 
     def __call__(self, kind: Kind, q: Tensor, p: Tensor) -> PassOutputs:
         outputs: PassOutputs
+        if self.domain is not None and self.on_beyond_box is not None:
+            beyond = _count(self.domain.project(p)[1])
+            if beyond:
+                self.on_beyond_box(beyond)
         if kind.smooth_temperature > 0:
             outputs = self._smooth_outputs(kind, q, p)
         else:
-            outputs = self._bounded_outputs(kind, q, p)
+            outputs = self._network_outputs(kind, q, p)
         if not _all_finite(outputs):
             bad = _nonfinite_samples(outputs)
             if self.on_nonfinite is not None:
@@ -214,99 +226,21 @@ class Evaluator:
             )
         return outputs
 
-    def _bounded_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
-        if self.domain is not None:
-            c, outside = self.domain.project(p)  # (K, 3), (K,)
-            beyond = _count(outside)
-            if beyond:
-                if self.on_beyond_box is not None:
-                    self.on_beyond_box(beyond)
-                if kind.closest_only:
-                    return self._bounded_closest(kind, q, p, c, outside)
-                return Outputs(*self.domain.extend(p, c, outside, *self._network_outputs(kind, q, c)))
-        return self._network_outputs(kind, q, p)
+    def _network_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
+        """The model's answer, held to its trained box (``rndf.bounded``)."""
+        if kind.closest_only:
+            closest = self.bounded.min_distance_and_gradient(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p)
+            return ClosestOutputs(*closest)
+        if not (kind.wrt_q or kind.wrt_p):
+            return Outputs(self.bounded.distance(q, p), None, None)
+        return Outputs(*self.bounded.distance_and_jacobian(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
 
     def _smooth_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> SmoothOutputs:
         """The smooth minimum over the links' bounded distances and its gradient
-        (``rndf.smooth_min``), through the evaluator's one-link passes with the box bound."""
-        out = smooth_min_distance_and_gradient(_BoundedLinks(self), q, p, temperature=kind.smooth_temperature,
+        (``rndf.smooth_min``), through the bounded network's one-link passes."""
+        out = smooth_min_distance_and_gradient(self.bounded, q, p, temperature=kind.smooth_temperature,
                                                wrt_q=kind.wrt_q, wrt_p=kind.wrt_p)
         return SmoothOutputs(out.d, out.d_smooth, out.d.min(dim=1).indices, out.dd_dq, out.dd_dp)
-
-    def bounded_link_gradient(self, q: Tensor, p: Tensor, link: Tensor, *, wrt_q: bool,
-                              wrt_p: bool) -> MinDistanceGradient:
-        """Every link's bounded distance and ``link`` (K,)'s derivatives, as the full per-link
-        path gives them beyond the box (the bound's chain rule on the network's at c)."""
-        if self.domain is None:
-            return self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
-        c, outside = self.domain.project(p)
-        if not _count(outside):
-            return self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
-        at_c = self.impl.min_distance_and_gradient(q, c, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
-        d, _, _ = self.domain.extend(p, c, outside, at_c.d)
-        _, dd_dq, dd_dp = self.domain.extend(p, c, outside, at_c.d.gather(1, link[:, None]),
-                                             None if at_c.dd_dq is None else at_c.dd_dq[:, None],
-                                             None if at_c.dd_dp is None else at_c.dd_dp[:, None])
-        return MinDistanceGradient(d, link, None if dd_dq is None else dd_dq[:, 0],
-                                   None if dd_dp is None else dd_dp[:, 0])
-
-    def _bounded_closest(
-        self, kind: Kind, q: Tensor, p: Tensor, c: Tensor, outside: Tensor
-    ) -> ClosestOutputs:
-        """A closest_only pass with samples beyond the box: the link is the first minimum of
-        the bounded distances (what the full per-link path picks), its derivatives the
-        bound's chain rule applied to the network's at c for that link."""
-        assert self.domain is not None
-        at_c = self._closest_outputs(kind, q, c)
-        d, _, _ = self.domain.extend(p, c, outside, at_c.d)  # (K, L)
-        # (K,): the bound keeps the order of the links' distances, but rounding may make two
-        # of them equal far beyond the box, where the first one wins, as in the full path
-        link = d.min(dim=1).indices
-        dd_dq, dd_dp = at_c.dd_dq, at_c.dd_dp
-        moved = (link != at_c.link).nonzero().squeeze(1)
-        if moved.numel():  # those samples' derivatives for the bounded minimum's link
-            again = self.impl.min_distance_and_gradient(
-                q[moved], c[moved], wrt_q=kind.wrt_q, wrt_p=kind.wrt_p, link=link[moved])
-            if dd_dq is not None and again.dd_dq is not None:
-                dd_dq = dd_dq.index_copy(0, moved, again.dd_dq)
-            if dd_dp is not None and again.dd_dp is not None:
-                dd_dp = dd_dp.index_copy(0, moved, again.dd_dp)
-        # the bound on the chosen link's column only: (K, 1), (K, 1, m), (K, 1, 3)
-        _, dd_dq, dd_dp = self.domain.extend(p, c, outside, at_c.d.gather(1, link[:, None]),
-                                             None if dd_dq is None else dd_dq[:, None],
-                                             None if dd_dp is None else dd_dp[:, None])
-        dd_dq, dd_dp = (None if t is None else t[:, 0] for t in (dd_dq, dd_dp))  # (K, m), (K, 3)
-        return ClosestOutputs(d, link, dd_dq, dd_dp)
-
-    def _network_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> Outputs | ClosestOutputs:
-        if kind.closest_only:
-            return self._closest_outputs(kind, q, p)
-        if not (kind.wrt_q or kind.wrt_p):
-            return Outputs(self.impl.distance(q, p), None, None)
-        return Outputs(*self.impl.distance_and_jacobian(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
-
-    def _closest_outputs(self, kind: Kind, q: Tensor, p: Tensor) -> ClosestOutputs:
-        return ClosestOutputs(*self.impl.min_distance_and_gradient(q, p, wrt_q=kind.wrt_q, wrt_p=kind.wrt_p))
-
-
-class _BoundedLinks:
-    """An Evaluator seen as ``rndf.smooth_min`` wants it: every link's bounded distance, and one
-    link's bounded derivatives per row."""
-
-    def __init__(self, evaluator: Evaluator) -> None:
-        self._evaluator = evaluator
-
-    def distance(self, q: Tensor, p: Tensor) -> Tensor:
-        return self._evaluator._bounded_outputs(Kind(), q, p).d
-
-    def distance_and_jacobian(self, q: Tensor, p: Tensor, *, wrt_q: bool = True,
-                              wrt_p: bool = False) -> DistanceJacobian:
-        return DistanceJacobian(*self._evaluator._bounded_outputs(Kind(wrt_q, wrt_p), q, p))
-
-    def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
-                                  link: Tensor | None = None) -> MinDistanceGradient:
-        assert link is not None
-        return self._evaluator.bounded_link_gradient(q, p, link, wrt_q=wrt_q, wrt_p=wrt_p)
 
 
 def _count(mask: Tensor) -> int:

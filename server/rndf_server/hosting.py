@@ -37,7 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rndf.checkpoint import CheckpointError, load_checkpoint
+from rndf.bounded import far_field_of
+from rndf.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from rndf.composite import COMPOSITE_SUFFIX, load_composite
 from rndf.domain import Domain
 from rndf_server import compute
@@ -270,6 +271,12 @@ class ModelHost:
     def _evaluator(self, model: ServedModel) -> compute.Evaluator:
         config = self._config
         observer = self._metrics.observer(model.id)
+        far_field = None
+        if isinstance(model.checkpoint, Checkpoint):  # a composite's parts hold their own
+            try:
+                far_field = far_field_of(model.checkpoint, dtype=torch.float32, device=self._device)
+            except ValueError as exc:
+                raise CheckpointError(f"its link_bounds do not fit its robot: {exc}") from exc
         return compute.Evaluator(
             model.network,
             chunk_samples=config.chunk_samples,
@@ -277,6 +284,7 @@ class ModelHost:
             compute_path=config.compute_path,
             workers=config.compute_workers,
             domain=model.checkpoint.domain,
+            far_field=far_field,
             on_beyond_box=observer.beyond_box,
             on_nonfinite=observer.nonfinite,
         )

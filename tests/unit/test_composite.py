@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from composite_fixtures import HAND_BOX, robot_info, write_checkpoint, write_composite
+from composite_fixtures import HAND_BOX, finite_differences, robot_info, write_checkpoint, write_composite
 
 from rndf.checkpoint import CheckpointError
 from rndf.composite import CompositeDescription, load_composite
@@ -41,17 +41,6 @@ def points_near_links(composite, q: torch.Tensor, seed: int = 1) -> torch.Tensor
     links = rng.integers(0, composite.n_links, size=q.shape[0])
     offset = torch.as_tensor(rng.uniform(-0.05, 0.05, size=(q.shape[0], 3)))
     return poses[torch.arange(q.shape[0]), links, :3, 3] + offset
-
-
-def finite_differences(composite, q: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Central differences of the composite's distances: by q (B, L, m) and by p (B, L, 3)."""
-    eps = 1e-6
-    distance = composite.distance
-    fd_q = torch.stack([(distance(q + eps * e, p) - distance(q - eps * e, p)) / (2 * eps)
-                        for e in torch.eye(q.shape[1], dtype=q.dtype)], dim=-1)
-    fd_p = torch.stack([(distance(q, p + eps * e) - distance(q, p - eps * e)) / (2 * eps)
-                        for e in torch.eye(3, dtype=q.dtype)], dim=-1)
-    return fd_q, fd_p
 
 
 def test_names_order_and_kinematics_match_the_system_urdf(composite64):

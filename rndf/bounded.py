@@ -1,0 +1,244 @@
+"""A network's answers held to the box it was trained in: ``BoundedNetwork``.
+
+Inside its trained box (``rndf.domain``) a network answers for itself. Beyond it the network
+would extrapolate, so a row there is answered by
+
+- the box bound (``Domain.extend``): from the network's value at the row's projection c onto
+  the box and the distance a = |p - c| to it, a lower bound of the truth;
+- where the checkpoint records its links' bounding spheres (``rndf.far_field``), the
+  spheres' bound, blended in from the box bound over the first ``BAND_M`` beyond the box
+  (C1, still a lower bound); rows beyond that band need no network pass at all.
+
+One implementation for every caller: the server's compute layer wraps a plain model in it,
+and each part of a composite (``rndf.composite``) is one. It has the evaluator methods of
+``rndf.fast`` (``distance``, ``distance_and_jacobian``, ``min_distance_and_gradient``), so
+anything that takes an evaluator (``rndf.smooth_min``) takes it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from rndf.checkpoint import Checkpoint
+from rndf.domain import Domain
+from rndf.far_field import BAND_M, SphereFarField, blend_weight
+from rndf.fast import EagerEvaluator, FastRNDF
+from rndf.kinematics import KinematicTree
+from rndf.networks import DistanceJacobian, MinDistanceGradient
+
+__all__ = ["BoundedNetwork", "far_field_of"]
+
+
+class _Regions(NamedTuple):
+    """Where each row lies against the box: c (K, 3) p projected on it, outside (K,) bool,
+    a (K,) the distance to it (0 inside), network (K,) bool the rows that need the network
+    (inside the box, or within the far field's band beyond it)."""
+
+    c: Tensor
+    outside: Tensor
+    a: Tensor
+    network: Tensor
+
+
+def far_field_of(checkpoint: Checkpoint, *, dtype: torch.dtype = torch.float32,
+                 device: torch.device | str = "cpu") -> SphereFarField | None:
+    """The far field of a checkpoint's recorded bounding spheres; None where it records none,
+    or no trained box (then rows beyond the box keep the box bound, or there is no box).
+    Raises ValueError where the spheres do not fit the robot (a link without spheres)."""
+    if checkpoint.link_bounds is None or checkpoint.domain is None:
+        return None
+    robot = checkpoint.robot
+    tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names)
+    return SphereFarField(tree, checkpoint.link_bounds, dtype=dtype, device=device)
+
+
+class BoundedNetwork:
+    """``impl`` (a network's evaluator) answering only inside ``domain`` (None: everywhere),
+    beyond it the box bound, going over to ``far_field``'s spheres (None: the box bound
+    throughout). Shapes as ``rndf.fast``: q (K, m), p (K, 3) in the network's frame."""
+
+    def __init__(self, impl: FastRNDF | EagerEvaluator, domain: Domain | None,
+                 far_field: SphereFarField | None = None) -> None:
+        if far_field is not None and domain is None:
+            raise ValueError("a far field needs the trained box it starts from")
+        self.impl = impl
+        self.domain = domain
+        self.far_field = far_field
+
+    @property
+    def chunk_samples(self) -> int:
+        return self.impl.chunk_samples
+
+    @property
+    def jacobian_chunk_samples(self) -> int:
+        return self.impl.jacobian_chunk_samples
+
+    def _regions(self, p: Tensor) -> _Regions | None:
+        """None where there is no box or every row is inside it."""
+        if self.domain is None:
+            return None
+        c, outside = self.domain.project(p)
+        if not bool(outside.any()):
+            return None
+        gap = p - c
+        a = torch.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1] + gap[:, 2] * gap[:, 2])  # (K,)
+        network = torch.ones_like(outside) if self.far_field is None else a < BAND_M
+        return _Regions(c, outside, a, network)
+
+    def _network(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
+        if not (wrt_q or wrt_p):
+            return DistanceJacobian(self.impl.distance(q, p), None, None)
+        return self.impl.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+
+    # ---------------------------------------------------------------- every link
+    def distance(self, q: Tensor, p: Tensor) -> Tensor:
+        """q (K, m), p (K, 3) -> d (K, L)."""
+        return self.distance_and_jacobian(q, p, wrt_q=False, wrt_p=False).d
+
+    def __call__(self, q: Tensor, p: Tensor) -> Tensor:
+        return self.distance(q, p)
+
+    def distance_and_jacobian(self, q: Tensor, p: Tensor, *, wrt_q: bool = True,
+                              wrt_p: bool = False) -> DistanceJacobian:
+        """q (K, m), p (K, 3) -> d (K, L), dd_dq (K, L, m) | None, dd_dp (K, L, 3) | None."""
+        regions = self._regions(p)
+        if regions is None:
+            return self._network(q, p, wrt_q, wrt_p)
+        c, outside, a, network = regions
+        assert self.domain is not None
+        if self.far_field is None:
+            return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
+        near = network.nonzero().squeeze(1)
+        band = (network & outside).nonzero().squeeze(1)
+        n, links, m = p.shape[0], self.far_field.n_links, q.shape[1]
+        if 2 * near.numel() <= n:  # mostly beyond the band: the spheres on every row, then the rest
+            everywhere = self.far_field.distance_and_derivatives(q, p, wrt_q=wrt_q)
+            d, dd_dq, dd_dp = everywhere.d, everywhere.dd_dq, everywhere.dd_dx if wrt_p else None
+            if near.numel() == 0:
+                return DistanceJacobian(d, dd_dq, dd_dp)
+            s_band, s_band_dq, s_band_dx = (d[band], None if dd_dq is None else dd_dq[band],
+                                            everywhere.dd_dx[band])
+        else:
+            d = p.new_empty((n, links))
+            dd_dq = p.new_empty((n, links, m)) if wrt_q else None
+            dd_dp = p.new_empty((n, links, 3)) if wrt_p else None
+            far = (~network).nonzero().squeeze(1)  # beyond the band: the spheres' bound
+            if far.numel():
+                spheres = self.far_field.distance_and_derivatives(q[far], p[far], wrt_q=wrt_q)
+                d[far] = spheres.d
+                if dd_dq is not None:
+                    assert spheres.dd_dq is not None
+                    dd_dq[far] = spheres.dd_dq
+                if dd_dp is not None:
+                    dd_dp[far] = spheres.dd_dx
+            in_band = self.far_field.distance_and_derivatives(q[band], p[band], wrt_q=wrt_q)
+            s_band, s_band_dq, s_band_dx = in_band.d, in_band.dd_dq, in_band.dd_dx
+        # inside the box, or in the band: the network at c, the box bound beyond the box
+        near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
+                                                      *self._network(q[near], c[near], wrt_q, wrt_p))
+        d[near] = near_d
+        if dd_dq is not None:
+            assert near_dq is not None
+            dd_dq[near] = near_dq
+        if dd_dp is not None:
+            assert near_dp is not None
+            dd_dp[near] = near_dp
+        if band.numel() == 0:
+            return DistanceJacobian(d, dd_dq, dd_dp)
+        # in the band: (1 - w) e + w s, e the box bound (in d now), s the spheres'
+        w, dw_da = blend_weight(a[band], BAND_M)  # (R,)
+        bound = d[band]  # (R, L)
+        d[band] = bound + w[:, None] * (s_band - bound)
+        if dd_dq is not None:
+            assert s_band_dq is not None
+            dd_dq[band] = dd_dq[band] + w[:, None, None] * (s_band_dq - dd_dq[band])
+        if dd_dp is not None:
+            along = (p[band] - c[band]) / a[band, None]  # (R, 3): d a / d p
+            slope = (s_band - bound) * dw_da[:, None]  # (R, L): (s - e) w'(a)
+            dd_dp[band] = (dd_dp[band] + w[:, None, None] * (s_band_dx - dd_dp[band])
+                           + slope[:, :, None] * along[:, None, :])
+        return DistanceJacobian(d, dd_dq, dd_dp)
+
+    # ---------------------------------------------------------------- one link per row
+    def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
+                                  link: Tensor | None = None) -> MinDistanceGradient:
+        """q (K, m), p (K, 3) -> every link's distance d (K, L), one link per row (K,) (the
+        closest of the bounded distances, the first minimum, unless ``link`` names it) and
+        that link's derivatives dd_dq (K, m) | None, dd_dp (K, 3) | None: one seeded
+        reverse pass per row that needs the network (a second one only for rows whose
+        closest link beyond the box is another than at its projection)."""
+        regions = self._regions(p)
+        if regions is None:
+            return self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
+        if not (wrt_q or wrt_p):
+            d = self.distance(q, p)
+            return MinDistanceGradient(d, d.min(dim=1).indices if link is None else link, None, None)
+        assert self.domain is not None
+        c, outside, a, network = regions
+        n, m = p.shape[0], q.shape[1]
+        near = network.nonzero().squeeze(1)
+        d = p.new_empty((n, self.impl.n_links))
+        dd_dq = p.new_empty((n, m)) if wrt_q else None
+        dd_dp = p.new_empty((n, 3)) if wrt_p else None
+        at_c = None
+        if near.numel():  # every link's distance at c, one link's derivatives there
+            at_c = self.impl.min_distance_and_gradient(q[near], c[near], wrt_q=wrt_q, wrt_p=wrt_p,
+                                                       link=None if link is None else link[near])
+            d[near] = self.domain.extend(p[near], c[near], outside[near], at_c.d)[0]
+        far = band = bound_band = far_link = None
+        if self.far_field is not None:
+            far = (~network).nonzero().squeeze(1)
+            band = (network & outside).nonzero().squeeze(1)
+            if far.numel():  # beyond the band: the spheres alone, their closest link
+                spheres = self.far_field.closest(q[far], p[far], None if link is None else link[far],
+                                                 wrt_q=wrt_q)
+                d[far], far_link = spheres.d, spheres.link
+                if dd_dq is not None:
+                    assert spheres.dd_dq is not None
+                    dd_dq[far] = spheres.dd_dq
+                if dd_dp is not None:
+                    dd_dp[far] = spheres.dd_dx
+            if band.numel():
+                w, _ = blend_weight(a[band], BAND_M)
+                bound_band = d[band]  # (R, L): the box bound
+                d[band] = bound_band + w[:, None] * (self.far_field.distance(q[band], p[band]) - bound_band)
+        chosen = d.min(dim=1).indices if link is None else link
+        if far is not None and far_link is not None:
+            chosen[far] = far_link  # the same first minimum (or the given link), as the spheres picked it
+        if at_c is not None:
+            g_q, g_p = at_c.dd_dq, at_c.dd_dp
+            moved = (chosen[near] != at_c.link).nonzero().squeeze(1)  # indices into near
+            if moved.numel():  # the bound (or the blend) picked another link than c did
+                rows = near[moved]
+                again = self.impl.min_distance_and_gradient(q[rows], c[rows], wrt_q=wrt_q, wrt_p=wrt_p,
+                                                            link=chosen[rows])
+                if g_q is not None and again.dd_dq is not None:
+                    g_q = g_q.index_copy(0, moved, again.dd_dq)
+                if g_p is not None and again.dd_dp is not None:
+                    g_p = g_p.index_copy(0, moved, again.dd_dp)
+            # the box bound's chain rule on the chosen link's column: (k, 1), (k, 1, m), (k, 1, 3)
+            _, e_dq, e_dp = self.domain.extend(p[near], c[near], outside[near],
+                                               at_c.d.gather(1, chosen[near, None]),
+                                               None if g_q is None else g_q[:, None],
+                                               None if g_p is None else g_p[:, None])
+            if dd_dq is not None and e_dq is not None:
+                dd_dq[near] = e_dq[:, 0]
+            if dd_dp is not None and e_dp is not None:
+                dd_dp[near] = e_dp[:, 0]
+        if band is not None and bound_band is not None:  # the blend's derivatives on the chosen link
+            assert self.far_field is not None
+            picked = chosen[band]
+            s, s_dq, s_dx = self.far_field.link_derivatives(q[band], p[band], picked, wrt_q=wrt_q)
+            w, dw_da = blend_weight(a[band], BAND_M)  # (R,)
+            if dd_dq is not None:
+                assert s_dq is not None
+                dd_dq[band] = dd_dq[band] + w[:, None] * (s_dq - dd_dq[band])
+            if dd_dp is not None:
+                along = (p[band] - c[band]) / a[band, None]  # (R, 3)
+                e = bound_band.gather(1, picked[:, None])[:, 0]  # (R,) the box bound of that link
+                dd_dp[band] = (dd_dp[band] + w[:, None] * (s_dx - dd_dp[band])
+                               + ((s - e) * dw_da)[:, None] * along)
+        return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
