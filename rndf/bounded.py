@@ -32,6 +32,19 @@ from rndf.networks import DistanceJacobian, MinDistanceGradient
 __all__ = ["BoundedNetwork", "far_field_of"]
 
 
+class _Spheres(NamedTuple):
+    """The far field on some rows: d (R, L), dd_dq (R, L, m) | None, dd_dx (R, L, 3) | None."""
+
+    d: Tensor
+    dd_dq: Tensor | None
+    dd_dx: Tensor | None
+
+    def rows(self, index: Tensor) -> _Spheres:
+        """These rows (an index or a mask) of each."""
+        return _Spheres(self.d[index], None if self.dd_dq is None else self.dd_dq[index],
+                        None if self.dd_dx is None else self.dd_dx[index])
+
+
 class _Regions(NamedTuple):
     """Where each row lies against the box: c (K, 3) p projected on it, outside (K,) bool,
     a (K,) the distance to it (0 inside), network (K,) bool the rows that need the network
@@ -101,6 +114,15 @@ class BoundedNetwork:
     def __call__(self, q: Tensor, p: Tensor) -> Tensor:
         return self.distance(q, p)
 
+    def _spheres(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> _Spheres:
+        """The far field's answer on these rows: d (R, L), dd_dq (R, L, m) and dd_dx (R, L, 3)
+        where asked (the values alone skip the nearest spheres' directions)."""
+        assert self.far_field is not None
+        if not (wrt_q or wrt_p):
+            return _Spheres(self.far_field.distance(q, p), None, None)
+        out = self.far_field.distance_and_derivatives(q, p, wrt_q=wrt_q)
+        return _Spheres(out.d, out.dd_dq, out.dd_dx if wrt_p else None)
+
     def distance_and_jacobian(self, q: Tensor, p: Tensor, *, wrt_q: bool = True,
                               wrt_p: bool = False) -> DistanceJacobian:
         """q (K, m), p (K, 3) -> d (K, L), dd_dq (K, L, m) | None, dd_dp (K, L, 3) | None."""
@@ -112,53 +134,50 @@ class BoundedNetwork:
         if self.far_field is None:
             return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
         near = network.nonzero().squeeze(1)
-        band = (network & outside).nonzero().squeeze(1)
-        n, links, m = p.shape[0], self.far_field.n_links, q.shape[1]
-        if 2 * near.numel() <= n:  # mostly beyond the band: the spheres on every row, then the rest
-            everywhere = self.far_field.distance_and_derivatives(q, p, wrt_q=wrt_q)
-            d, dd_dq, dd_dp = everywhere.d, everywhere.dd_dq, everywhere.dd_dx if wrt_p else None
+        if 2 * near.numel() <= p.shape[0]:  # mostly beyond the band: the spheres on every row, then the rest
+            d, dd_dq, dd_dp = self._spheres(q, p, wrt_q, wrt_p)
             if near.numel() == 0:
                 return DistanceJacobian(d, dd_dq, dd_dp)
-            s_band, s_band_dq, s_band_dx = (d[band], None if dd_dq is None else dd_dq[band],
-                                            everywhere.dd_dx[band])
-        else:
-            d = p.new_empty((n, links))
-            dd_dq = p.new_empty((n, links, m)) if wrt_q else None
-            dd_dp = p.new_empty((n, links, 3)) if wrt_p else None
-            far = (~network).nonzero().squeeze(1)  # beyond the band: the spheres' bound
-            if far.numel():
-                spheres = self.far_field.distance_and_derivatives(q[far], p[far], wrt_q=wrt_q)
-                d[far] = spheres.d
-                if dd_dq is not None:
-                    assert spheres.dd_dq is not None
-                    dd_dq[far] = spheres.dd_dq
-                if dd_dp is not None:
-                    dd_dp[far] = spheres.dd_dx
-            in_band = self.far_field.distance_and_derivatives(q[band], p[band], wrt_q=wrt_q)
-            s_band, s_band_dq, s_band_dx = in_band.d, in_band.dd_dq, in_band.dd_dx
-        # inside the box, or in the band: the network at c, the box bound beyond the box
-        near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
-                                                      *self._network(q[near], c[near], wrt_q, wrt_p))
-        d[near] = near_d
-        if dd_dq is not None:
-            assert near_dq is not None
-            dd_dq[near] = near_dq
-        if dd_dp is not None:
-            assert near_dp is not None
-            dd_dp[near] = near_dp
+            band = (network & outside).nonzero().squeeze(1)
+            in_band = _Spheres(d, dd_dq, dd_dp).rows(band)
+            # inside the box, or in the band: the network at c, the box bound beyond the box
+            near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
+                                                          *self._network(q[near], c[near], wrt_q, wrt_p))
+            d[near] = near_d
+            if dd_dq is not None:
+                assert near_dq is not None
+                dd_dq[near] = near_dq
+            if dd_dp is not None:
+                assert near_dp is not None
+                dd_dp[near] = near_dp
+        else:  # mostly near: the network on every row at c (no gathers), one sphere pass beyond the box
+            d, dd_dq, dd_dp = self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p))
+            rows = outside.nonzero().squeeze(1)  # beyond the box: in the band and beyond it
+            spheres = self._spheres(q[rows], p[rows], wrt_q, wrt_p)
+            beyond = ~network[rows]  # (R,): beyond the band, the spheres' bound alone
+            far = rows[beyond]
+            d[far] = spheres.d[beyond]
+            if dd_dq is not None:
+                assert spheres.dd_dq is not None
+                dd_dq[far] = spheres.dd_dq[beyond]
+            if dd_dp is not None:
+                assert spheres.dd_dx is not None
+                dd_dp[far] = spheres.dd_dx[beyond]
+            band, in_band = rows[~beyond], spheres.rows(~beyond)
         if band.numel() == 0:
             return DistanceJacobian(d, dd_dq, dd_dp)
         # in the band: (1 - w) e + w s, e the box bound (in d now), s the spheres'
         w, dw_da = blend_weight(a[band], BAND_M)  # (R,)
         bound = d[band]  # (R, L)
-        d[band] = bound + w[:, None] * (s_band - bound)
+        d[band] = bound + w[:, None] * (in_band.d - bound)
         if dd_dq is not None:
-            assert s_band_dq is not None
-            dd_dq[band] = dd_dq[band] + w[:, None, None] * (s_band_dq - dd_dq[band])
+            assert in_band.dd_dq is not None
+            dd_dq[band] = dd_dq[band] + w[:, None, None] * (in_band.dd_dq - dd_dq[band])
         if dd_dp is not None:
+            assert in_band.dd_dx is not None
             along = (p[band] - c[band]) / a[band, None]  # (R, 3): d a / d p
-            slope = (s_band - bound) * dw_da[:, None]  # (R, L): (s - e) w'(a)
-            dd_dp[band] = (dd_dp[band] + w[:, None, None] * (s_band_dx - dd_dp[band])
+            slope = (in_band.d - bound) * dw_da[:, None]  # (R, L): (s - e) w'(a)
+            dd_dp[band] = (dd_dp[band] + w[:, None, None] * (in_band.dd_dx - dd_dp[band])
                            + slope[:, :, None] * along[:, None, :])
         return DistanceJacobian(d, dd_dq, dd_dp)
 
@@ -169,7 +188,8 @@ class BoundedNetwork:
         closest of the bounded distances, the first minimum, unless ``link`` names it) and
         that link's derivatives dd_dq (K, m) | None, dd_dp (K, 3) | None: one seeded
         reverse pass per row that needs the network (a second one only for rows whose
-        closest link beyond the box is another than at its projection)."""
+        closest link beyond the box is another than at its projection), one sphere pass
+        over the rows beyond the box."""
         regions = self._regions(p)
         if regions is None:
             return self.impl.min_distance_and_gradient(q, p, wrt_q=wrt_q, wrt_p=wrt_p, link=link)
@@ -188,33 +208,24 @@ class BoundedNetwork:
             at_c = self.impl.min_distance_and_gradient(q[near], c[near], wrt_q=wrt_q, wrt_p=wrt_p,
                                                        link=None if link is None else link[near])
             d[near] = self.domain.extend(p[near], c[near], outside[near], at_c.d)[0]
-        far = band = bound_band = far_link = None
-        if self.far_field is not None:
-            far = (~network).nonzero().squeeze(1)
-            band = (network & outside).nonzero().squeeze(1)
-            if far.numel():  # beyond the band: the spheres alone, their closest link
-                spheres = self.far_field.closest(q[far], p[far], None if link is None else link[far],
-                                                 wrt_q=wrt_q)
-                d[far], far_link = spheres.d, spheres.link
-                if dd_dq is not None:
-                    assert spheres.dd_dq is not None
-                    dd_dq[far] = spheres.dd_dq
-                if dd_dp is not None:
-                    dd_dp[far] = spheres.dd_dx
-            if band.numel():
-                w, _ = blend_weight(a[band], BAND_M)
-                bound_band = d[band]  # (R, L): the box bound
-                d[band] = bound_band + w[:, None] * (self.far_field.distance(q[band], p[band]) - bound_band)
+        spheres = None
+        if self.far_field is not None:  # beyond the box: every link's spheres, for the rows' links
+            rows = outside.nonzero().squeeze(1)
+            spheres = self._spheres(q[rows], p[rows], wrt_q, True)
+            beyond = ~network[rows]  # (R,): beyond the band, the spheres alone
+            far, band = rows[beyond], rows[~beyond]
+            d[far] = spheres.d[beyond]
+            w, dw_da = blend_weight(a[band], BAND_M)  # (R_b,)
+            bound_band = d[band]  # (R_b, L): the box bound
+            d[band] = bound_band + w[:, None] * (spheres.d[~beyond] - bound_band)
         chosen = d.min(dim=1).indices if link is None else link
-        if far is not None and far_link is not None:
-            chosen[far] = far_link  # the same first minimum (or the given link), as the spheres picked it
         if at_c is not None:
             g_q, g_p = at_c.dd_dq, at_c.dd_dp
             moved = (chosen[near] != at_c.link).nonzero().squeeze(1)  # indices into near
             if moved.numel():  # the bound (or the blend) picked another link than c did
-                rows = near[moved]
-                again = self.impl.min_distance_and_gradient(q[rows], c[rows], wrt_q=wrt_q, wrt_p=wrt_p,
-                                                            link=chosen[rows])
+                again_rows = near[moved]
+                again = self.impl.min_distance_and_gradient(q[again_rows], c[again_rows], wrt_q=wrt_q,
+                                                            wrt_p=wrt_p, link=chosen[again_rows])
                 if g_q is not None and again.dd_dq is not None:
                     g_q = g_q.index_copy(0, moved, again.dd_dq)
                 if g_p is not None and again.dd_dp is not None:
@@ -228,17 +239,23 @@ class BoundedNetwork:
                 dd_dq[near] = e_dq[:, 0]
             if dd_dp is not None and e_dp is not None:
                 dd_dp[near] = e_dp[:, 0]
-        if band is not None and bound_band is not None:  # the blend's derivatives on the chosen link
-            assert self.far_field is not None
-            picked = chosen[band]
-            s, s_dq, s_dx = self.far_field.link_derivatives(q[band], p[band], picked, wrt_q=wrt_q)
-            w, dw_da = blend_weight(a[band], BAND_M)  # (R,)
-            if dd_dq is not None:
-                assert s_dq is not None
-                dd_dq[band] = dd_dq[band] + w[:, None] * (s_dq - dd_dq[band])
-            if dd_dp is not None:
-                along = (p[band] - c[band]) / a[band, None]  # (R, 3)
-                e = bound_band.gather(1, picked[:, None])[:, 0]  # (R,) the box bound of that link
-                dd_dp[band] = (dd_dp[band] + w[:, None] * (s_dx - dd_dp[band])
-                               + ((s - e) * dw_da)[:, None] * along)
+        if spheres is None or rows.numel() == 0:
+            return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
+        # the spheres' derivatives of each row's link: (R, m), (R, 3)
+        picked = chosen[rows]
+        along_rows = torch.arange(rows.numel(), device=rows.device)
+        s_dq = None if spheres.dd_dq is None else spheres.dd_dq[along_rows, picked]
+        assert spheres.dd_dx is not None
+        s_dx = spheres.dd_dx[along_rows, picked]
+        if dd_dq is not None:  # beyond the band, the spheres'; in the band, blended into them
+            assert s_dq is not None
+            dd_dq[far] = s_dq[beyond]
+            dd_dq[band] = dd_dq[band] + w[:, None] * (s_dq[~beyond] - dd_dq[band])
+        if dd_dp is not None:
+            dd_dp[far] = s_dx[beyond]
+            along = (p[band] - c[band]) / a[band, None]  # (R_b, 3)
+            s = spheres.d[~beyond].gather(1, picked[~beyond, None])[:, 0]  # (R_b,)
+            e = bound_band.gather(1, picked[~beyond, None])[:, 0]  # (R_b,) the box bound of that link
+            dd_dp[band] = (dd_dp[band] + w[:, None] * (s_dx[~beyond] - dd_dp[band])
+                           + ((s - e) * dw_da)[:, None] * along)
         return MinDistanceGradient(d, chosen, dd_dq, dd_dp)

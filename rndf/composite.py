@@ -424,6 +424,7 @@ class CompositeModel:
         if dd_dp is not None and arm.dd_dp is not None:
             dd_dp[:, self.arm.link_slice] = arm.dd_dp
         hand, frames, jacobian = self._chain_frames(q, wrt_q)
+        moving = None if jacobian is None else _hand_velocity(p, hand[:, :3, 3], jacobian)
         for chain, frame in zip(self.chains, frames, strict=True):
             out = chain.outputs(q[:, chain.joint_index], self._into(frame, p), wrt_q=wrt_q, wrt_p=True)
             assert out.dd_dp is not None
@@ -432,10 +433,9 @@ class CompositeModel:
             if dd_dp is not None:
                 dd_dp[:, chain.link_slice] = g
             if dd_dq is not None:
-                assert out.dd_dq is not None and jacobian is not None
+                assert out.dd_dq is not None and moving is not None
                 dd_dq[:, chain.link_slice, chain.joint_index] = out.dd_dq
-                dd_dq[:, chain.link_slice, : self.n_arm_joints] = _through_mount(
-                    g, p, hand[:, :3, 3], jacobian)
+                dd_dq[:, chain.link_slice, : self.n_arm_joints] = _against(g, moving)
         return DistanceJacobian(d, dd_dq, dd_dp)
 
     def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
@@ -487,13 +487,22 @@ def _through_mount(g: Tensor, p: Tensor, t_hand: Tensor, jacobian: Tensor) -> Te
     base frame, p (K, 3), t_hand (K, 3) the hand frame's origin, jacobian (K, 6, m_a) its
     geometric Jacobian (v of that origin, then w) -> (K, L_c, m_a) = -g . (v_j + w_j x (p - t_hand)):
     a world point seen from the moving hand moves against the hand's velocity at that point."""
+    return _against(g, _hand_velocity(p, t_hand, jacobian))
+
+
+def _hand_velocity(p: Tensor, t_hand: Tensor, jacobian: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The velocity at p (K, 3) of a point carried by the hand, per arm joint: v_j + w_j x (p -
+    t_hand), by axis, (K, m_a) each (elementwise: the batched products and crosses over axes of 3
+    run far below the arithmetic's speed on the CPU). The same for every chain's links."""
     v, w = jacobian[:, :3], jacobian[:, 3:]  # (K, 3, m_a) each
     r = p - t_hand  # (K, 3)
-    # the hand's velocity at p per joint, by axis (K, m_a): v + w x r (elementwise: the batched
-    # products and crosses over axes of 3 run far below the arithmetic's speed on the CPU)
-    moving = [v[:, 0] + w[:, 1] * r[:, 2, None] - w[:, 2] * r[:, 1, None],
-              v[:, 1] + w[:, 2] * r[:, 0, None] - w[:, 0] * r[:, 2, None],
-              v[:, 2] + w[:, 0] * r[:, 1, None] - w[:, 1] * r[:, 0, None]]
+    return (v[:, 0] + w[:, 1] * r[:, 2, None] - w[:, 2] * r[:, 1, None],
+            v[:, 1] + w[:, 2] * r[:, 0, None] - w[:, 0] * r[:, 2, None],
+            v[:, 2] + w[:, 0] * r[:, 1, None] - w[:, 1] * r[:, 0, None])
+
+
+def _against(g: Tensor, moving: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """-g . moving: g (K, L_c, 3), moving by axis (K, m_a) each -> (K, L_c, m_a)."""
     return -(g[:, :, 0, None] * moving[0][:, None] + g[:, :, 1, None] * moving[1][:, None]
              + g[:, :, 2, None] * moving[2][:, None])
 

@@ -39,7 +39,7 @@ from torch import Tensor
 from rndf.bounds import LinkBounds
 from rndf.kinematics import Kinematics, KinematicTree
 
-__all__ = ["BAND_M", "SphereClosest", "SphereDistances", "SphereFarField", "blend_weight"]
+__all__ = ["BAND_M", "SphereDistances", "SphereFarField", "blend_weight"]
 
 BAND_M = 0.05  # metres beyond the box over which the answer goes from the box bound to the spheres'
 
@@ -50,17 +50,6 @@ class SphereDistances:
     (R, L, 3) and where asked dd/dq (R, L, m)."""
 
     d: Tensor
-    dd_dq: Tensor | None
-    dd_dx: Tensor
-
-
-@dataclass(frozen=True)
-class SphereClosest:
-    """Rows' distances to every link's sphere union d (R, L), one link per row (R,) and its
-    derivatives dd/dq (R, m) where asked and dd/dx (R, 3)."""
-
-    d: Tensor
-    link: Tensor
     dd_dq: Tensor | None
     dd_dx: Tensor
 
@@ -152,30 +141,6 @@ class SphereFarField:
         assert near.direction is not None
         dd_dq = self._by_joints(near, x, near.direction, self.tree.ancestors[:, :, None]) if wrt_q else None
         return SphereDistances(near.gap, dd_dq, near.direction)
-
-    def link_derivatives(self, q: Tensor, x: Tensor, link: Tensor, *,
-                         wrt_q: bool) -> tuple[Tensor, Tensor | None, Tensor]:
-        """One link per row (link (R,) indices): (d (R,), dd/dq (R, m) | None, dd/dx (R, 3))."""
-        return self._link_terms(self._nearest(q, x, direction=True), x, link, wrt_q=wrt_q)
-
-    def closest(self, q: Tensor, x: Tensor, link: Tensor | None, *, wrt_q: bool) -> SphereClosest:
-        """Every link's distance and one link's derivatives per row, in one walk: the closest
-        (the first minimum) unless ``link`` (R,) names it."""
-        near = self._nearest(q, x, direction=True)
-        chosen = near.gap.min(dim=1).indices if link is None else link
-        _, dd_dq, dd_dx = self._link_terms(near, x, chosen, wrt_q=wrt_q)
-        return SphereClosest(near.gap, chosen, dd_dq, dd_dx)
-
-    def _link_terms(self, near: _Nearest, x: Tensor, link: Tensor, *,
-                    wrt_q: bool) -> tuple[Tensor, Tensor | None, Tensor]:
-        assert near.direction is not None
-        rows = torch.arange(x.shape[0], device=x.device)
-        d, u = near.gap[rows, link], near.direction[rows, link]
-        dd_dq = None
-        if wrt_q:
-            moves = self.tree.ancestors[link].T[None]  # (1, m, R): the joints moving each row's link
-            dd_dq = self._by_joints(near, x, u[:, None], moves)[:, 0]
-        return d, dd_dq, u
 
     def _by_joints(self, near: _Nearest, x: Tensor, direction: Tensor, moves: Tensor) -> Tensor:
         """-u . dC/dq_j for the nearest centres C and directions u (R, L', 3): (R, L', m).

@@ -41,7 +41,7 @@ def test_the_spheres_bound_is_below_the_exact_distance_and_near_it_far_away(pres
     assert float((exact - bound)[far].max()) < largest
 
 
-def test_derivatives_match_finite_differences_one_link_per_row_included():
+def test_derivatives_match_finite_differences():
     robot, field = _field("allegro-thumb")
     q, p = (torch.as_tensor(x) for x in _samples(robot, 16, 0.4, seed=1))
     out = field.distance_and_derivatives(q, p, wrt_q=True)
@@ -52,12 +52,6 @@ def test_derivatives_match_finite_differences_one_link_per_row_included():
                         for e in torch.eye(3, dtype=q.dtype)], dim=-1)  # (N, L, 3)
     assert torch.allclose(out.dd_dq, fd_q, atol=1e-7)
     assert torch.allclose(out.dd_dx, fd_x, atol=1e-7)
-    link = torch.arange(16) % field.n_links
-    d, dd_dq, dd_dx = field.link_derivatives(q, p, link, wrt_q=True)
-    rows = torch.arange(16)
-    assert torch.equal(d, out.d[rows, link])
-    assert torch.allclose(dd_dq, out.dd_dq[rows, link], atol=1e-15)
-    assert torch.equal(dd_dx, out.dd_dx[rows, link])
 
 
 def test_one_configuration_for_every_row_is_walked_once_with_the_same_answer():
