@@ -3,6 +3,9 @@
 #   make test   set everything up and run the tests (what CI runs)
 VENV ?= .venv
 PY := $(VENV)/bin/python
+# pytest workers for make test (pytest-xdist; whole test files to each, so that a module's
+# fixtures are built once); TEST_WORKERS=0 runs the suite in this process
+TEST_WORKERS ?= 2
 
 .PHONY: setup run test lint typecheck proto buf data check-gt quickstart-data wheel
 
@@ -19,7 +22,7 @@ test: setup
 	$(VENV)/bin/mypy
 	$(PY) scripts/generate_proto.py --check
 	scripts/buf.sh
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile
 
 lint:
 	$(VENV)/bin/ruff check .
