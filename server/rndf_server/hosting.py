@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from rndf.bounded import far_field_of
+from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from rndf.composite import COMPOSITE_SUFFIX, load_composite
 from rndf.domain import Domain
@@ -264,7 +264,7 @@ class ModelHost:
             model.id, model.version, model.architecture, model.n_joints, model.n_links, path,
             self._device, evaluator.compute_path, evaluator.values_kernel, evaluator.workers,
             evaluator.chunk_samples, evaluator.jacobian_chunk_samples,
-            _describe_box(model.checkpoint.domain),
+            _describe_box(evaluator),
         )
         return _Hosted(path, stamp, model, evaluator, batcher)
 
@@ -364,9 +364,15 @@ def _named_files_stamp(path: Path) -> _Stamp:
     return tuple(stamp)
 
 
-def _describe_box(domain: Domain | None) -> str:
+def _describe_box(evaluator: compute.Evaluator) -> str:
     """For the start-up log: what the server does with points beyond a model's trained box."""
-    if domain is None:
+    bounded = evaluator.bounded
+    if not isinstance(bounded, BoundedNetwork):
+        return "each part held to its own trained box (rndf.bounded)"
+    if bounded.domain is None:
         return "no trained box recorded: every point evaluated by the network"
-    box = " x ".join(f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(domain.lower, domain.upper, strict=True))
-    return f"points beyond the trained box {box} m answered by its bound (rndf.domain)"
+    box = " x ".join(f"[{lo:.3f}, {hi:.3f}]" for lo, hi in zip(bounded.domain.lower, bounded.domain.upper,
+                                                               strict=True))
+    beyond = ("its box bound, going over to its links' bounding spheres within 5 cm"
+              if bounded.far_field is not None else "its box bound")
+    return f"points beyond the trained box {box} m answered by {beyond} (rndf.bounded)"
