@@ -5,6 +5,8 @@ With d_c the signed distances of the contact links L_c to the object's surface p
     minimise   lambda1 * max(ReLU(d_c)) + lambda2 * max(ReLU(-d_c - d_p))
     subject to d(link, obstacles) >= d_min   for every link (obstacles and the table)
                d(link, object)    >= 0       for every free link (not in L_c)
+               z(link origin)     >= h       for every link above the table top (height h)
+                                             at q = 0: the table as a half-space
                lower <= q <= upper           (joint limits as bounds)
 
 The first term pulls the contact link farthest from the surface onto it, the second pushes
@@ -13,7 +15,8 @@ each max(ReLU(x_1..x_n)) = max(0, x_1, .., x_n) is replaced by the log-sum-exp s
 maximum over {0, x_1, .., x_n} with temperature tau (metres): tau * log(sum exp(x / tau)),
 which is within tau * log(n + 1) above the max and whose gradient is the softmax-weighted
 mix of the contact links' dd/dq. The constraints take each link's distance to its closest
-cloud point and that point's dd/dq from the backend (the service's Jacobians). Each restart
+cloud point and that point's dd/dq from the backend (the service's Jacobians), and the link
+origins' heights and their Jacobians from its forward kinematics. Each restart
 starts from a damped least-squares IK pose that puts the palm at the object; the best
 feasible result wins (the lowest objective among those that meet every constraint).
 """
@@ -99,6 +102,7 @@ class PlanningProblem:
     free: np.ndarray  # (F,) link indices
     centre: np.ndarray  # (3,)
     radius: float  # half the object's largest extent
+    table_height: float | None = None  # the table top's z, m (None: no table)
 
     @classmethod
     def build(
@@ -121,7 +125,9 @@ class PlanningProblem:
         if len(interior) > config.interior_points:  # evenly thinned, as the surface
             interior = interior[farthest_points(interior, config.interior_points, rng)]
         radius = 0.5 * float((high - low).max())
-        return cls(grasp_type, points, normals, interior, obstacle_points, contact, free, centre, radius)
+        table_height = None if scene.table is None else float(scene.table.height)
+        return cls(grasp_type, points, normals, interior, obstacle_points, contact, free, centre, radius,
+                   table_height)
 
 
 def _grid(centre: np.ndarray, half: np.ndarray, spacing: float) -> np.ndarray:
@@ -217,6 +223,13 @@ class _Evaluation:
         if self.use_obstacles:
             parts.append(obstacles)
         self.points = np.concatenate(parts)  # (N, 3)
+        # the table as a half-space: every link origin that starts above its top stays above
+        # it (the table's points are a surface: a link that dives through it, between the
+        # layers of points, sits under the top unseen; power-0-036 put one 15 cm under)
+        self.above_table = np.zeros(0, dtype=np.int64)
+        if problem.table_height is not None:
+            rest, _ = backend.kinematics(np.clip(np.zeros(len(backend.lower)), backend.lower, backend.upper))
+            self.above_table = np.flatnonzero(rest[:, 2, 3] > problem.table_height + 1e-6)
         self._x: np.ndarray | None = None
         self._gx: np.ndarray | None = None
         self.evaluations = 0
@@ -247,6 +260,10 @@ class _Evaluation:
             self.obstacle_d = float(obstacle.min())
         else:
             self.obstacle_d = math.inf
+        if len(self.above_table):
+            assert p.table_height is not None
+            poses, self._kinematics_jacobian = self.backend.kinematics(q)  # (L, 4, 4), (L, 6, m)
+            g.append(poses[self.above_table, 2, 3] - p.table_height)
         self.g = np.concatenate(g) / self.scale
         self.object_d = obj
         self.contact_d = dc
@@ -271,6 +288,8 @@ class _Evaluation:
         Jc = self.object_jacobian[p.contact]
         self.gf = (c.lambda1 * self._w_pull @ Jc - c.lambda2 * self._w_push @ Jc) / self.scale
         G = [self.object_jacobian[p.free]] + ([jac[n_links:]] if self.use_obstacles else [])
+        if len(self.above_table):  # d z / dq of the link origins: the linear rows' z
+            G.append(self._kinematics_jacobian[self.above_table, 2, :])
         self.G = np.concatenate(G) / self.scale
         self._gx = np.array(x, copy=True)
 

@@ -89,3 +89,31 @@ def test_exact_closest_distances_and_finite_difference_jacobians(exact):
         assert result.jacobian[:, j] @ central > 0.999 * np.linalg.norm(central) * np.linalg.norm(
             result.jacobian[:, j]
         )
+
+
+def test_the_table_is_a_half_space_for_the_link_origins(exact):
+    """Every link origin above the table top at q = 0 must stay above it (a constraint row each,
+    its gradient the kinematics' dz/dq): an arm bent down through the top is infeasible even
+    where no table point lies near its links."""
+    from rndf_grasp.planner import PlanningProblem, _Evaluation
+
+    config = PlannerConfig()
+    problem = PlanningProblem.build(scene_from_dict(SCENE), "power", exact.link_names, config)
+    evaluation = _Evaluation(exact, problem, config)
+    q = np.clip(np.zeros(len(exact.joint_names)), exact.lower, exact.upper)  # the hand's limits
+    rest, _ = exact.kinematics(q)
+    assert list(evaluation.above_table) == list(np.flatnonzero(rest[:, 2, 3] > 1e-6))
+    assert 0 not in evaluation.above_table  # the base sits on the table's plane
+    q[1], q[3] = 1.5, -1.5  # shoulder and elbow bent forward and down: the wrist under the top
+    poses, _ = exact.kinematics(q)
+    rows = len(evaluation.above_table)
+    evaluation.at(q)
+    heights = evaluation.g[-rows:] * evaluation.scale
+    np.testing.assert_allclose(heights, poses[evaluation.above_table, 2, 3] - SCENE["table"]["height"])
+    assert heights.min() < -0.05 and not evaluation.feasible
+    evaluation.gradients(q)
+    h = 1e-6
+    fd = np.stack([(exact.kinematics(q + h * e)[0][evaluation.above_table, 2, 3]
+                    - exact.kinematics(q - h * e)[0][evaluation.above_table, 2, 3]) / (2 * h)
+                   for e in np.eye(len(q))], axis=1)  # (rows, m)
+    np.testing.assert_allclose(evaluation.G[-rows:] * evaluation.scale, fd, atol=1e-6)
