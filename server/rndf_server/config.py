@@ -127,6 +127,15 @@ class ServerConfig:
         "the activations; 0 = auto (CPU: 32768 / K per thread fast, 512 at K=64, and 2048 "
         "eager; CUDA: 65536 fast, 16384 eager)",
     )
+    far_field: bool = _opt(
+        False,
+        "answer points beyond a plain model's trained box by its links' bounding spheres from 5 cm "
+        "beyond it (rndf.bounded; tighter than the box bound, both lower bounds of the truth). Off: "
+        "the box bound there, whose cost is a few numpy operations, where the spheres' kinematics "
+        "cost about 1 ms a pass on a 2-core CPU, most of a small request's time whenever one of its "
+        "points lies beyond the box (an arm's box is its workspace: few do). A composite's parts "
+        "always answer by their spheres",
+    )
     max_queue_samples: int = _opt(4 * 2**20, "samples waiting per model before RESOURCE_EXHAUSTED")
     max_queue_requests: int = _opt(4096, "requests waiting per model before RESOURCE_EXHAUSTED")
     max_request_samples: int = _opt(2**20, "largest request, samples (B or B * N)")

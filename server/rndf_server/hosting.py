@@ -272,7 +272,7 @@ class ModelHost:
         config = self._config
         observer = self._metrics.observer(model.id)
         far_field = None
-        if isinstance(model.checkpoint, Checkpoint):  # a composite's parts hold their own
+        if isinstance(model.checkpoint, Checkpoint) and config.far_field:  # a composite's parts hold their own
             try:
                 far_field = far_field_of(model.checkpoint, dtype=torch.float32, device=self._device)
             except ValueError as exc:

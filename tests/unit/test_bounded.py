@@ -3,6 +3,7 @@ on the bundled iiwa checkpoint (its recorded box and spheres) in float64."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from composite_fixtures import finite_differences
@@ -102,3 +103,29 @@ def test_the_server_serves_the_far_field_of_a_plain_model(checkpoint):
     closest = served(compute.Kind(True, False, closest_only=True), q, p)
     assert torch.equal(closest.link, want.d.min(dim=1).indices)
     assert counted == [int((a > 0).sum())] * 2
+
+
+@pytest.mark.parametrize("far_field", [False, True])
+def test_the_server_serves_the_far_field_of_a_plain_model_only_when_asked(tmp_path, far_field):
+    """rndf-server --far-field: a plain model served alone answers beyond its box as
+    rndf.bounded does with its spheres; without it (the default) by the box bound alone,
+    through the real client on a loopback port."""
+    import shutil
+
+    from rndf_client import DistanceClient
+    from rndf_server.app import run_server
+    from rndf_server.config import ServerConfig
+
+    shutil.copy(bundled_model_dir() / "iiwa-rndf-k64.safetensors", tmp_path)
+    ck = load_checkpoint(tmp_path / "iiwa-rndf-k64.safetensors")
+    q = torch.zeros(3, 7)
+    # beyond the box: in the band, and past it
+    p = torch.tensor([[0.0, 0.0, 1.46], [0.0, 0.0, 2.5], [1.3, 0.0, 0.4]])
+    reference = BoundedNetwork(EagerEvaluator(ck.network), ck.domain, far_field_of(ck) if far_field else None)
+    want = reference.distance(q, p).numpy()
+    config = ServerConfig(address="127.0.0.1:0", model_dir=tmp_path, torch_threads=1, far_field=far_field)
+    with run_server(config) as server, DistanceClient(server.address) as client:
+        got = client.distance(q.numpy(), p.numpy(), mode="paired").d
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=2e-5)
+    box_only = BoundedNetwork(EagerEvaluator(ck.network), ck.domain).distance(q, p).numpy()
+    assert far_field == bool(np.abs(got - box_only).max() > 0.01)  # the spheres' answer is another
