@@ -48,12 +48,13 @@ class _Spheres(NamedTuple):
 class _Regions(NamedTuple):
     """Where each row lies against the box: c (K, 3) p projected on it, outside (K,) bool,
     a (K,) the distance to it (0 inside), network (K,) bool the rows that need the network
-    (inside the box, or within the far field's band beyond it)."""
+    (inside the box, or within the far field's band beyond it); without a far field a and
+    network are None (every row needs the network, at c)."""
 
     c: Tensor
     outside: Tensor
-    a: Tensor
-    network: Tensor
+    a: Tensor | None
+    network: Tensor | None
 
 
 def far_field_of(checkpoint: Checkpoint, *, dtype: torch.dtype = torch.float32,
@@ -96,10 +97,11 @@ class BoundedNetwork:
         c, outside = self.domain.project(p)
         if not bool(outside.any()):
             return None
+        if self.far_field is None:  # the box bound needs c alone
+            return _Regions(c, outside, None, None)
         gap = p - c
         a = torch.sqrt(gap[:, 0] * gap[:, 0] + gap[:, 1] * gap[:, 1] + gap[:, 2] * gap[:, 2])  # (K,)
-        network = torch.ones_like(outside) if self.far_field is None else a < BAND_M
-        return _Regions(c, outside, a, network)
+        return _Regions(c, outside, a, a < BAND_M)
 
     def _network(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
         if not (wrt_q or wrt_p):
@@ -133,6 +135,7 @@ class BoundedNetwork:
         assert self.domain is not None
         if self.far_field is None:
             return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
+        assert a is not None and network is not None
         near = network.nonzero().squeeze(1)
         if 2 * near.numel() <= p.shape[0]:  # mostly beyond the band: the spheres on every row, then the rest
             d, dd_dq, dd_dp = self._spheres(q, p, wrt_q, wrt_p)
@@ -199,17 +202,19 @@ class BoundedNetwork:
         assert self.domain is not None
         c, outside, a, network = regions
         n, m = p.shape[0], q.shape[1]
-        near = network.nonzero().squeeze(1)
+        # the rows that need the network: all of them (a view, no gathers) without a far field
+        near: Tensor | slice = slice(None) if network is None else network.nonzero().squeeze(1)
         d = p.new_empty((n, self.impl.n_links))
         dd_dq = p.new_empty((n, m)) if wrt_q else None
         dd_dp = p.new_empty((n, 3)) if wrt_p else None
         at_c = None
-        if near.numel():  # every link's distance at c, one link's derivatives there
+        if network is None or int(network.sum()):  # every link's distance at c, one link's derivatives there
             at_c = self.impl.min_distance_and_gradient(q[near], c[near], wrt_q=wrt_q, wrt_p=wrt_p,
                                                        link=None if link is None else link[near])
             d[near] = self.domain.extend(p[near], c[near], outside[near], at_c.d)[0]
         spheres = None
         if self.far_field is not None:  # beyond the box: every link's spheres, for the rows' links
+            assert a is not None and network is not None
             rows = outside.nonzero().squeeze(1)
             spheres = self._spheres(q[rows], p[rows], wrt_q, True)
             beyond = ~network[rows]  # (R,): beyond the band, the spheres alone
@@ -223,7 +228,7 @@ class BoundedNetwork:
             g_q, g_p = at_c.dd_dq, at_c.dd_dp
             moved = (chosen[near] != at_c.link).nonzero().squeeze(1)  # indices into near
             if moved.numel():  # the bound (or the blend) picked another link than c did
-                again_rows = near[moved]
+                again_rows = moved if isinstance(near, slice) else near[moved]
                 again = self.impl.min_distance_and_gradient(q[again_rows], c[again_rows], wrt_q=wrt_q,
                                                             wrt_p=wrt_p, link=chosen[again_rows])
                 if g_q is not None and again.dd_dq is not None:
@@ -252,6 +257,7 @@ class BoundedNetwork:
             dd_dq[far] = s_dq[beyond]
             dd_dq[band] = dd_dq[band] + w[:, None] * (s_dq[~beyond] - dd_dq[band])
         if dd_dp is not None:
+            assert a is not None
             dd_dp[far] = s_dx[beyond]
             along = (p[band] - c[band]) / a[band, None]  # (R_b, 3)
             s = spheres.d[~beyond].gather(1, picked[~beyond, None])[:, 0]  # (R_b,)
