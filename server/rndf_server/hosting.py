@@ -272,7 +272,8 @@ class ModelHost:
         config = self._config
         observer = self._metrics.observer(model.id)
         far_field = None
-        if isinstance(model.checkpoint, Checkpoint) and config.far_field:  # a composite's parts hold their own
+        # a composite's parts hold their own; a plain model's only with --far-field
+        if isinstance(model.checkpoint, Checkpoint) and config.far_field:
             try:
                 far_field = far_field_of(model.checkpoint, dtype=torch.float32, device=self._device)
             except ValueError as exc:
