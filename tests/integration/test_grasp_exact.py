@@ -47,7 +47,10 @@ def test_power_grasp_of_a_sphere(exact):
     from rndf_grasp.physics import physics_check
 
     scene = scene_from_dict(SCENE)
-    result = plan_grasp(exact, scene, "power", PlannerConfig(restarts=1, max_iterations=60))
+    # two restarts: the first (from the mirrored diagonal start) ends force-closed by exact
+    # geometry (Q1 0.13) but its squeeze throws the sphere off the table in PyBullet, the
+    # failure mode docs/grasp/README.md describes; the second is held
+    result = plan_grasp(exact, scene, "power", PlannerConfig(restarts=2, max_iterations=60))
     assert result.feasible and result.calls > 0
     verdict = ExactJudge(exact).judge(scene, "power", result.q)
     assert verdict.collision_free, verdict.summary()
