@@ -45,6 +45,15 @@ class _Spheres(NamedTuple):
                         None if self.dd_dx is None else self.dd_dx[index])
 
 
+def _put(targets: tuple[Tensor, Tensor | None, Tensor | None], rows: Tensor,
+         values: tuple[Tensor, Tensor | None, Tensor | None]) -> None:
+    """targets[i][rows] = values[i] for d, dd_dq, dd_dp (each derivative where asked)."""
+    for target, value in zip(targets, values, strict=True):
+        if target is not None:
+            assert value is not None
+            target[rows] = value
+
+
 class _Regions(NamedTuple):
     """Where each row lies against the box: c (K, 3) p projected on it, outside (K,) bool,
     a (K,) the distance to it (0 inside), network (K,) bool the rows that need the network
@@ -82,14 +91,6 @@ class BoundedNetwork:
         self.domain = domain
         self.far_field = far_field
 
-    @property
-    def chunk_samples(self) -> int:
-        return self.impl.chunk_samples
-
-    @property
-    def jacobian_chunk_samples(self) -> int:
-        return self.impl.jacobian_chunk_samples
-
     def _regions(self, p: Tensor) -> _Regions | None:
         """None where there is no box or every row is inside it."""
         if self.domain is None:
@@ -112,9 +113,6 @@ class BoundedNetwork:
     def distance(self, q: Tensor, p: Tensor) -> Tensor:
         """q (K, m), p (K, 3) -> d (K, L)."""
         return self.distance_and_jacobian(q, p, wrt_q=False, wrt_p=False).d
-
-    def __call__(self, q: Tensor, p: Tensor) -> Tensor:
-        return self.distance(q, p)
 
     def _spheres(self, q: Tensor, p: Tensor, wrt_q: bool, wrt_p: bool) -> _Spheres:
         """The far field's answer on these rows: d (R, L), dd_dq (R, L, m) and dd_dx (R, L, 3)
@@ -144,28 +142,14 @@ class BoundedNetwork:
             band = (network & outside).nonzero().squeeze(1)
             in_band = _Spheres(d, dd_dq, dd_dp).rows(band)
             # inside the box, or in the band: the network at c, the box bound beyond the box
-            near_d, near_dq, near_dp = self.domain.extend(p[near], c[near], outside[near],
-                                                          *self._network(q[near], c[near], wrt_q, wrt_p))
-            d[near] = near_d
-            if dd_dq is not None:
-                assert near_dq is not None
-                dd_dq[near] = near_dq
-            if dd_dp is not None:
-                assert near_dp is not None
-                dd_dp[near] = near_dp
+            at_c = self._network(q[near], c[near], wrt_q, wrt_p)
+            _put((d, dd_dq, dd_dp), near, self.domain.extend(p[near], c[near], outside[near], *at_c))
         else:  # mostly near: the network on every row at c (no gathers), one sphere pass beyond the box
             d, dd_dq, dd_dp = self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p))
             rows = outside.nonzero().squeeze(1)  # beyond the box: in the band and beyond it
             spheres = self._spheres(q[rows], p[rows], wrt_q, wrt_p)
             beyond = ~network[rows]  # (R,): beyond the band, the spheres' bound alone
-            far = rows[beyond]
-            d[far] = spheres.d[beyond]
-            if dd_dq is not None:
-                assert spheres.dd_dq is not None
-                dd_dq[far] = spheres.dd_dq[beyond]
-            if dd_dp is not None:
-                assert spheres.dd_dx is not None
-                dd_dp[far] = spheres.dd_dx[beyond]
+            _put((d, dd_dq, dd_dp), rows[beyond], spheres.rows(beyond))
             band, in_band = rows[~beyond], spheres.rows(~beyond)
         if band.numel() == 0:
             return DistanceJacobian(d, dd_dq, dd_dp)
@@ -244,7 +228,7 @@ class BoundedNetwork:
                 dd_dq[near] = e_dq[:, 0]
             if dd_dp is not None and e_dp is not None:
                 dd_dp[near] = e_dp[:, 0]
-        if spheres is None or rows.numel() == 0:
+        if spheres is None:
             return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
         # the spheres' derivatives of each row's link: (R, m), (R, 3)
         picked = chosen[rows]
