@@ -3,6 +3,7 @@
     rndf-grasp plan scene.yaml --type power                # plan with the served model
     rndf-grasp plan scene.yaml --type pinch --backend exact --png grasp.png
     rndf-grasp eval --type power --scenes 50 --seed 0      # plan, judge exactly, PyBullet
+    rndf-grasp replay results.jsonl --grip-torque 3 --squeeze 0.15   # the lift test again
     rndf-grasp scenes --type wrap --scenes 5 --seed 0 --out scenes/
 
 Errors (a bad scene, an object out of reach, a server without the model) are one line
@@ -58,16 +59,9 @@ def _plan(args: argparse.Namespace) -> int:
         judge = ExactJudge(backend if backend.name == "exact" else None, mu=args.mu)
         report["exact"] = judge.judge(scene, args.type, result.q).summary()
         if args.physics:
-            from rndf_grasp.hand import PALM
-            from rndf_grasp.ik import lift_configuration
-            from rndf_grasp.physics import physics_check
+            from rndf_grasp.evaluation import lift_test
 
-            exact = judge.exact
-            q_lift = lift_configuration(exact, result.q, palm_index=list(exact.link_names).index(PALM))
-            outcome = physics_check(
-                scene, args.type, result.q, q_lift, exact.joint_names, exact.upper, mu=args.mu
-            )
-            report["physics"] = {"held": outcome.held, "lift_m": outcome.lift, "max_gap_m": outcome.max_gap}
+            report["physics"] = lift_test(judge, scene, args.type, result.q, args.mu, _protocol(args))
     if args.png:
         from rndf_grasp.physics import render_png
 
@@ -76,6 +70,36 @@ def _plan(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(text + "\n")
     print(text)
+    return 0
+
+
+def _protocol(args: argparse.Namespace) -> Any:
+    from rndf_grasp.physics import PhysicsProtocol
+
+    for name in ("squeeze", "grip_torque", "settle_s"):
+        value = getattr(args, name)
+        if value is not None and not (value >= 0 and value < 100):
+            raise GraspError(f"--{name.replace('_', '-')}: {value} is not a number in [0, 100)")
+    return PhysicsProtocol(squeeze=args.squeeze, grip_torque=args.grip_torque, settle_s=args.settle_s)
+
+
+def _write_summary(summary: dict, path: str | None) -> None:
+    print(json.dumps(summary, indent=2))
+    if path:
+        Path(path).write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def _replay(args: argparse.Namespace) -> int:
+    from rndf_grasp.evaluation import replay
+
+    try:
+        records = [json.loads(line) for line in Path(args.records).read_text().splitlines() if line.strip()]
+    except (OSError, ValueError) as exc:
+        raise GraspError(f"records {args.records}: not readable as JSON lines ({exc})") from None
+    if not records:
+        raise GraspError(f"records {args.records}: no records")
+    summary = replay(records, protocol=_protocol(args), mu=args.mu, out=Path(args.out) if args.out else None)
+    _write_summary(summary, args.summary)
     return 0
 
 
@@ -100,10 +124,9 @@ def _eval(args: argparse.Namespace) -> int:
         judge=judge,
         render_dir=Path(args.render) if args.render else None,
         n_render=args.n_render,
+        protocol=_protocol(args),
     )
-    print(json.dumps(summary, indent=2))
-    if args.summary:
-        Path(args.summary).write_text(json.dumps(summary, indent=2) + "\n")
+    _write_summary(summary, args.summary)
     return 0
 
 
@@ -141,6 +164,31 @@ def _parser() -> argparse.ArgumentParser:
         sub.add_argument("--mu", type=float, default=PlannerConfig.mu, help="friction coefficient (0.5)")
         sub.add_argument("--seed", type=int, default=0, help="scene seed (eval) and point sampling seed")
 
+    def lift_test(sub: argparse.ArgumentParser) -> None:
+        from rndf_grasp.physics import SQUEEZE_RAD, PhysicsProtocol
+
+        default = PhysicsProtocol()
+        sub.add_argument(
+            "--squeeze",
+            type=float,
+            default=None,
+            help="rad past the plan the contact fingers close to (default by grasp type: "
+            + ", ".join(f"{kind} {rad}" for kind, rad in SQUEEZE_RAD.items())
+            + ")",
+        )
+        sub.add_argument(
+            "--grip-torque",
+            type=float,
+            default=default.grip_torque,
+            help=f"the hand motors' torque limit, N m (default {default.grip_torque})",
+        )
+        sub.add_argument(
+            "--settle-s",
+            type=float,
+            default=default.settle_s,
+            help=f"seconds of closing before gravity (default {default.settle_s})",
+        )
+
     plan = commands.add_parser("plan", help="plan one grasp of a scene file")
     plan.add_argument("scene", help="scene file (.yaml, .yml or .json)")
     planning(plan)
@@ -148,6 +196,7 @@ def _parser() -> argparse.ArgumentParser:
     plan.add_argument("--physics", action="store_true", help="also run the PyBullet lift test")
     plan.add_argument("--png", help="write a picture of the grasp here")
     plan.add_argument("--json", help="write the report here")
+    lift_test(plan)
     plan.set_defaults(run=_plan)
 
     ev = commands.add_parser("eval", help="plan, judge and lift-test randomised scenes")
@@ -158,7 +207,16 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--summary", help="write the summary JSON here")
     ev.add_argument("--render", help="draw the first --n-render grasps into this folder (PNG)")
     ev.add_argument("--n-render", type=int, default=2, help="how many grasps to draw (default 2)")
+    lift_test(ev)
     ev.set_defaults(run=_eval)
+
+    rp = commands.add_parser("replay", help="the PyBullet lift test again on the plans of eval's records")
+    rp.add_argument("records", help="JSON lines written by rndf-grasp eval --out")
+    rp.add_argument("--mu", type=float, default=PlannerConfig.mu, help="friction coefficient (0.5)")
+    rp.add_argument("--out", help="the replayed records, JSON lines")
+    rp.add_argument("--summary", help="write the summary JSON here")
+    lift_test(rp)
+    rp.set_defaults(run=_replay)
 
     sc = commands.add_parser("scenes", help="write randomised scenes as YAML files")
     sc.add_argument("--type", choices=GRASP_TYPES, default="power")

@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from collections.abc import Iterable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -21,12 +23,30 @@ import numpy as np
 from rndf_grasp.backend import Backend
 from rndf_grasp.errors import GraspError
 from rndf_grasp.generator import generate_scenes
+from rndf_grasp.physics import DEFAULT_PROTOCOL, PhysicsProtocol, physics_check
 from rndf_grasp.planner import PlannerConfig, plan_grasp
 from rndf_grasp.scene import Scene
 
-__all__ = ["evaluate", "evaluate_scene", "summarise"]
+__all__ = ["evaluate", "evaluate_scene", "lift_test", "replay", "summarise"]
 
 logger = logging.getLogger(__name__)
+
+
+def lift_test(
+    judge: Any, scene: Scene, grasp_type: str, q: np.ndarray, mu: float, protocol: PhysicsProtocol
+) -> dict[str, Any]:
+    """The PyBullet lift test of the hand at ``q`` (the palm lifted 10 cm by the exact IK):
+    the record's ``physics`` entry, the protocol included."""
+    from rndf_grasp.hand import PALM
+    from rndf_grasp.ik import lift_configuration
+
+    exact = judge.exact
+    q_lift = lift_configuration(exact, q, palm_index=list(exact.link_names).index(PALM))
+    outcome = physics_check(
+        scene, grasp_type, q, q_lift, exact.joint_names, exact.upper, mu=mu, protocol=protocol
+    )
+    used = {**asdict(protocol), "squeeze": protocol.squeeze_for(grasp_type)}
+    return {"held": outcome.held, "lift_m": outcome.lift, "max_gap_m": outcome.max_gap, **used}
 
 
 def evaluate_scene(
@@ -38,12 +58,9 @@ def evaluate_scene(
     *,
     physics: bool = True,
     render: Path | None = None,
+    protocol: PhysicsProtocol = DEFAULT_PROTOCOL,
 ) -> dict[str, Any]:
     """One scene's record: plan, exact verdict, physics (and a picture into ``render``)."""
-    from rndf_grasp.hand import PALM
-    from rndf_grasp.ik import lift_configuration
-    from rndf_grasp.physics import physics_check
-
     record: dict[str, Any] = {
         "scene": scene.name,
         "object": scene.object.describe(),
@@ -60,13 +77,8 @@ def evaluate_scene(
     record["collision_free"] = verdict.collision_free
     record["force_closure"] = verdict.closure.closure
     if physics:
-        exact = judge.exact
-        q_lift = lift_configuration(exact, result.q, palm_index=list(exact.link_names).index(PALM))
-        outcome = physics_check(
-            scene, grasp_type, result.q, q_lift, exact.joint_names, exact.upper, mu=config.mu
-        )
-        record["physics"] = {"held": outcome.held, "lift_m": outcome.lift, "max_gap_m": outcome.max_gap}
-        record["held"] = outcome.held
+        record["physics"] = lift_test(judge, scene, grasp_type, result.q, config.mu, protocol)
+        record["held"] = record["physics"]["held"]
     if render is not None:
         from rndf_grasp.physics import render_png
 
@@ -124,6 +136,7 @@ def evaluate(
     judge: Any = None,
     render_dir: Path | None = None,
     n_render: int = 2,
+    protocol: PhysicsProtocol = DEFAULT_PROTOCOL,
 ) -> dict[str, Any]:
     """Evaluate ``n_scenes`` scenes of ``seed``; records go to ``out`` (JSON lines) as they
     finish; the first ``n_render`` grasps are drawn into ``render_dir``. Returns the summary."""
@@ -140,7 +153,14 @@ def evaluate(
             if render_dir is not None and i < n_render:
                 picture = render_dir / f"{scene.name}-{backend.name}.png"
             record = evaluate_scene(
-                backend, judge, scene, grasp_type, config, physics=physics, render=picture
+                backend,
+                judge,
+                scene,
+                grasp_type,
+                config,
+                physics=physics,
+                render=picture,
+                protocol=protocol,
             )
             record["backend"] = backend.name
             records.append(record)
@@ -163,3 +183,47 @@ def evaluate(
         if handle is not None:
             handle.close()
     return summarise(records, grasp_type, backend.name)
+
+
+_SCENE_NAME = re.compile(r"^(pinch|power|wrap)-(\d+)-(\d+)$")
+
+
+def replay(
+    records: list[dict[str, Any]],
+    *,
+    protocol: PhysicsProtocol = DEFAULT_PROTOCOL,
+    mu: float = 0.5,
+    out: Path | None = None,
+) -> dict[str, Any]:
+    """The lift test again on recorded plans (``rndf-grasp eval``'s records): each record's
+    scene is generated again from its name (``power-0-012``: type, seed, index), its
+    planned q lift-tested under ``protocol``; the plan and the exact verdict are kept.
+    Writes the new records to ``out`` and returns their summary."""
+    from rndf_grasp.judge import ExactJudge
+
+    wanted: dict[tuple[str, int], int] = {}
+    for record in records:
+        match = _SCENE_NAME.match(str(record.get("scene")))
+        if match is None:
+            raise GraspError(
+                f"record {record.get('scene')!r}: not a generated scene's name (type-seed-index)"
+            )
+        key = (match[1], int(match[2]))
+        wanted[key] = max(wanted.get(key, 0), int(match[3]) + 1)
+    scenes = {s.name: s for (kind, seed), n in wanted.items() for s in generate_scenes(kind, n, seed)}
+    judge = ExactJudge(mu=mu)
+    replayed = []
+    for record in records:
+        record = dict(record)
+        if record.get("planned"):
+            q = np.asarray(record["plan"]["q"], dtype=np.float64)
+            record["physics"] = lift_test(
+                judge, scenes[record["scene"]], record["plan"]["grasp_type"], q, mu, protocol
+            )
+            record["held"] = record["physics"]["held"]
+        replayed.append(record)
+    if out is not None:
+        out.write_text("".join(json.dumps(r) + "\n" for r in replayed))
+    kinds = {str(r["scene"]).split("-")[0] for r in replayed}
+    backend = str(replayed[0].get("backend", "?")) if replayed else "?"
+    return summarise(replayed, "/".join(sorted(kinds)), backend)

@@ -6,7 +6,11 @@ mass the hull's), the
 obstacles and the table (static). Steps, at 240 Hz:
 
 1. without gravity, the joints are set to the planned q and driven there by position
-   control, the contact fingers' flexion joints to q + ``squeeze`` (a small extra closing);
+   control, the contact fingers' flexion joints to q + ``squeeze`` (a power grasp's 1 rad,
+   capped at the joint limits: the fingers close until the object stops them; a wrap's
+   and a pinch's 0.15 rad), the hand's motors
+   limited to ``grip_torque`` (default 0.7 N m, about an Allegro joint's rated torque), for
+   ``settle_s`` (1 s) (`PhysicsProtocol`);
 2. gravity on, 0.25 s to settle;
 3. the arm lifts the palm 10 cm over 1 s (arm joint targets interpolated to an IK pose
    computed by the caller), the hand's targets kept;
@@ -32,14 +36,46 @@ import numpy as np
 from rndf_grasp.hand import ARM_JOINTS, FINGER_FIRST_JOINT, FINGER_LINKS, HAND_LINKS
 from rndf_grasp.scene import Scene, Shape
 
-__all__ = ["PhysicsResult", "physics_check", "render_png", "robot_urdf_path"]
+__all__ = [
+    "DEFAULT_PROTOCOL",
+    "PhysicsProtocol",
+    "PhysicsResult",
+    "physics_check",
+    "render_png",
+    "robot_urdf_path",
+]
 
 logger = logging.getLogger(__name__)
 
 HZ = 240
 HOLD_DISTANCE_M = 0.02
 LIFT_M = 0.10
+ARM_TORQUE_NM = 300.0
 _URDF_CACHE: dict[str, Path] = {}
+
+
+# how far past the plan the contact fingers are driven, by grasp type: a power grasp closes
+# until the object stops the fingers; a wrap (the hand is one part of an arm's hug) and a
+# pinch (two fingertips) press a little further than planned
+SQUEEZE_RAD = {"power": 1.0, "wrap": 0.15, "pinch": 0.15}
+
+
+@dataclass(frozen=True)
+class PhysicsProtocol:
+    """How the hand closes (step 1). Until 21 December 2026 it was 0.15 rad for every
+    type, 3 N m and 0.5 s: a power grasp's fingers that touched a side of the object slid
+    along it and stopped short of pressing (docs/grasp/README.md compares the protocols on
+    the same plans; ``rndf-grasp replay`` runs any of them)."""
+
+    squeeze: float | None = None  # rad past the plan; None: `SQUEEZE_RAD` of the grasp type
+    grip_torque: float = 0.7  # N m, the hand motors' limit while closing and holding
+    settle_s: float = 1.0  # the closing, before gravity
+
+    def squeeze_for(self, grasp_type: str) -> float:
+        return SQUEEZE_RAD[grasp_type] if self.squeeze is None else self.squeeze
+
+
+DEFAULT_PROTOCOL = PhysicsProtocol()
 
 
 @dataclass(frozen=True)
@@ -167,10 +203,10 @@ class _World:
         for name, value in zip(names, q):
             self.p.resetJointState(self.robot, self.joints[name], float(value))
 
-    def drive(self, names: tuple[str, ...], q: np.ndarray) -> None:
+    def drive(self, names: tuple[str, ...], q: np.ndarray, grip_torque: float) -> None:
         p = self.p
         for i, (name, value) in enumerate(zip(names, q)):
-            force = 300.0 if i < ARM_JOINTS else 3.0
+            force = ARM_TORQUE_NM if i < ARM_JOINTS else grip_torque
             p.setJointMotorControl2(
                 self.robot,
                 self.joints[name],
@@ -218,17 +254,18 @@ def physics_check(
     upper: np.ndarray,
     *,
     mu: float = 0.5,
-    squeeze: float = 0.15,
+    protocol: PhysicsProtocol = DEFAULT_PROTOCOL,
 ) -> PhysicsResult:
-    """Whether the hand at ``q`` holds the object while the arm goes to ``q_lift`` (palm 10 cm up)."""
+    """Whether the hand at ``q`` holds the object while the arm goes to ``q_lift`` (palm 10 cm
+    up), the hand closed as ``protocol`` says."""
     world = _World(scene, mu)
     try:
         p = world.p
         p.setGravity(0, 0, 0)
         world.set_q(joint_names, q)
-        target = squeezed(q, grasp_type, joint_names, upper, squeeze)
-        world.drive(joint_names, target)
-        for _ in range(HZ // 2):
+        target = squeezed(q, grasp_type, joint_names, upper, protocol.squeeze_for(grasp_type))
+        world.drive(joint_names, target, protocol.grip_torque)
+        for _ in range(round(HZ * protocol.settle_s)):
             p.stepSimulation()
         p.setGravity(0, 0, -9.81)
         for _ in range(HZ // 4):
@@ -238,7 +275,7 @@ def physics_check(
         for i in range(1, steps + 1):
             blend = i / steps
             arm = (1 - blend) * target[:ARM_JOINTS] + blend * q_lift[:ARM_JOINTS]
-            world.drive(joint_names, np.concatenate([arm, target[ARM_JOINTS:]]))
+            world.drive(joint_names, np.concatenate([arm, target[ARM_JOINTS:]]), protocol.grip_torque)
             p.stepSimulation()
         gaps = []
         for i in range(2 * HZ):
