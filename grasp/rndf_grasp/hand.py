@@ -30,12 +30,15 @@ FINGER_LINKS = {
 }
 HAND_LINKS = (PALM, *(link for links in FINGER_LINKS.values() for link in links))
 FINGER_FIRST_JOINT = {"index": 0, "middle": 4, "ring": 8, "thumb": 12}  # hand joint of each digit's base
-FOREARM_LINKS = ("lbr_iiwa_link_5", "lbr_iiwa_link_6")
+# the arm's part of a wrap: the forearm and the flange the hand sits on (a hug of a 20 cm
+# object presses the flange, right behind the palm, against it too: as a free link it kept
+# out of the object and its wraps held less, or sank 0.4-0.7 mm in where it did not)
+FOREARM_LINKS = ("lbr_iiwa_link_5", "lbr_iiwa_link_6", "lbr_iiwa_link_7")
 
 
 def contact_links(grasp_type: str) -> tuple[str, ...]:
-    """L_c: pinch the thumb and index fingertips; power every hand link; wrap the hand and
-    the forearm."""
+    """L_c: pinch the thumb and index fingertips; power every hand link; wrap the hand, the
+    forearm and the flange."""
     if grasp_type == "pinch":
         return ("link_3.0_tip", "link_15.0_tip")
     if grasp_type == "power":

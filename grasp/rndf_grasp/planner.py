@@ -60,7 +60,7 @@ class PlannerConfig:
     lambda2: float = 4.0  # penetration weighs more than a gap: a link sunk in the object is worse
     penetration_allowance: float = 0.003  # d_p, m
     obstacle_clearance: float = 0.01  # d_min, m
-    free_clearance: float = 0.005  # free links from the object, m (the clouds' gaps: > 0)
+    free_clearance: float = 0.005  # free links from the object, m, at least (`PlanningProblem`)
     tau: float = 0.002  # smooth max temperature, m
     restarts: int = 1
     max_iterations: int = 40
@@ -103,6 +103,11 @@ class PlanningProblem:
     centre: np.ndarray  # (3,)
     radius: float  # half the object's largest extent
     table_height: float | None = None  # the table top's z, m (None: no table)
+    # how far every free link keeps from the object's points, m: the configured clearance,
+    # or half the points' spacing where that is more (a link nearer than that to every
+    # point can reach between them into the object: wrap-0-002 put an arm link 0.7 mm into
+    # a 20 cm object sampled 2 cm apart, 5 mm from its nearest point)
+    free_clearance: float = 0.005
 
     @classmethod
     def build(
@@ -126,8 +131,10 @@ class PlanningProblem:
             interior = interior[farthest_points(interior, config.interior_points, rng)]
         radius = 0.5 * float((high - low).max())
         table_height = None if scene.table is None else float(scene.table.height)
+        spacing = math.sqrt(float(mesh.face_areas_normals()[0].sum()) / len(points))
+        free_clearance = max(config.free_clearance, 0.5 * spacing)
         return cls(grasp_type, points, normals, interior, obstacle_points, contact, free, centre, radius,
-                   table_height)
+                   table_height, free_clearance)
 
 
 def _grid(centre: np.ndarray, half: np.ndarray, spacing: float) -> np.ndarray:
@@ -252,7 +259,7 @@ class _Evaluation:
         pull, self._w_pull = smooth_max(dc, c.tau)
         push, self._w_push = smooth_max(-dc - c.penetration_allowance, c.tau)
         self.f = (c.lambda1 * pull + c.lambda2 * push) / self.scale
-        g = [obj[p.free] - c.free_clearance]
+        g = [obj[p.free] - p.free_clearance]
         if self.use_obstacles:
             self.obstacle_index = self.n_object + np.argmin(d[self.n_object :], axis=0)  # (L,)
             obstacle = d[self.obstacle_index, links]
@@ -316,7 +323,7 @@ class _Evaluation:
         p, c = self.problem, self.config
         d = self.backend.distances_batch(qs, self.points)  # (B, N, L)
         obj = d[:, : self.n_object].min(axis=1)  # (B, L)
-        violation = np.maximum(0.0, c.free_clearance - obj[:, p.free]).sum(axis=1)
+        violation = np.maximum(0.0, p.free_clearance - obj[:, p.free]).sum(axis=1)
         if self.use_obstacles:
             obstacle = d[:, self.n_object :].min(axis=1)  # (B, L)
             violation += np.maximum(0.0, c.obstacle_clearance - obstacle).sum(axis=1)
@@ -456,7 +463,7 @@ def close_hand(evaluation: _Evaluation, q: np.ndarray, config: PlannerConfig) ->
             ok = (
                 np.all(ob[moving] >= c.obstacle_clearance - 1e-4)
                 and np.all(o[moving][is_contact[moving]] >= deepest - 1e-4)
-                and np.all(o[moving][~is_contact[moving]] >= c.free_clearance - 1e-4)
+                and np.all(o[moving][~is_contact[moving]] >= p.free_clearance - 1e-4)
             )
             if ok:
                 step[moving_joints(trial, q)] = trial[moving_joints(trial, q)]

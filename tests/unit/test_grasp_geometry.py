@@ -81,3 +81,26 @@ def test_antipodal_pairs():
     side = np.array([[0.03, 0.0, 0.0], [0.0, 0.03, 0.0]])
     assert not antipodal(side, side / 0.03, mu=0.5)
     assert not antipodal(opposite[:1], opposite[:1] / 0.03)  # one contact
+
+
+def test_free_links_keep_half_the_object_points_spacing():
+    """A free link near every one of a big object's points can still reach between them
+    into the object: the planner keeps free links at least half the points' spacing away
+    (at least the configured clearance)."""
+    from rndf_grasp.hand import HAND_LINKS
+    from rndf_grasp.planner import PlannerConfig, PlanningProblem
+    from rndf_grasp.scene import scene_from_dict
+
+    names = tuple(f"lbr_iiwa_link_{i}" for i in range(8)) + HAND_LINKS
+    config = PlannerConfig()
+
+    def clearance(radius: float) -> float:
+        scene = scene_from_dict(
+            {"object": {"shape": "sphere", "radius": radius, "position": [0.6, 0.0, radius + 0.001]}}
+        )
+        return PlanningProblem.build(scene, "wrap", names, config).free_clearance
+
+    big = 0.1  # a 20 cm sphere: 300 points about 2 cm apart
+    spacing = np.sqrt(4 * np.pi * big**2 / config.object_points)
+    assert clearance(big) == pytest.approx(0.5 * spacing, rel=0.02)  # the mesh is a little smaller
+    assert clearance(0.02) == config.free_clearance  # points 4 mm apart: the configured 5 mm
