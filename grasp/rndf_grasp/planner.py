@@ -62,7 +62,7 @@ class PlannerConfig:
     obstacle_clearance: float = 0.01  # d_min, m
     free_clearance: float = 0.005  # free links from the object, m, at least (`PlanningProblem`)
     tau: float = 0.002  # smooth max temperature, m
-    restarts: int = 1
+    restarts: int = 2  # at most; a second only after a miss (`good_enough`)
     max_iterations: int = 40
     ftol: float = 1e-4  # SLSQP's tolerance on the objective (centimetres)
     object_points: int = 300
@@ -393,11 +393,13 @@ def grasp_quality(
 
 
 def good_enough(evaluation: _Evaluation, touching: int, quality: int) -> bool:
-    """A feasible restart that ends the search: the best quality (`grasp_quality`), and
-    for power and wrap at least three digits on the object (`digits_touching`)."""
+    """A feasible restart that ends the search. Pinch: both tips on the object and antipodal
+    (`grasp_quality` 2). Power and wrap: two digits or more on the object
+    (`digits_touching`): the lift test's closing brings the others, and a grasp with fewer
+    is seldom held (docs/grasp/README.md, fourth pass)."""
     if evaluation.problem.grasp_type == "pinch":
         return quality == 2
-    return quality == 2 and touching >= 3
+    return touching >= 2
 
 
 def close_hand(evaluation: _Evaluation, q: np.ndarray, config: PlannerConfig) -> np.ndarray:

@@ -104,3 +104,14 @@ def test_free_links_keep_half_the_object_points_spacing():
     spacing = np.sqrt(4 * np.pi * big**2 / config.object_points)
     assert clearance(big) == pytest.approx(0.5 * spacing, rel=0.02)  # the mesh is a little smaller
     assert clearance(0.02) == config.free_clearance  # points 4 mm apart: the configured 5 mm
+
+
+def test_a_restart_ends_the_search_with_two_digits_or_antipodal_tips():
+    from types import SimpleNamespace
+
+    from rndf_grasp.planner import PlannerConfig, good_enough
+
+    power, pinch = (SimpleNamespace(problem=SimpleNamespace(grasp_type=t)) for t in ("power", "pinch"))
+    assert good_enough(power, touching=2, quality=0) and not good_enough(power, touching=1, quality=2)
+    assert good_enough(pinch, touching=0, quality=2) and not good_enough(pinch, touching=2, quality=1)
+    assert PlannerConfig().restarts == 2  # a miss gets a second start
