@@ -47,9 +47,9 @@ def test_power_grasp_of_a_sphere(exact):
     from rndf_grasp.physics import physics_check
 
     scene = scene_from_dict(SCENE)
-    # two restarts: the first (from the mirrored diagonal start) ends force-closed by exact
-    # geometry (Q1 0.13) but its squeeze throws the sphere off the table in PyBullet, the
-    # failure mode docs/grasp/README.md describes; the second is held
+    # two restarts: with one (from the mirrored diagonal start) the lift test's closing
+    # throws the sphere off the table, a failure mode docs/grasp/README.md describes; with
+    # two, held
     result = plan_grasp(exact, scene, "power", PlannerConfig(restarts=2, max_iterations=60))
     assert result.feasible and result.calls > 0
     verdict = ExactJudge(exact).judge(scene, "power", result.q)
