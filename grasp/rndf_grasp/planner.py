@@ -108,6 +108,19 @@ class PlanningProblem:
     # point can reach between them into the object: wrap-0-002 put an arm link 0.7 mm into
     # a 20 cm object sampled 2 cm apart, 5 mm from its nearest point)
     free_clearance: float = 0.005
+    _above_table: np.ndarray | None = field(default=None, repr=False)  # `links_above_table`, once
+
+    def links_above_table(self, backend: Backend) -> np.ndarray:
+        """(A,) the links whose origins lie above the table top at q = 0 (clipped to the
+        limits): the ones the table's half-space constraint holds above it. One kinematics
+        call per problem, however many evaluations it has."""
+        if self._above_table is None:
+            self._above_table = np.zeros(0, dtype=np.int64)
+            if self.table_height is not None:
+                rest_q = np.clip(np.zeros(len(backend.lower)), backend.lower, backend.upper)
+                rest, _ = backend.kinematics(rest_q)
+                self._above_table = np.flatnonzero(rest[:, 2, 3] > self.table_height + 1e-6)
+        return self._above_table
 
     @classmethod
     def build(
@@ -233,10 +246,7 @@ class _Evaluation:
         # the table as a half-space: every link origin that starts above its top stays above
         # it (the table's points are a surface: a link that dives through it, between the
         # layers of points, sits under the top unseen; power-0-036 put one 15 cm under)
-        self.above_table = np.zeros(0, dtype=np.int64)
-        if problem.table_height is not None:
-            rest, _ = backend.kinematics(np.clip(np.zeros(len(backend.lower)), backend.lower, backend.upper))
-            self.above_table = np.flatnonzero(rest[:, 2, 3] > problem.table_height + 1e-6)
+        self.above_table = problem.links_above_table(backend)
         self._x: np.ndarray | None = None
         self._gx: np.ndarray | None = None
         self.evaluations = 0
