@@ -174,8 +174,7 @@ def load_library() -> ctypes.CDLL:
         if _library is None:
             if not native_enabled():
                 raise NativeUnavailable("the native RNDF kernel is turned off (RNDF_NATIVE=0)")
-            cache = Path(os.environ.get("RNDF_NATIVE_CACHE") or Path.home() / ".cache" / "rndf" / "native")
-            _library = build_library(cache)
+            _library = build_library(native_cache())
         return _library
 
 
@@ -185,20 +184,8 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
     with ``-mno-avx512f``."""
     if platform.system() == "Windows":
         raise NativeUnavailable("the native RNDF kernel is built on Linux and macOS only")
-    cc = _compiler()
-    try:
-        version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
-    except (OSError, subprocess.SubprocessError) as e:
-        raise NativeUnavailable(f"the C compiler {cc} does not run: {e}") from e
-    flags = [*_FLAGS, *extra_flags]
-    source = b"\0".join(path.read_bytes() for path in _SOURCES)
-    key = hashlib.sha256(b"\0".join([source, version.encode(), _cpu_id().encode(),
-                                     " ".join(flags).encode()])).hexdigest()[:16]
-    target = Path(cache) / f"rndf_forward-{key}.so"
-    if not target.exists():
-        _build(cc, target, flags)
-    lib = ctypes.CDLL(str(target))
-    check_build(lib, str(target))
+    lib = compile_shared("rndf_forward", _SOURCES, cache, [*_FLAGS, *extra_flags])
+    check_build(lib, lib._name)
     lib.rndf_vector_width.restype = ctypes.c_int
     lib.rndf_forward.argtypes = [ctypes.POINTER(_Net), ctypes.c_void_p, ctypes.c_long, ctypes.c_void_p,
                                  ctypes.c_long, ctypes.c_void_p, ctypes.c_int]
@@ -218,6 +205,33 @@ def build_library(cache: Path, extra_flags: tuple[str, ...] = ()) -> ctypes.CDLL
     lib.rndf_amx_enable.restype = ctypes.c_int
     lib.rndf_amx_enable.argtypes = []
     return lib
+
+
+def compile_shared(stem: str, sources: tuple[Path, ...], cache: Path, flags: list[str]) -> ctypes.CDLL:
+    """Compile ``sources[0]`` (the others: headers it includes) into ``cache`` unless a build
+    of the same sources, compiler, CPU and flags is there already, and load it. Raises
+    NativeUnavailable (no compiler, a failed build). The native kernel and the scene culling
+    (``rndf.scene_cull``) are built so."""
+    cc = _compiler()
+    try:
+        cc_version = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError) as e:
+        raise NativeUnavailable(f"the C compiler {cc} does not run: {e}") from e
+    source = b"\0".join(path.read_bytes() for path in sources)
+    key = hashlib.sha256(b"\0".join([source, cc_version.encode(), _cpu_id().encode(),
+                                     " ".join(flags).encode()])).hexdigest()[:16]
+    target = Path(cache) / f"{stem}-{key}.so"
+    if not target.exists():
+        _build(cc, target, flags, sources[0])
+    try:
+        return ctypes.CDLL(str(target))
+    except OSError as e:
+        raise NativeUnavailable(f"cannot load {target}: {e}") from e
+
+
+def native_cache() -> Path:
+    """Where compiled builds are kept: ``$RNDF_NATIVE_CACHE``, default ``~/.cache/rndf/native``."""
+    return Path(os.environ.get("RNDF_NATIVE_CACHE") or Path.home() / ".cache" / "rndf" / "native")
 
 
 def expected_build() -> dict[str, int]:
@@ -284,7 +298,7 @@ def _amx_available(lib: ctypes.CDLL) -> bool:
         return _amx_granted[key]
 
 
-def _build(cc: str, target: Path, flags: list[str]) -> None:
+def _build(cc: str, target: Path, flags: list[str], source: Path = _SOURCE) -> None:
     """Compile into a temporary file and rename it into place (atomic: processes that
     build at the same time do not see each other's half-written files)."""
     try:
@@ -293,16 +307,16 @@ def _build(cc: str, target: Path, flags: list[str]) -> None:
         os.close(fd)
     except OSError as e:
         raise NativeUnavailable(f"cannot write the native kernel's cache {target.parent}: {e}") from e
-    cmd = [cc, *flags, "-o", tmp, str(_SOURCE), "-lm"]
+    cmd = [cc, *flags, "-o", tmp, str(source), "-lm"]
     try:
         result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         if result.returncode != 0:
-            raise NativeUnavailable(f"compiling the native RNDF kernel failed ({' '.join(cmd)}):\n"
+            raise NativeUnavailable(f"compiling {source.name} failed ({' '.join(cmd)}):\n"
                                     f"{result.stderr[-2000:]}")
         os.replace(tmp, target)
-        logger.info("compiled the native RNDF kernel into %s", target)
+        logger.info("compiled %s into %s", source.name, target)
     except (OSError, subprocess.SubprocessError) as e:
-        raise NativeUnavailable(f"compiling the native RNDF kernel failed: {e}") from e
+        raise NativeUnavailable(f"compiling {source.name} failed: {e}") from e
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

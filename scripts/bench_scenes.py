@@ -2,6 +2,7 @@
 """CheckCollision on planning scenes against the bare grpcio floor, side by side in one run.
 
     python scripts/bench_scenes.py [--calls 300] [--rounds 5] [--json out.json]
+    python scripts/bench_scenes.py --baseline-env RNDF_NATIVE_CULL=0   # the numpy culling beside
 
 Starts ``rndf-server`` (the bundled models, ``--torch-threads``, ``--model-poll-s 0`` so that
 a checkpoint rewritten during the run does not reload models mid-measurement, and
@@ -102,6 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--torch-threads", type=int, default=1)
     parser.add_argument("--model", default="iiwa-rndf-k64")
     parser.add_argument("--server-args", default="", help="extra rndf-server flags (one string)")
+    parser.add_argument("--baseline-env", metavar="VAR=VALUE", action="append", default=[],
+                        help="also time the scene modes on a second rndf-server started with these "
+                             "environment variables (e.g. RNDF_NATIVE_CULL=0), interleaved")
     parser.add_argument("--json")
     args = parser.parse_args(argv)
 
@@ -115,9 +119,19 @@ def main(argv: list[str] | None = None) -> int:
                                "--model-poll-s", "0", *args.server_args.split()],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     floor = subprocess.Popen([sys.executable, __file__, "--serve-floor", floor_address.split(":")[1]])
+    baseline = baseline_address = None
+    if args.baseline_env:
+        baseline_address = f"127.0.0.1:{free_port()}"
+        env = dict(os.environ, **dict(item.split("=", 1) for item in args.baseline_env))
+        baseline = subprocess.Popen([str(BIN / "rndf-server"), "--address", baseline_address, "--model-dir",
+                                     str(bundled_model_dir()), "--torch-threads", str(args.torch_threads),
+                                     "--model-poll-s", "0", *args.server_args.split()],
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
     times: dict[str, list[float]] = {}
     try:
         _wait_serving(address)
+        if baseline_address is not None:
+            _wait_serving(baseline_address)
         with DistanceClient(address, model_id=args.model, timeout=30) as client, \
                 DistanceClient(floor_address, model_id=args.model, timeout=30) as floor_client, \
                 grpc.insecure_channel(floor_address) as channel:
@@ -143,6 +157,17 @@ def main(argv: list[str] | None = None) -> int:
                 "edge 1k": lambda i: scene_1k.check_collision(q[i:i + EDGE], safety_margin=MARGIN),
                 "edge 10k": lambda i: scene_10k.check_collision(q[i:i + EDGE], safety_margin=MARGIN),
             }
+            if baseline_address is not None:
+                base_client = DistanceClient(baseline_address, model_id=args.model, timeout=30)
+                base_1k, base_10k = Scene.register(base_client, near), Scene.register(
+                    base_client, np.concatenate([near, far]))
+                tag = " [" + " ".join(args.baseline_env) + "]"
+                modes.update({
+                    "scene 1k" + tag: lambda i: base_1k.check_collision(q[i], safety_margin=MARGIN),
+                    "scene 10k" + tag: lambda i: base_10k.check_collision(q[i], safety_margin=MARGIN),
+                    "edge 1k" + tag: lambda i: base_1k.check_collision(q[i:i + EDGE], safety_margin=MARGIN),
+                    "edge 10k" + tag: lambda i: base_10k.check_collision(q[i:i + EDGE], safety_margin=MARGIN),
+                })
             for call in modes.values():  # warm-up
                 for i in range(30):
                     call(i)
@@ -157,10 +182,15 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         server.send_signal(signal.SIGTERM)
         floor.terminate()
+        if baseline is not None:
+            baseline.send_signal(signal.SIGTERM)
+            baseline.wait(timeout=60)
         server.wait(timeout=60)
         floor.wait(timeout=60)
     p50 = {name: statistics.median(t) * 1e3 for name, t in times.items()}
     per_config = {name: p50[name] / (EDGE if name.startswith("edge") else 1) for name in p50}
+    for name in [n for n in p50 if "[" in n]:  # the baseline server's against this one's
+        print(f"{name} / {name.split(' [')[0]}: {p50[name] / p50[name.split(' [')[0]]:.2f}")
     ratios = {
         "scene 1k / floor (target <= 1.5)": p50["scene 1k"] / p50["floor"],
         "scene 1k / floor through the client (target <= 1.5)": p50["scene 1k"] / p50["floor (client)"],

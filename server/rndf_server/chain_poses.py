@@ -15,6 +15,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from rndf.scene_cull import ChainProgram
+
 __all__ = ["ChainPoses"]
 
 
@@ -45,6 +47,7 @@ class ChainPoses:
         if len(roots) != 1:
             raise ValueError(f"the URDF must have one root link, found {roots}")
         column = {name: i for i, name in enumerate(joint_names)}
+        self.n_joints = len(joint_names)
         by_parent: dict[str, list] = {}
         for joint in urdf.joints:
             by_parent.setdefault(joint.parent, []).append(joint)
@@ -83,6 +86,19 @@ class ChainPoses:
         self._k = self._k.reshape(-1, 3, 3)
         self._k2 = self._k @ self._k
         self._origins_moving = np.array([step[1] for step in moving]).reshape(-1, 4, 4)
+
+    def program(self) -> ChainProgram:
+        """This walk as plain arrays, for the compiled culling (``rndf.scene_cull``)."""
+        steps = self._steps
+        return ChainProgram(
+            n_joints=self.n_joints,
+            parent=np.array([step[0] for step in steps], dtype=np.int64),
+            origin=np.array([step[1] for step in steps]).reshape(-1, 4, 4),
+            kind=tuple(step[2] for step in steps),
+            axis=np.array([step[3] for step in steps]).reshape(-1, 3),
+            column=np.array([step[4] for step in steps], dtype=np.int64),
+            link_slot=self._link_slots.copy(),
+        )
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
         """q (B, m) -> T_base_link (B, L, 4, 4) float64."""

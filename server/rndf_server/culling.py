@@ -34,7 +34,9 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from rndf import scene_cull
 from rndf.bounds import LinkBounds, default_slack
+from rndf.native import NativeUnavailable
 from rndf_server.chain_poses import ChainPoses
 from rndf_server.compute import CollisionResult, Kind, Outputs
 from rndf_server.errors import ResourceExhausted
@@ -108,6 +110,13 @@ class LinkCuller:
         self.radii = np.concatenate([bounds.links[n].radii for n in names])  # (S,)
         self.sphere_link = np.concatenate(
             [np.full(bounds.links[n].radii.size, i) for i, n in enumerate(names)])  # (S,)
+        # the compiled culling (rndf.scene_cull) for scenes with a grid; None: numpy throughout
+        self.native: scene_cull.SphereChain | None = None
+        try:
+            self.native = scene_cull.SphereChain(self.poses.program(), self.sphere_link, self.centers,
+                                                 self.radii)
+        except NativeUnavailable as exc:
+            logger.info("model %s: scenes culled by the numpy path (%s)", model.id, exc)
 
     def world_spheres(self, q: np.ndarray) -> np.ndarray:
         """q (B, m) -> sphere centres in the base frame (B, S, 3)."""
@@ -155,16 +164,32 @@ class LinkCuller:
             self.sphere_link[which].astype(np.int32),
         )
 
+    def grid_candidates(self, q: np.ndarray, grid: scene_cull.SceneGrid, threshold: float,
+                        max_samples: int) -> Candidates:
+        """``candidates`` by the compiled culling on a scene's grid (the same answer): one C
+        call for FK, the spheres' bounds, the scan of the cells within reach and the exact
+        bound. Raises ResourceExhausted beyond ``max_samples`` pairs."""
+        assert self.native is not None
+        try:
+            culled = self.native.cull(grid, q, threshold, max_samples)
+        except scene_cull.TooManyCandidates as exc:
+            raise ResourceExhausted(_too_many(f"at least {exc.at_least}", max_samples)) from None
+        counts = np.diff(culled.starts)
+        return Candidates(np.repeat(np.arange(q.shape[0], dtype=np.int64), counts), culled.point,
+                          culled.starts, culled.bound, culled.bound_point, culled.bound_link)
+
     def scene_candidates(self, q: Tensor, scene: Scene, safety_margin: float, max_samples: int) -> Candidates:
-        """The candidates of q (B, m) against ``scene`` at the margin's threshold. Raises
-        ResourceExhausted beyond ``max_samples`` pairs."""
-        tree = scene.tree if scene.tree is not None or scene.n_points == 0 else cKDTree(scene.points)
+        """The candidates of q (B, m) against ``scene`` at the margin's threshold: compiled
+        where the scene has a grid, else by the KD-tree. Raises ResourceExhausted beyond
+        ``max_samples`` pairs."""
         q_host = q.detach().cpu().numpy().astype(np.float64)
-        candidates = self.candidates(q_host, tree, scene.n_points, safety_margin + self.slack_m)
+        threshold = safety_margin + self.slack_m
+        if self.native is not None and scene.grid is not None and q_host.shape[0]:
+            return self.grid_candidates(q_host, scene.grid, threshold, max_samples)
+        tree = scene.tree if scene.tree is not None or scene.n_points == 0 else cKDTree(scene.points)
+        candidates = self.candidates(q_host, tree, scene.n_points, threshold)
         if candidates.config_index.size > max_samples:
-            raise ResourceExhausted(
-                f"q: {candidates.config_index.size} (configuration, point) pairs within reach of the "
-                f"robot, over the server's limit of {max_samples} per request; split the request")
+            raise ResourceExhausted(_too_many(str(candidates.config_index.size), max_samples))
         return candidates
 
     def collision_work(self, q: Tensor, scene: Scene, safety_margin: float, n_links: int, *,
@@ -179,6 +204,11 @@ class LinkCuller:
             points = points.to(q.device)
         return CulledCollisionWork(q, points, candidates, safety_margin, safety_margin + self.slack_m,
                                    n_links, link_collided)
+
+
+def _too_many(count: str, max_samples: int) -> str:
+    return (f"q: {count} (configuration, point) pairs within reach of the robot, over the server's "
+            f"limit of {max_samples} per request; split the request")
 
 
 class CulledCollisionWork:

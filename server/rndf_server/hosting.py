@@ -41,7 +41,7 @@ from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.checkpoint import Checkpoint, CheckpointError, load_checkpoint
 from rndf.composite import COMPOSITE_SUFFIX, load_composite
 from rndf.domain import Domain
-from rndf_server import compute
+from rndf_server import compute, culling
 from rndf_server.batcher import Batcher
 from rndf_server.config import ServerConfig
 from rndf_server.errors import ServiceError, StartupError
@@ -244,6 +244,8 @@ class ModelHost:
                 model = ServedModel.from_checkpoint(checkpoint, self._device)
             evaluator = self._evaluator(model)
             probe(model, evaluator)
+            # the scene culler (its FK, its compiled library) now, not in the first scene call
+            culling.culler_for(model)
         except (CheckpointError, ServiceError) as exc:
             logger.error("refusing checkpoint %s: %s", path, getattr(exc, "message", exc))
             return None

@@ -1,7 +1,8 @@
 """Planning scenes: obstacle sets registered once, held in memory and named by a scene_id.
 
 A ``Scene`` holds one model's obstacle points (N, 3) float32 in that robot's base frame, a
-KD-tree over them (built at registration and at each update; culling queries it) and its
+KD-tree over them and their grid for the compiled culling (``rndf.scene_cull``; both built
+at registration and at each update, outside the store's lock; culling queries one) and its
 owner: the sha256 of the bearer token that registered it ("" without one), so that where
 tokens are configured no other token can see it (NOT_FOUND, as for an unknown id). Scenes
 expire ``ttl_s`` after registration or their last update and are gone after a restart.
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+from rndf import scene_cull
 from rndf_server.errors import InvalidArgument, NotFound, ResourceExhausted
 
 __all__ = ["Scene", "SceneLimits", "SceneStore", "owner_of"]
@@ -68,14 +70,19 @@ class Scene:
     ttl_s: float
     expires_at: float  # the store's clock
     tree: cKDTree = field(repr=False)
+    # the points in cells for the compiled culling; None where it is unavailable (the tree serves)
+    grid: scene_cull.SceneGrid | None = field(default=None, repr=False)
 
     @property
     def n_points(self) -> int:
         return int(self.points.shape[0])
 
 
-def _tree(points: np.ndarray) -> cKDTree:
-    return cKDTree(points.astype(np.float64), balanced_tree=False, compact_nodes=False)
+def _index(points: np.ndarray) -> tuple[cKDTree, scene_cull.SceneGrid | None]:
+    """The KD-tree and, where the compiled culling is available, the grid of ``points``."""
+    tree = cKDTree(points.astype(np.float64), balanced_tree=False, compact_nodes=False)
+    grid = scene_cull.SceneGrid(points) if len(points) and scene_cull.available() else None
+    return tree, grid
 
 
 class SceneStore:
@@ -117,7 +124,7 @@ class SceneStore:
     def register(self, owner: str, model_id: str, points: np.ndarray, ttl_s: float) -> Scene:
         """Store ``points`` (N, 3) float32 as a new scene. Raises ResourceExhausted."""
         self.check_points(points.shape[0], "points")
-        tree = _tree(points)  # outside the lock: O(N log N)
+        tree, grid = _index(points)  # outside the lock: O(N log N)
         with self._lock:
             now = self._clock()
             self._expire(now)
@@ -127,7 +134,7 @@ class SceneStore:
                     f"(--max-scenes {self.limits.max_scenes}); delete scenes you no longer use "
                     "(DeleteScene) or let them expire")
             scene_id = secrets.token_urlsafe(_ID_BYTES)
-            scene = Scene(scene_id, owner, model_id, points, 1, ttl_s, now + ttl_s, tree)
+            scene = Scene(scene_id, owner, model_id, points, 1, ttl_s, now + ttl_s, tree, grid)
             self._scenes[scene_id] = scene
             return scene
 
@@ -154,7 +161,7 @@ class SceneStore:
         old = self.get(owner, scene_id)
         merged = points if replace else np.concatenate([old.points, points])
         self.check_points(merged.shape[0], "points (the scene's with the added ones)")
-        tree = _tree(merged)
+        tree, grid = _index(merged)
         with self._lock:
             current = self._scenes.get(scene_id)
             if current is None:  # deleted or expired meanwhile
@@ -162,10 +169,10 @@ class SceneStore:
             if current is not old and not replace:  # another update came first: add to it
                 merged = np.concatenate([current.points, points])
                 self.check_points(merged.shape[0], "points (the scene's with the added ones)")
-                tree = _tree(merged)
+                tree, grid = _index(merged)
             ttl = current.ttl_s if ttl_s is None else ttl_s
             scene = Scene(scene_id, owner, current.model_id, merged, current.revision + 1, ttl,
-                          self._clock() + ttl, tree)
+                          self._clock() + ttl, tree, grid)
             self._scenes[scene_id] = scene
             return scene
 

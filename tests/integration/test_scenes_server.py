@@ -51,6 +51,26 @@ def _q(client, rng, n):
     return rng.uniform(lower, upper, (n, len(lower))).astype(np.float32)
 
 
+def test_the_culler_is_built_with_the_model_and_scenes_get_a_grid(server, client):
+    from rndf import scene_cull
+    from rndf_server import culling
+
+    model = server.registry.resolve(MODEL)
+    with culling._lock:  # built while the model loaded, not by the first scene call
+        assert model in culling._cullers
+    with Scene.register(client, _scene_points(np.random.default_rng(5), 200)) as scene:
+        stored = server.servicer.scenes.get(_owner_of_alice(), scene.scene_id)
+        assert (stored.grid is not None) == scene_cull.available()
+        if stored.grid is not None:
+            assert stored.grid.n_points == scene.num_points
+
+
+def _owner_of_alice() -> str:
+    from rndf_server.scenes import owner_of
+
+    return owner_of([("authorization", "Bearer alice")])
+
+
 def test_scene_answers_as_the_same_points_sent_with_the_call(client):
     rng = np.random.default_rng(0)
     points = _scene_points(rng, 300)

@@ -116,3 +116,67 @@ def test_models_without_bounds_are_not_culled(tmp_path):
     checkpoint = load_checkpoint(make_checkpoint(tmp_path / "m.safetensors", model_id="m"))
     assert checkpoint.link_bounds is None
     assert culler_for(ServedModel.from_checkpoint(checkpoint, torch.device("cpu"))) is None
+
+
+def _scene_points(rng: np.random.Generator, kind: str) -> np.ndarray:
+    if kind == "near":  # around the arm, some inside its reach
+        return rng.uniform([-1.0, -1.0, -0.3], [1.0, 1.0, 1.4], (500, 3))
+    if kind == "far and near":  # a wide box: coarser cells than the base size
+        near = rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2], (300, 3))
+        angle = rng.uniform(0, 2 * np.pi, 3000)
+        far = np.stack([6 * np.cos(angle), 6 * np.sin(angle), rng.uniform(0, 3, 3000)], axis=1)
+        return np.concatenate([near, far])
+    if kind == "one point":
+        return np.array([[0.4, 0.1, 0.7]])
+    if kind == "duplicates":  # the same points twice, and a flat patch (a zero extent)
+        patch = np.stack([rng.uniform(0.2, 0.6, 200), rng.uniform(-0.3, 0.3, 200), np.full(200, 0.5)], axis=1)
+        return np.concatenate([patch, patch])
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind", ["near", "far and near", "one point", "duplicates"])
+def test_compiled_culling_equals_the_numpy_path(served, kind):
+    from scipy.spatial import cKDTree
+
+    from rndf import scene_cull
+
+    model, _ = served
+    culler = culler_for(model)
+    if culler.native is None:
+        pytest.skip("no C compiler: the compiled culling is unavailable")
+    rng = np.random.default_rng(7)
+    points = _scene_points(rng, kind).astype(np.float32)
+    grid = scene_cull.SceneGrid(points)
+    assert np.prod(grid.dims) <= scene_cull.MAX_CELLS
+    tree = cKDTree(points.astype(np.float64))
+    q = rng.uniform(model.lower, model.upper, (40, 7))
+    for threshold in (0.0, 0.05, 0.2):
+        want = culler.candidates(q, tree, len(points), threshold)
+        got = culler.grid_candidates(q, grid, threshold, 2**22)
+        np.testing.assert_array_equal(got.starts, want.starts)
+        np.testing.assert_array_equal(got.config_index, want.config_index)
+        np.testing.assert_array_equal(got.point_index, want.point_index)
+        np.testing.assert_allclose(got.bound, want.bound, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(got.bound_link, want.bound_link)
+        # the point attaining the bound: the same, or one exactly as near (duplicates)
+        same = got.bound_point == want.bound_point
+        if not same.all():
+            assert kind == "duplicates"
+            np.testing.assert_array_equal(points[got.bound_point[~same]], points[want.bound_point[~same]])
+
+
+def test_compiled_culling_refuses_more_pairs_than_allowed(served):
+    from rndf import scene_cull
+    from rndf_server.errors import ResourceExhausted
+
+    model, _ = served
+    culler = culler_for(model)
+    if culler.native is None:
+        pytest.skip("no C compiler: the compiled culling is unavailable")
+    points = np.random.default_rng(0).uniform(-0.5, 0.5, (2000, 3)).astype(np.float32) + [0.0, 0.0, 0.6]
+    grid = scene_cull.SceneGrid(points)
+    q = np.zeros((64, 7))
+    everything = culler.grid_candidates(q, grid, 1.0, 2**22)  # over the first capacity: grown
+    assert everything.point_index.size == 64 * 2000
+    with pytest.raises(ResourceExhausted, match="limit of 1000 per request"):
+        culler.grid_candidates(q, grid, 1.0, 1000)
