@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import distance_transform_edt  # imported with the module, not in a first call
 
 from rndf.native import NativeUnavailable, compile_shared, native_cache, native_enabled
 
@@ -120,8 +121,6 @@ class SceneGrid:
     """A scene's points (N >= 1, 3) in cells, for ``SphereChain.cull``. Immutable."""
 
     def __init__(self, points: np.ndarray) -> None:
-        from scipy.ndimage import distance_transform_edt
-
         xyz = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
         if xyz.shape[0] == 0:
             raise ValueError("a grid needs at least one point")
