@@ -231,9 +231,7 @@ class _World:
         self.p.disconnect()
 
 
-def squeezed(
-    q: np.ndarray, grasp_type: str, joint_names: tuple[str, ...], upper: np.ndarray, squeeze: float
-) -> np.ndarray:
+def squeezed(q: np.ndarray, grasp_type: str, upper: np.ndarray, squeeze: float) -> np.ndarray:
     """q with the contact fingers' flexion joints closed by ``squeeze`` rad (within limits)."""
     out = np.array(q, dtype=np.float64)
     fingers = ("index", "thumb") if grasp_type == "pinch" else tuple(FINGER_LINKS)
@@ -241,7 +239,6 @@ def squeezed(
         for k in (1, 2, 3):
             j = ARM_JOINTS + FINGER_FIRST_JOINT[finger] + k
             out[j] = min(out[j] + squeeze, upper[j])
-    del joint_names
     return out
 
 
@@ -263,7 +260,7 @@ def physics_check(
         p = world.p
         p.setGravity(0, 0, 0)
         world.set_q(joint_names, q)
-        target = squeezed(q, grasp_type, joint_names, upper, protocol.squeeze_for(grasp_type))
+        target = squeezed(q, grasp_type, upper, protocol.squeeze_for(grasp_type))
         world.drive(joint_names, target, protocol.grip_torque)
         for _ in range(round(HZ * protocol.settle_s)):
             p.stepSimulation()
