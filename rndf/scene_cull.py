@@ -104,11 +104,16 @@ def _load() -> ctypes.CDLL:
 
 
 def available() -> bool:
-    """Whether the compiled culling can be used here (compiled on the first call)."""
+    """Whether the compiled culling can be used here (compiled on the first call; why not
+    is logged once)."""
+    if _library is not None:
+        return True
+    first = _failure is None
     try:
         _load()
     except NativeUnavailable as exc:
-        logger.info("compiled scene culling unavailable, the numpy path serves: %s", exc)
+        if first:
+            logger.info("compiled scene culling unavailable, the numpy path serves: %s", exc)
         return False
     return True
 

@@ -66,11 +66,16 @@ def test_default_slack():
     assert default_slack({}) == 0.06
 
 
+@pytest.mark.parametrize("path", ["compiled", "numpy"])
 @pytest.mark.parametrize("n_points", [60, 400])
-def test_culled_answers_equal_the_unculled_ones(served, n_points):
+def test_culled_answers_equal_the_unculled_ones(served, n_points, path, monkeypatch):
     model, evaluator = served
     culler = culler_for(model)
     assert culler is not None and culler.slack_m >= default_slack(model.evaluation)
+    if path == "numpy":  # the fallback (no C compiler, RNDF_NATIVE_CULL=0): the KD-tree
+        monkeypatch.setattr(culler, "native", None)
+    elif culler.native is None:
+        pytest.skip("no C compiler: the compiled culling is unavailable")
     store, rng = SceneStore(), np.random.default_rng(n_points)
     collided, answers = 0, 0
     for _ in range(3):
