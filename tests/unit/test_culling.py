@@ -185,3 +185,35 @@ def test_compiled_culling_refuses_more_pairs_than_allowed(served):
     assert everything.point_index.size == 64 * 2000
     with pytest.raises(ResourceExhausted, match="limit of 1000 per request"):
         culler.grid_candidates(q, grid, 1.0, 1000)
+
+
+def test_compiled_culling_equals_the_numpy_path_on_random_scenes(served):
+    """Random scenes of every scale (a few centimetres to tens of metres: coarse cells),
+    flat ones, duplicated points, configurations a little beyond the limits, any threshold."""
+    from scipy.spatial import cKDTree
+
+    from rndf import scene_cull
+
+    model, _ = served
+    culler = culler_for(model)
+    if culler.native is None:
+        pytest.skip("no C compiler: the compiled culling is unavailable")
+    rng = np.random.default_rng(123)
+    for _ in range(12):
+        n = int(rng.integers(1, 2000))
+        points = rng.uniform(-1, 1, 3) * rng.choice([0.0, 0.5, 2.0]) + rng.normal(size=(n, 3)) * rng.choice(
+            [0.05, 0.3, 1.0, 20.0])
+        if rng.random() < 0.3:
+            points[:, rng.integers(3)] = rng.uniform(-1, 1)
+        if rng.random() < 0.3:
+            points = np.concatenate([points, points[: n // 2]])
+        points = points.astype(np.float32)
+        q = rng.uniform(model.lower * 1.1, model.upper * 1.1, (int(rng.integers(1, 100)), 7))
+        threshold = float(rng.choice([0.0, 0.01, 0.1, 0.5]))
+        want = culler.candidates(q, cKDTree(points.astype(np.float64)), len(points), threshold)
+        got = culler.grid_candidates(q, scene_cull.SceneGrid(points), threshold, 2**26)
+        np.testing.assert_array_equal(got.starts, want.starts)
+        np.testing.assert_array_equal(got.point_index, want.point_index)
+        np.testing.assert_allclose(got.bound, want.bound, rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(got.bound_link, want.bound_link)
+        np.testing.assert_array_equal(points[got.bound_point], points[want.bound_point])
