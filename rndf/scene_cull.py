@@ -256,11 +256,13 @@ class SphereChain:
                 break
             if total == -2:
                 raise MemoryError("scene culling could not allocate its scratch")
-            # at least the candidates' number, at most the spheres' count times it
+            # more than `capacity` distinct pairs; `needed` counts them up to the spheres' count
+            # times over. Beyond max_candidates the request is refused, so no buffer larger
+            # than that is ever asked for, whatever the request
             needed, spheres = int(longs[n + 1]), max(1, len(self.radii))
-            if needed > max_candidates * spheres:
-                raise TooManyCandidates(needed // spheres)
-            capacity = needed
+            if capacity >= max_candidates:
+                raise TooManyCandidates(max(capacity + 1, needed // spheres))
+            capacity = min(needed, max_candidates)
         if total > max_candidates:
             raise TooManyCandidates(int(total))
         self._capacity = max(self._capacity, min(capacity, 1 << 20))  # racing threads: either value is fine

@@ -185,6 +185,14 @@ def test_compiled_culling_refuses_more_pairs_than_allowed(served):
     assert everything.point_index.size == 64 * 2000
     with pytest.raises(ResourceExhausted, match="limit of 1000 per request"):
         culler.grid_candidates(q, grid, 1.0, 1000)
+    # a fresh chain (its first buffer 1,024 pairs): exactly the limit passes, one less does not,
+    # and no buffer beyond the limit is asked for on the way
+    chain = scene_cull.SphereChain(culler.poses.program(), culler.sphere_link, culler.centers, culler.radii)
+    assert chain.cull(grid, q[:1], 1.0, 2000).point.size == 2000
+    chain = scene_cull.SphereChain(culler.poses.program(), culler.sphere_link, culler.centers, culler.radii)
+    with pytest.raises(scene_cull.TooManyCandidates) as refused:
+        chain.cull(grid, q[:1], 1.0, 1999)
+    assert refused.value.at_least >= 2000
 
 
 def test_compiled_culling_equals_the_numpy_path_on_random_scenes(served):
