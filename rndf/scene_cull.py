@@ -45,7 +45,7 @@ logger = logging.getLogger(__name__)
 
 BASE_CELL_M = 0.1  # the grid's cell edge, m (coarser where the scene's box needs more than MAX_CELLS)
 MAX_CELLS = 1 << 17  # per scene: 131,072 cells hold about 1.5 MB of bounds and offsets
-_ABI = 1  # scene_cull.c's RNDF_CULL_ABI
+_ABI = 2  # scene_cull.c's RNDF_CULL_ABI
 _SOURCE = Path(__file__).with_name("csrc") / "scene_cull.c"
 _FLAGS = ["-O2", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared"]
 _KINDS = {"fixed": 0, "revolute": 1, "continuous": 1, "prismatic": 2}
@@ -61,7 +61,7 @@ class _Chain(ctypes.Structure):
 
 class _Grid(ctypes.Structure):
     _fields_ = [("dims", ctypes.c_int * 3), ("n_points", ctypes.c_int), ("lo", ctypes.c_double * 3),
-                ("h", ctypes.c_double), ("box_lo", ctypes.c_double * 3), ("box_hi", ctypes.c_double * 3),
+                ("h", ctypes.c_double), ("hi", ctypes.c_double * 3),
                 ("cell_start", _P), ("xyz", _P), ("index", _P), ("lower", _P), ("near", _P)]
 
 
@@ -155,15 +155,11 @@ class SceneGrid:
         s = _Grid()
         s.dims[:] = self.dims
         s.n_points = self.n_points
-        s.lo[:], s.box_lo[:], s.box_hi[:] = lo.tolist(), lo.tolist(), hi.tolist()
+        s.lo[:], s.hi[:] = lo.tolist(), hi.tolist()
         s.h = self.cell_m
         s.cell_start, s.xyz, s.index = _address(self.cell_start), _address(self.xyz), _address(self.index)
         s.lower, s.near = _address(self.lower), _address(self.near)
         self._struct = s  # points into the arrays above, which it keeps alive with self
-
-    @property
-    def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.cell_start, self.xyz, self.index, self.lower, self.near))
 
 
 @dataclass(frozen=True)

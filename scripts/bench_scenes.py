@@ -179,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
                         times.setdefault(name, []).append(time.perf_counter() - start)
             scene_1k.delete()
             scene_10k.delete()
+            if baseline_address is not None:
+                base_client.close()
     finally:
         server.send_signal(signal.SIGTERM)
         floor.terminate()

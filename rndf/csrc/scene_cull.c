@@ -19,7 +19,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-#define RNDF_CULL_ABI 1 /* scene_cull.py's _ABI: change both with the structs or the entry point */
+#define RNDF_CULL_ABI 2 /* scene_cull.py's _ABI: change both with the structs or the entry point */
 
 struct rndf_cull_chain {
     int n_steps;   /* joints of the URDF's tree, parents first; step i writes frame slot i + 1 */
@@ -40,10 +40,9 @@ struct rndf_cull_chain {
 struct rndf_cull_grid {
     int dims[3];
     int n_points;
-    double lo[3];      /* the grid's corner; cell (i, j, k) spans lo + [i, i + 1) * h, ... */
+    double lo[3];      /* the points' least corner, and the grid's: cell (i, j, k) spans lo + [i, i + 1) * h, ... */
     double h;
-    double box_lo[3];  /* the points' bounding box */
-    double box_hi[3];
+    double hi[3];      /* the points' greatest corner: [lo, hi] is their bounding box */
     const int *cell_start; /* (cells + 1,) cell c's points are [cell_start[c], cell_start[c + 1]) */
     const double *xyz;     /* (n_points, 3) the points in cell order */
     const int *index;      /* (n_points,) their indices in the scene */
@@ -117,7 +116,7 @@ static double lower_bound(const struct rndf_cull_grid *g, const double *c) {
     double box = 0, centre[3];
     int cell[3];
     for (int k = 0; k < 3; k++) {
-        double e = c[k] < g->box_lo[k] ? g->box_lo[k] - c[k] : (c[k] > g->box_hi[k] ? c[k] - g->box_hi[k] : 0);
+        double e = c[k] < g->lo[k] ? g->lo[k] - c[k] : (c[k] > g->hi[k] ? c[k] - g->hi[k] : 0);
         box += e * e;
         cell[k] = clamp_cell(c[k], g->lo[k], g->h, g->dims[k]);
         centre[k] = g->lo[k] + (cell[k] + 0.5) * g->h;
@@ -231,8 +230,7 @@ long rndf_cull(const struct rndf_cull_chain *chain, const struct rndf_cull_grid 
     double *low = centres + 3 * S;                  /* (S,) lower bound of |p - c_s| */
     double *key = low + S;                          /* (S,) low - r: the bound's order */
     int *order = (int *)(key + S);
-    long total = 0;    /* candidates written (deduplicated) */
-    long raw = 0;      /* once over capacity: an upper bound of what is needed */
+    long total = 0;    /* candidates written (deduplicated); once over capacity, an upper bound */
     int overflow = 0;
     starts[0] = 0;
     for (long b = 0; b < n_configs; b++) {
@@ -262,37 +260,33 @@ long rndf_cull(const struct rndf_cull_chain *chain, const struct rndf_cull_grid 
                     int k0, k1;
                     if (!row_range(g, c, reach * (1 + 1e-9), i, j, &k0, &k1)) continue;
                     long row = ((long)i * g->dims[1] + j) * g->dims[2];
-                    {
-                        int m_end = g->cell_start[row + k1 + 1];
-                        for (int m = g->cell_start[row + k0]; m < m_end; m++) {
-                            double d2 = dist2(c, g->xyz + 3 * (long)m);
-                            if (d2 > reach2) continue;
-                            double d = sqrt(d2);
-                            if (d > reach) continue;
-                            if (overflow) {
-                                total++; /* past the capacity: every (sphere, point) pair, an upper bound */
-                            } else if (!mark[m]) { /* each point once: its cell order index for now */
-                                if (total < capacity) {
-                                    mark[m] = 1;
-                                    point[total] = m;
-                                } else {
-                                    overflow = 1;
-                                }
-                                total++;
+                    for (int m = g->cell_start[row + k0]; m < g->cell_start[row + k1 + 1]; m++) {
+                        double d2 = dist2(c, g->xyz + 3 * (long)m);
+                        if (d2 > reach2) continue;
+                        double d = sqrt(d2);
+                        if (d > reach) continue;
+                        if (overflow) {
+                            total++; /* past the capacity: every (sphere, point) pair, an upper bound */
+                        } else if (!mark[m]) { /* each point once: its cell order index for now */
+                            if (total < capacity) {
+                                mark[m] = 1;
+                                point[total] = m;
+                            } else {
+                                overflow = 1;
                             }
-                            double value = d - r;
-                            if (value < best || (value == best && (s < best_sphere ||
-                                                 (s == best_sphere && g->index[m] < best_point)))) {
-                                best = value; best_point = g->index[m]; best_link = chain->sphere_link[s];
-                                best_sphere = s;
-                            }
+                            total++;
+                        }
+                        double value = d - r;
+                        if (value < best || (value == best && (s < best_sphere ||
+                                             (s == best_sphere && g->index[m] < best_point)))) {
+                            best = value; best_point = g->index[m]; best_link = chain->sphere_link[s];
+                            best_sphere = s;
                         }
                     }
                 }
         }
         if (overflow) { /* from here on counted, not written: clear the marks of what was written */
             for (long i = segment; i < total && i < capacity; i++) mark[point[i]] = 0;
-            raw = total;
         } else { /* clear the marks, the scene's indices in order */
             for (long i = segment; i < total; i++) {
                 mark[point[i]] = 0;
@@ -303,25 +297,27 @@ long rndf_cull(const struct rndf_cull_chain *chain, const struct rndf_cull_grid 
         starts[b + 1] = total;
         /* no candidates: the bound by the spheres in the order of their lower bound, each
          * searched exactly until the next one's lower bound cannot beat the best */
-        if (starts[b + 1] == starts[b])
+        if (starts[b + 1] == starts[b] && g->n_points > 0) {
             for (int s = 1; s < S; s++) { /* insertion sort, stable: S is a few dozen */
                 int t = order[s], i = s - 1;
                 while (i >= 0 && key[order[i]] > key[t]) { order[i + 1] = order[i]; i--; }
                 order[i + 1] = t;
             }
-        for (int i = 0; i < S && g->n_points > 0 && starts[b + 1] == starts[b]; i++) {
-            int s = order[i];
-            double r = chain->radius[s];
-            if (key[s] > best) break;
-            const double *c = centres + 3 * s;
-            double limit = isfinite(best) ? best + r : upper_bound(g, c);
-            double d;
-            int arg = nearest(g, c, limit, &d);
-            if (arg < 0) continue; /* none nearer than the best: it cannot win */
-            double value = d - r;
-            /* ties: the lower sphere index wins (the numpy path's argmin over spheres) */
-            if (value < best || (value == best && s < best_sphere)) {
-                best = value; best_point = g->index[arg]; best_link = chain->sphere_link[s]; best_sphere = s;
+            for (int i = 0; i < S; i++) {
+                int s = order[i];
+                double r = chain->radius[s];
+                if (key[s] > best) break;
+                const double *c = centres + 3 * s;
+                double limit = isfinite(best) ? best + r : upper_bound(g, c);
+                double d;
+                int arg = nearest(g, c, limit, &d);
+                if (arg < 0) continue; /* none nearer than the best: it cannot win */
+                double value = d - r;
+                /* ties: the lower sphere index wins (the numpy path's argmin over spheres) */
+                if (value < best || (value == best && s < best_sphere)) {
+                    best = value; best_point = g->index[arg]; best_link = chain->sphere_link[s];
+                    best_sphere = s;
+                }
             }
         }
         bound[b] = best;
@@ -331,7 +327,7 @@ long rndf_cull(const struct rndf_cull_chain *chain, const struct rndf_cull_grid 
     free(frames);
     free(mark);
     if (overflow) {
-        *needed = raw;
+        *needed = total;
         return -1;
     }
     return total;
