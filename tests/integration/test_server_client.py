@@ -163,7 +163,9 @@ def test_streams_outlive_the_servers_connection_age(tmp_path):
             while time.monotonic() < end:
                 futures.append(stream.distance(q, points))
                 await asyncio.sleep(0.02)
-            return await asyncio.gather(*futures)
+            # bounded: a query lost across a reconnect fails the test instead of hanging it
+            # (once in a CI run this waited for good; not reproduced in isolation)
+            return await asyncio.wait_for(asyncio.gather(*futures), timeout=60)
 
     with run_server(config) as server:
         with DistanceClient(server.address) as client, client.stream() as stream:
