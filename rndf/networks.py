@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+import rndf.layout as _layout
 from rndf.layout import (
     MULTIHEAD_WIDTH,
     NJSDF_WIDTH,
@@ -123,8 +124,20 @@ class NetworkConfig:
     #              3 * (m + 3). Ignored by the baselines, whose widths are fixed.
     dropout: float = 0.0  # RNDF backbone dropout, active in train() mode only (the reference
     #                       release trains with 0.2); ignored by the baselines.
+    # RNDF heads: fc_in's output (the feature passed from head to head), then the tail's hidden
+    # widths (rndf.layout.RNDF_HEAD_WIDTHS, the paper's 64, 32, 16, 8, unless given; checkpoints
+    # from before this field have those). Ignored by the baselines.
+    head_widths: tuple[int, ...] = dataclasses.field(default_factory=lambda: _layout.RNDF_HEAD_WIDTHS)
 
     def __post_init__(self) -> None:
+        widths = self.head_widths
+        if isinstance(widths, (str, bytes)) or not isinstance(widths, Sequence) or not all(
+                isinstance(w, int) and not isinstance(w, bool) for w in widths):
+            raise ValueError(f"head_widths must be a sequence of ints, got {widths!r}")
+        object.__setattr__(self, "head_widths", tuple(widths))  # a JSON list -> a tuple, comparable
+        if len(self.head_widths) < 2 or min(self.head_widths) < 1:
+            raise ValueError(f"head_widths must hold the passed feature's width and at least one hidden "
+                             f"width of the tail, every one >= 1, got {list(self.head_widths)}")
         if self.arch not in ARCHS:
             raise ValueError(f"arch must be one of {ARCHS}, got {self.arch!r}")
         # n_joints may be 0: a chain with no joints (the Allegro palm) is a field of p alone
@@ -148,7 +161,16 @@ class NetworkConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-safe dict of every field."""
-        return dataclasses.asdict(self)
+        return {**dataclasses.asdict(self), "head_widths": list(self.head_widths)}
+
+    def describe(self) -> str:
+        """E.g. "rndf K=64", "rndf K=24 (heads 24-16-8)" (head widths named where they are not
+        the paper's), "njsdf"."""
+        if self.arch != "rndf":
+            return self.arch
+        heads = "" if self.head_widths == _layout.RNDF_HEAD_WIDTHS else \
+            f" (heads {'-'.join(map(str, self.head_widths))})"
+        return f"rndf K={self.k}{heads}"
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> NetworkConfig:
@@ -326,19 +348,24 @@ class RNDF(DistanceNetwork):
 
     layout: RNDFLayout
 
-    def __init__(self, n_joints: int = 7, n_links: int = 8, k: int = 64, dropout: float = 0.0):
-        NetworkConfig("rndf", n_joints, n_links, k, dropout)  # validates the sizes
+    def __init__(self, n_joints: int = 7, n_links: int = 8, k: int = 64, dropout: float = 0.0,
+                 head_widths: Sequence[int] | None = None):
+        """``head_widths``: fc_in's output, then the tail's hidden widths; None: the layout's
+        (``rndf.layout.RNDF_HEAD_WIDTHS``)."""
+        widths = tuple(_layout.RNDF_HEAD_WIDTHS if head_widths is None else head_widths)
+        NetworkConfig("rndf", n_joints, n_links, k, dropout, widths)  # validates the sizes
         super().__init__(n_joints, n_links)
         self.k = k
         self.dropout = dropout
-        self.layout = RNDFLayout(n_joints, n_links, k)
+        self.layout = RNDFLayout(n_joints, n_links, k, widths)
         self.backbone = HourglassBackbone(self.layout.backbone, dropout)
         self.heads = nn.ModuleList(LinkHead(self.layout) for _ in range(n_links))
         self._check_layout()
 
     @property
     def config(self) -> NetworkConfig:
-        return NetworkConfig("rndf", self.n_joints, self.n_links, self.k, self.dropout)
+        return NetworkConfig("rndf", self.n_joints, self.n_links, self.k, self.dropout,
+                             self.layout.head_widths)
 
     @property
     def first_layer(self) -> nn.Linear:
@@ -429,7 +456,8 @@ def build_network(config: NetworkConfig) -> DistanceNetwork:
     if not isinstance(config, NetworkConfig):
         raise TypeError(f"config must be a NetworkConfig, got {type(config).__name__}")
     if config.arch == "rndf":
-        net: DistanceNetwork = RNDF(config.n_joints, config.n_links, config.k, config.dropout)
+        net: DistanceNetwork = RNDF(config.n_joints, config.n_links, config.k, config.dropout,
+                                    config.head_widths)
     elif config.arch == "multihead":
         net = MultiHeadMLP(config.n_joints, config.n_links)
     else:

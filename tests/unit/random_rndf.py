@@ -17,11 +17,12 @@ def rndf(
     n_links: int = L,
     seed: int = 0,
     dtype: torch.dtype = torch.float32,
+    head_widths: tuple[int, ...] | None = None,
 ) -> RNDF:
     """A random RNDF; gain > 1 scales every weight, so that distances vary with q and p as a
-    trained network's do (a fresh one is nearly constant)."""
+    trained network's do (a fresh one is nearly constant). ``head_widths``: None, the paper's."""
     torch.manual_seed(seed)
-    net = RNDF(n_joints, n_links, k).eval()
+    net = RNDF(n_joints, n_links, k, head_widths=head_widths).eval()
     with torch.no_grad():
         for name, parameter in net.named_parameters():
             if name.endswith("weight"):

@@ -242,16 +242,18 @@ def test_empty_batch():
 
 
 @needs_native
-@pytest.mark.parametrize("k, gain, n_joints, n_links", [(64, 2.0, M, L), (128, 1.5, M, L), (96, 2.0, M, L),
-                                                       (64, 2.0, 16, 21), (24, 2.0, 4, 3),
-                                                       # a finger, the palm
-                                                       (64, 2.0, 4, 5), (64, 2.0, 0, 1)])
+@pytest.mark.parametrize("k, gain, n_joints, n_links, heads", [
+    (64, 2.0, M, L, None), (128, 1.5, M, L, None), (96, 2.0, M, L, None), (64, 2.0, 16, 21, None),
+    (24, 2.0, 4, 3, None),
+    # a finger, the palm: with the paper's heads, and with the shipped chains' narrow ones
+    (64, 2.0, 4, 5, None), (64, 2.0, 0, 1, None), (24, 2.0, 4, 5, (24, 16, 8)), (24, 2.0, 0, 1, (24, 16, 8)),
+    (24, 2.0, 4, 5, (16, 16))])
 @pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
 @pytest.mark.parametrize("amx", [False, pytest.param(True, marks=needs_amx)])  # float32 FMAs, bf16 x 6 tiles
-def test_jacobians_match_autograd(k, gain, n_joints, n_links, n, amx):
+def test_jacobians_match_autograd(k, gain, n_joints, n_links, heads, n, amx):
     from rndf.networks import distance_and_jacobian
 
-    net = rndf(k, gain, n_joints=n_joints, n_links=n_links)
+    net = rndf(k, gain, n_joints=n_joints, n_links=n_links, head_widths=heads)
     q, p = inputs(n, n_joints)
     with torch.no_grad():
         want = distance_and_jacobian(net, q, p, wrt_q=True, wrt_p=True)

@@ -53,12 +53,14 @@ def check_gradients(net, want: dict) -> None:
         assert ((got[n] - want[n]).norm() / want[n].norm().clamp_min(1e-30)).item() <= 1e-3, n
 
 
-@pytest.mark.parametrize("k, n_joints, n_links", [(64, M, L), (32, M, L), (128, M, L), (64, 16, 21)])
+@pytest.mark.parametrize("k, n_joints, n_links, heads", [(64, M, L, None), (32, M, L, None), (128, M, L, None),
+                                                        (64, 16, 21, None), (24, 4, 5, (24, 16, 8)),
+                                                        (24, 0, 1, (24, 16, 8))])
 @pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
-def test_gradients_match_autograd(k, n_joints, n_links, n):
+def test_gradients_match_autograd(k, n_joints, n_links, heads, n):
     from rndf_training.native_step import NativeLoss
 
-    net = rndf(k, 2.0, n_joints=n_joints, n_links=n_links).train()
+    net = rndf(k, 2.0, n_joints=n_joints, n_links=n_links, head_widths=heads).train()
     q, p = inputs(n, n_joints)
     y = targets(n, n_links)
     want_loss, want = autograd_loss(net, q, p, y)

@@ -326,6 +326,7 @@ def test_multihead_has_no_feature_passing():
     [
         NetworkConfig(),
         NetworkConfig("rndf", 4, 5, 32, 0.2),
+        NetworkConfig("rndf", 4, 5, 24, 0.0, (24, 16, 8)),
         NetworkConfig("multihead"),
         NetworkConfig("njsdf", 16, 17),
     ],
@@ -346,6 +347,22 @@ def test_config_defaults_and_classes():
         build_network({"arch": "rndf"})
     with pytest.raises(dataclasses.FrozenInstanceError):
         NetworkConfig().k = 128
+
+
+def test_head_widths_are_recorded_and_checked():
+    narrow = NetworkConfig("rndf", 4, 5, 24, head_widths=[24, 16, 8])  # a JSON list
+    assert narrow.head_widths == (24, 16, 8) and narrow.to_dict()["head_widths"] == [24, 16, 8]
+    assert narrow.describe() == "rndf K=24 (heads 24-16-8)" and NetworkConfig().describe() == "rndf K=64"
+    network = build_network(narrow)
+    assert network.layout.passed_width == 24 and [d.n_out for d in network.layout.tail] == [16, 8, 1]
+    assert count_parameters(network) == network.layout.parameter_count() < count_parameters(
+        build_network(NetworkConfig("rndf", 4, 5, 24)))
+    # a checkpoint's config from before the field: the paper's heads
+    old = {"arch": "rndf", "n_joints": 7, "n_links": 8, "k": 64, "dropout": 0.0}
+    assert NetworkConfig.from_dict(old).head_widths == (64, 32, 16, 8)
+    for bad in ([64], [64, 0], "64,32", [64, 32.0]):
+        with pytest.raises(ValueError, match="head_widths"):
+            NetworkConfig(head_widths=bad)
 
 
 @pytest.mark.parametrize(

@@ -85,6 +85,13 @@ def _cmd_data(args: argparse.Namespace) -> int:
     from rndf_training.sampler import SamplerConfig
 
     workspace = tuple(args.workspace) if args.workspace else ()
+    if args.workspace_of:
+        if workspace:
+            raise SystemExit("rndf-train data: give --workspace or --workspace-of, not both")
+        from rndf_training.sampler import default_workspace
+
+        other = RobotSpec(args.workspace_of, _package_map(args.package_map)).load()
+        workspace = tuple(float(x) for x in default_workspace(other, args.near_margin).reshape(-1))
     config = SamplerConfig(
         points_per_link=args.points_per_link,
         limit_expansion=args.limit_expansion,
@@ -164,8 +171,9 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from rndf_training.train.distributed import is_main_process
 
     config = TrainConfig(
-        arch=args.arch, k=args.k, epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
-        final_lr_ratio=args.final_lr_ratio, warmup_steps=args.warmup_steps,
+        arch=args.arch, k=args.k, head_widths=args.head_widths, epochs=args.epochs,
+        batch_size=args.batch_size, lr=args.lr, final_lr_ratio=args.final_lr_ratio,
+        warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay, clip_grad_norm=args.clip_grad_norm, close_weight=args.close_weight,
         link_weights=args.link_weights, oversample_links=args.oversample_links,
         oversample_factor=args.oversample_factor, epoch_samples=args.epoch_samples,
@@ -270,6 +278,10 @@ def build_parser() -> argparse.ArgumentParser:
     data.add_argument("--workspace", type=float, nargs=6, default=None,
                       metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                       help="box for far points (m; default: the robot's reach + near margin)")
+    data.add_argument("--workspace-of", default=None, metavar="ROBOT",
+                      help="box for far points: another robot's reach + near margin, in its base frame "
+                           "(a preset or URDF sharing this robot's base frame: the Allegro palm over the "
+                           "whole hand's reach, so that its model answers wherever a finger's does)")
     data.add_argument("--shard-size", type=int, default=500, help="configurations per shard")
     data.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     data.add_argument("--shards", type=_shard_range, default=None, metavar="START:STOP",
@@ -295,6 +307,9 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--arch", choices=["rndf", "multihead", "njsdf"], default="rndf",
                      help="RNDF, or one of the paper's baselines")
     fit.add_argument("--k", type=int, default=64, help="RNDF feature size K (64 or 128)")
+    fit.add_argument("--head-widths", type=_number_list(int, "whole numbers"), default=(64, 32, 16, 8),
+                     metavar="W,W,...", help="RNDF heads: the passed feature's width, then the tail's "
+                                             "hidden widths (default: the paper's 64,32,16,8)")
     fit.add_argument("--epochs", type=int, default=100,
                      help="at most this many (early stopping may end sooner)")
     # batch, lr and clipping defaults: TrainConfig's (why these, there; a test holds them equal)

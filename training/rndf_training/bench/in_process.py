@@ -29,11 +29,7 @@ def bench_models(settings: Settings, samples: dict[str, Any], record: Callable[[
             device = torch.device(device_name)
             checkpoint = load_checkpoint(path, device=device)
             config = checkpoint.config
-            name = (
-                f"{checkpoint.model_id} ({config.arch}, K={config.k})"
-                if config.arch == "rndf"
-                else f"{checkpoint.model_id} ({config.arch})"
-            )
+            name = f"{checkpoint.model_id} ({config.describe()})"
             if device_name == settings.devices[0]:
                 models.append(
                     {

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from rndf.networks import NetworkConfig
 from rndf_training.evaluate.evaluation import Evaluation
 from rndf_training.evaluate.stats import json_float
 
@@ -44,7 +45,7 @@ def _header_lines(results: dict[str, Any]) -> list[str]:
     """The title and what was evaluated on what, where, and how fast."""
     m, ds, dist, t = results["model"], results["dataset"], results["distance"], results["timing"]
     net = m["network"]
-    arch = net["arch"] + (f" K={net['k']}" if net["arch"] == "rndf" else "")
+    arch = NetworkConfig.from_dict(net).describe()
     held = {True: "held out (not the training set)", False: "THE TRAINING SET (not held out)",
             None: "training set unknown"}[ds["held_out"]]
     if ds.get("same_seed_as_training"):

@@ -8,6 +8,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from rndf.layout import RNDF_HEAD_WIDTHS
 from rndf.networks import NetworkConfig
 
 __all__ = ["TrainConfig", "default_model_id"]
@@ -19,6 +20,9 @@ class TrainConfig:
 
     arch: str = "rndf"  # rndf | multihead | njsdf
     k: int = 64  # RNDF feature size
+    # RNDF heads: the passed feature's width, then the tail's hidden widths (the paper's 64, 32,
+    # 16, 8; narrower heads for small chains such as the Allegro's fingers)
+    head_widths: tuple[int, ...] = RNDF_HEAD_WIDTHS
     epochs: int = 100  # upper bound; early stopping may end sooner
     # batch, peak rate and clipping: both 2.0.0 bundled models' recipe (K=64 1.30 mm close in 150
     # epochs, K=128 1.10). The 1.x stages' 4,096 at 2e-3 unclipped was stable but far too slow;
@@ -56,9 +60,11 @@ class TrainConfig:
     def __post_init__(self) -> None:  # any sequence of numbers -> a tuple of floats, comparable on resume
         object.__setattr__(self, "link_weights", tuple(float(w) for w in self.link_weights))
         object.__setattr__(self, "oversample_links", tuple(int(i) for i in self.oversample_links))
+        object.__setattr__(self, "head_widths", tuple(int(w) for w in self.head_widths))
 
     def network_config(self, n_joints: int, n_links: int) -> NetworkConfig:
-        return NetworkConfig(arch=self.arch, n_joints=n_joints, n_links=n_links, k=self.k)
+        return NetworkConfig(arch=self.arch, n_joints=n_joints, n_links=n_links, k=self.k,
+                             head_widths=self.head_widths)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
