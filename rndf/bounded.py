@@ -132,7 +132,8 @@ class BoundedNetwork:
         c, outside, a, network = regions
         assert self.domain is not None
         if self.far_field is None:
-            return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p)))
+            return DistanceJacobian(*self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p),
+                                                        in_place=True))
         assert a is not None and network is not None
         near = network.nonzero().squeeze(1)
         if 2 * near.numel() <= p.shape[0]:  # mostly beyond the band: the spheres on every row, then the rest
@@ -143,9 +144,12 @@ class BoundedNetwork:
             in_band = _Spheres(d, dd_dq, dd_dp).rows(band)
             # inside the box, or in the band: the network at c, the box bound beyond the box
             at_c = self._network(q[near], c[near], wrt_q, wrt_p)
-            _put((d, dd_dq, dd_dp), near, self.domain.extend(p[near], c[near], outside[near], *at_c))
+            _put((d, dd_dq, dd_dp), near,
+                 self.domain.extend(p[near], c[near], outside[near], *at_c, in_place=True))
         else:  # mostly near: the network on every row at c (no gathers), one sphere pass beyond the box
-            d, dd_dq, dd_dp = self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p))
+            # the network's outputs are this call's own: the bound goes into them
+            d, dd_dq, dd_dp = self.domain.extend(p, c, outside, *self._network(q, c, wrt_q, wrt_p),
+                                                 in_place=True)
             rows = outside.nonzero().squeeze(1)  # beyond the box: in the band and beyond it
             spheres = self._spheres(q[rows], p[rows], wrt_q, wrt_p)
             beyond = ~network[rows]  # (R,): beyond the band, the spheres' bound alone

@@ -69,6 +69,7 @@ from torch import Tensor
 
 from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
+from rndf.composite_glue import CompositeGlue, composite_glue
 from rndf.domain import Domain
 from rndf.far_field import SphereFarField
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
@@ -339,6 +340,7 @@ class CompositeModel:
         self.values_kernel = getattr(arm.impl, "values_kernel", "torch")
         self.evaluation = description.evaluation
         self.domain = _system_box(arm, chains, description.hand_mount)
+        self.glue = True  # assemble float32 CPU outputs by the compiled pass (rndf.composite_glue)
         # the narrowest joint-limit widening of the parts' training samplers: the composite's
         # trained joint range (the server refuses q beyond it)
         expansions = [float(part.checkpoint.dataset.get("sampler", {}).get("limit_expansion", 0.0))
@@ -348,8 +350,7 @@ class CompositeModel:
     @property
     def architecture(self) -> str:
         """E.g. "composite: arm rndf K=64, palm rndf K=64, ..." (what GetModel reports)."""
-        parts = ", ".join(f"{part.name} {part.checkpoint.config.arch} K={part.checkpoint.config.k}"
-                          for part in self.parts)
+        parts = ", ".join(f"{part.name} {part.checkpoint.config.describe()}" for part in self.parts)
         return f"composite: {parts}"
 
     # ---------------------------------------------------------------- kinematics
@@ -411,31 +412,70 @@ class CompositeModel:
         self._check(q, p)
         if not (wrt_q or wrt_p):
             return DistanceJacobian(self.distance(q, p), None, None)
-        n, m = q.shape[0], self.n_joints
-        d = q.new_empty((n, self.n_links))
-        dd_dq = q.new_zeros((n, self.n_links, m)) if wrt_q else None
-        dd_dp = q.new_empty((n, self.n_links, 3)) if wrt_p else None
+        n = q.shape[0]
         if n == 0:
-            return DistanceJacobian(d, dd_dq, dd_dp)
+            return DistanceJacobian(q.new_empty((0, self.n_links)),
+                                    q.new_zeros((0, self.n_links, self.n_joints)) if wrt_q else None,
+                                    q.new_empty((0, self.n_links, 3)) if wrt_p else None)
         arm = self.arm.outputs(q[:, self.arm.joint_index], p, wrt_q=wrt_q, wrt_p=wrt_p)
+        hand, frames, jacobian = self._chain_frames(q, wrt_q)
+        chains = [chain.outputs(q[:, chain.joint_index], self._into(frame, p), wrt_q=wrt_q, wrt_p=True)
+                  for chain, frame in zip(self.chains, frames, strict=True)]
+        moving = None if jacobian is None else _hand_velocity(p, hand[:, :3, 3], jacobian)
+        glue = composite_glue() if self.glue and CompositeGlue.takes(q, p) else None
+        if glue is not None:
+            return self._assemble_compiled(glue, arm, chains, frames, moving, wrt_q, wrt_p)
+        return self._assemble(arm, chains, frames, moving, wrt_q, wrt_p)
+
+    def _assemble(self, arm: DistanceJacobian, chains: list[DistanceJacobian], frames: list[Tensor],
+                  moving: tuple[Tensor, Tensor, Tensor] | None, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
+        """The composite's outputs from its parts' (torch): the arm's as they are; a chain's
+        gradients turned into the base frame, g = R_c dd/dp_c, and its arm-joint columns through
+        the mount (``_against``); zeros elsewhere."""
+        n, m = arm.d.shape[0], self.n_joints
+        d = arm.d.new_empty((n, self.n_links))
+        dd_dq = arm.d.new_zeros((n, self.n_links, m)) if wrt_q else None
+        dd_dp = arm.d.new_empty((n, self.n_links, 3)) if wrt_p else None
         d[:, self.arm.link_slice] = arm.d
         if dd_dq is not None and arm.dd_dq is not None:
             dd_dq[:, self.arm.link_slice, : self.n_arm_joints] = arm.dd_dq
         if dd_dp is not None and arm.dd_dp is not None:
             dd_dp[:, self.arm.link_slice] = arm.dd_dp
-        hand, frames, jacobian = self._chain_frames(q, wrt_q)
-        moving = None if jacobian is None else _hand_velocity(p, hand[:, :3, 3], jacobian)
-        for chain, frame in zip(self.chains, frames, strict=True):
-            out = chain.outputs(q[:, chain.joint_index], self._into(frame, p), wrt_q=wrt_q, wrt_p=True)
+        # every hand link's gradient in the base frame: (K, L_hand, 3), the hand's links in the
+        # composite's order (written in place, chain by chain)
+        hand_links = slice(self.arm.n_links, self.n_links)
+        g = (dd_dp[:, hand_links] if dd_dp is not None
+             else arm.d.new_empty((n, self.n_links - self.arm.n_links, 3)))
+        for chain, out, frame in zip(self.chains, chains, frames, strict=True):
             assert out.dd_dp is not None
-            g = _rotate(out.dd_dp, frame[:, :3, :3])  # (K, L_c, 3): R dd/dp_c, base frame
             d[:, chain.link_slice] = out.d
-            if dd_dp is not None:
-                dd_dp[:, chain.link_slice] = g
+            local = slice(chain.link_slice.start - self.arm.n_links, chain.link_slice.stop - self.arm.n_links)
+            _rotate_into(out.dd_dp, frame[:, :3, :3], g[:, local])
             if dd_dq is not None:
-                assert out.dd_dq is not None and moving is not None
+                assert out.dd_dq is not None
                 dd_dq[:, chain.link_slice, chain.joint_index] = out.dd_dq
-                dd_dq[:, chain.link_slice, : self.n_arm_joints] = _against(g, moving)
+        if dd_dq is not None:  # the arm's joints' columns of every hand link, through the mount
+            assert moving is not None
+            _against_into(g, moving, dd_dq[:, hand_links, : self.n_arm_joints])
+        return DistanceJacobian(d, dd_dq, dd_dp)
+
+    def _assemble_compiled(self, glue: CompositeGlue, arm: DistanceJacobian, chains: list[DistanceJacobian],
+                           frames: list[Tensor], moving: tuple[Tensor, Tensor, Tensor] | None, wrt_q: bool,
+                           wrt_p: bool) -> DistanceJacobian:
+        """``_assemble`` in one compiled pass per part (``rndf.composite_glue``): each element of
+        the outputs written once, no zeroed array and no temporaries."""
+        n, m = arm.d.shape[0], self.n_joints
+        d = arm.d.new_empty((n, self.n_links))
+        dd_dq = arm.d.new_empty((n, self.n_links, m)) if wrt_q else None
+        dd_dp = arm.d.new_empty((n, self.n_links, 3)) if wrt_p else None
+        glue.part(arm.d.contiguous(), _contiguous(arm.dd_dq), _contiguous(arm.dd_dp), link0=0, joint0=0,
+                  d=d, dd_dq=dd_dq, dd_dp=dd_dp)
+        velocity = None if moving is None else torch.stack(moving, dim=1)  # (K, 3, m_a)
+        for chain, out, frame in zip(self.chains, chains, frames, strict=True):
+            pose = frame if frame.stride(0) == 0 else frame.contiguous()
+            glue.part(out.d.contiguous(), _contiguous(out.dd_dq), _contiguous(out.dd_dp),
+                      link0=int(chain.link_slice.start), joint0=int(chain.joint_index.start), d=d,
+                      dd_dq=dd_dq, dd_dp=dd_dp, pose=pose, moving=velocity)
         return DistanceJacobian(d, dd_dq, dd_dp)
 
     def min_distance_and_gradient(self, q: Tensor, p: Tensor, *, wrt_q: bool = True, wrt_p: bool = False,
@@ -482,6 +522,10 @@ class CompositeModel:
         return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
 
 
+def _contiguous(t: Tensor | None) -> Tensor | None:
+    return None if t is None else t.contiguous()
+
+
 def _through_mount(g: Tensor, p: Tensor, t_hand: Tensor, jacobian: Tensor) -> Tensor:
     """dd/dq over the arm's joints of a chain's links: g (K, L_c, 3) the links' gradients in the
     base frame, p (K, 3), t_hand (K, 3) the hand frame's origin, jacobian (K, 6, m_a) its
@@ -505,6 +549,26 @@ def _against(g: Tensor, moving: tuple[Tensor, Tensor, Tensor]) -> Tensor:
     """-g . moving: g (K, L_c, 3), moving by axis (K, m_a) each -> (K, L_c, m_a)."""
     return -(g[:, :, 0, None] * moving[0][:, None] + g[:, :, 1, None] * moving[1][:, None]
              + g[:, :, 2, None] * moving[2][:, None])
+
+
+def _against_into(g: Tensor, moving: tuple[Tensor, Tensor, Tensor], out: Tensor) -> None:
+    """``out`` (K, L_c, m_a), a view into the caller's Jacobian, set to ``_against(g, moving)``:
+    accumulated in one contiguous buffer, then copied (in-place products on the strided view
+    run at half the speed)."""
+    acc = torch.mul(g[:, :, 0, None], moving[0][:, None])
+    acc.addcmul_(g[:, :, 1, None], moving[1][:, None])
+    acc.addcmul_(g[:, :, 2, None], moving[2][:, None])
+    out.copy_(acc.neg_())
+
+
+def _rotate_into(vectors: Tensor, rotation: Tensor, out: Tensor) -> None:
+    """``out`` (K, L, 3), a view into the caller's buffer, set to ``_rotate(vectors, rotation)``
+    in place."""
+    for i in range(3):
+        axis = out[:, :, i]
+        torch.mul(rotation[:, i, 0, None], vectors[:, :, 0], out=axis)
+        axis.addcmul_(rotation[:, i, 1, None], vectors[:, :, 1])
+        axis.addcmul_(rotation[:, i, 2, None], vectors[:, :, 2])
 
 
 def _rotate(vectors: Tensor, rotation: Tensor) -> Tensor:

@@ -96,19 +96,22 @@ class Domain:
         d: Tensor,
         dd_dq: Tensor | None = None,
         dd_dp: Tensor | None = None,
+        *,
+        in_place: bool = False,
     ) -> tuple[Tensor, Tensor | None, Tensor | None]:
         """The answer at p from the network's at c = project(p): d (K, L), dd_dq (K, L, m)
         and dd_dp (K, L, 3) at c (either derivative may be None) -> the same at p; rows
         not ``outside`` are as given (the inputs themselves where no row is outside, else
-        copies)."""
+        copies; ``in_place``: the inputs, changed, whose caller owns them)."""
         if _numpy_ok(p, c, outside, d, *(t for t in (dd_dq, dd_dp) if t is not None)):
-            return _extend_numpy(p, c, outside, d, dd_dq, dd_dp)
+            return _extend_numpy(p, c, outside, d, dd_dq, dd_dp, in_place)
         rows = outside.nonzero().squeeze(1)
         if rows.numel() == 0:
             return d, dd_dq, dd_dp
-        d = d.clone()
-        dd_dq = None if dd_dq is None else dd_dq.clone()
-        dd_dp = None if dd_dp is None else dd_dp.clone()
+        if not in_place:
+            d = d.clone()
+            dd_dq = None if dd_dq is None else dd_dq.clone()
+            dd_dp = None if dd_dp is None else dd_dp.clone()
         delta = (p[rows] - c[rows])[:, None, :]             # (R, 1, 3), zero on the unclamped axes
         a = delta.norm(dim=2)                              # (R, 1)
         b = d[rows]                                        # (R, L)
@@ -135,14 +138,17 @@ def _numpy_ok(*tensors: Tensor) -> bool:
 
 
 def _extend_numpy(p: Tensor, c: Tensor, outside: Tensor, d: Tensor, dd_dq: Tensor | None,
-                  dd_dp: Tensor | None) -> tuple[Tensor, Tensor | None, Tensor | None]:
+                  dd_dp: Tensor | None, in_place: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """``extend`` by numpy on the CPU (see ``project``): the same arithmetic. Every CPU pass
     takes this path, values alone or with derivatives, so that they round alike (a closest
     link's pass and the full per-link path must pick the same link among far ties)."""
     rows = np.flatnonzero(outside.numpy())
     if rows.size == 0:
         return d, dd_dq, dd_dp
-    d_np = d.numpy().copy()
+    def own(t: Tensor) -> np.ndarray:
+        return t.numpy() if in_place else t.numpy().copy()
+
+    d_np = own(d)
     delta = (p.numpy()[rows] - c.numpy()[rows])[:, None, :]  # (R, 1, 3)
     a = np.sqrt((delta * delta).sum(axis=2))  # (R, 1)
     b = d_np[rows]  # (R, L)
@@ -154,11 +160,11 @@ def _extend_numpy(p: Tensor, c: Tensor, outside: Tensor, d: Tensor, dd_dq: Tenso
     d_np[rows] = np.where(sure, hypot, a + b)
     dq_out = dp_out = None
     if dd_dq is not None:
-        dq_np = dd_dq.numpy().copy()
+        dq_np = own(dd_dq)
         dq_np[rows] = dq_np[rows] * by_b[:, :, None]
         dq_out = torch.from_numpy(dq_np)
     if dd_dp is not None:
-        dp_np = dd_dp.numpy().copy()
+        dp_np = own(dd_dp)
         free = (delta == 0).astype(b.dtype)  # (R, 1, 3): c moves with p on these axes
         dp_np[rows] = by_b[:, :, None] * dp_np[rows] * free + by_a[:, :, None] * delta / a[:, :, None]
         dp_out = torch.from_numpy(dp_np)

@@ -15,6 +15,7 @@ from composite_fixtures import HAND_BOX, finite_differences, robot_info, write_c
 
 from rndf.checkpoint import CheckpointError
 from rndf.composite import CompositeDescription, load_composite
+from rndf.composite_glue import composite_glue
 from rndf.robot import RobotDescription
 
 
@@ -91,6 +92,32 @@ def test_a_configuration_shared_by_every_point_is_computed_once_with_the_same_an
     b = composite64.distance_and_jacobian(shared.contiguous(), p, wrt_q=True, wrt_p=True)
     for x, y in zip(a, b, strict=True):
         assert torch.allclose(x, y, rtol=0, atol=1e-12)
+
+
+@pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled composite glue")
+@pytest.mark.parametrize(("wrt_q", "wrt_p"), [(True, True), (True, False), (False, True)])
+@pytest.mark.parametrize("shared", [False, True])
+def test_the_compiled_glue_gives_the_torch_assembly(composite_path, wrt_q, wrt_p, shared):
+    """float32 on the CPU: the compiled pass (rndf.composite_glue) and the torch assembly give one
+    answer, every element of it (zeros where a link does not move with a joint included)."""
+    composite = load_composite(composite_path)  # float32
+    q = configurations(composite, 1 if shared else 64, seed=7).float()
+    q = q.expand(64, -1) if shared else q
+    p = points_near_links(composite, q.contiguous(), seed=8).float()
+    p[:8] += 0.4  # some beyond the hand's boxes: the far field and the band
+    compiled = composite.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+    composite.glue = False
+    plain = composite.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+    for a, b in zip(compiled, plain, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            assert a.shape == b.shape
+            # float32 rounding of three-term sums in another order (torch may fuse them)
+            assert float((a - b).abs().max()) <= 1e-6 * float(b.abs().max())
+    if wrt_q:
+        assert float(compiled.dd_dq[:, 9:14, 19:23].abs().max()) == 0.0  # index links, thumb joints
+        assert float(compiled.dd_dq[:, :8, 7:].abs().max()) == 0.0  # arm links, hand joints
+        assert float(compiled.dd_dq[:, 8:, :7].abs().max()) > 0  # hand links move with the arm
 
 
 def _spheres_distance(composite, q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:

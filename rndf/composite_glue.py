@@ -1,0 +1,118 @@
+"""The composite's outputs assembled from its parts' in one compiled pass
+(``rndf/csrc/composite_glue.c``), for ``rndf.composite.CompositeModel.distance_and_jacobian``.
+
+    glue = composite_glue()                      # None where it cannot be built (or RNDF_NATIVE=0)
+    glue.part(part_outputs, link0, joint0, d, dd_dq, dd_dp, pose=frame, moving=moving)
+
+A part's rows of the composite's d (n, L), dd_dq (n, L, m) and dd_dp (n, L, 3): its values, its
+gradients turned into the base frame, its own joints' columns, the arm joints' columns through the
+hand's motion, and zeros elsewhere, every element once. The torch path it replaces wrote a zeroed
+(n, L, m) array, then each part's blocks, each through temporaries: at B = 4,096 near the hand
+that glue cost about as much as the arm's values (docs/bench/composite). Float32 CPU tensors
+only; ``CompositeModel`` keeps the torch path for the others (float64, CUDA) and where no C
+compiler is found. Built on first use like the native kernel (``rndf.native.compile_shared``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import threading
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from rndf.native import NativeUnavailable, compile_shared, native_cache, native_enabled
+
+__all__ = ["CompositeGlue", "composite_glue"]
+
+logger = logging.getLogger(__name__)
+
+_ABI = 1  # composite_glue.c's RNDF_GLUE_ABI
+_SOURCE = Path(__file__).with_name("csrc") / "composite_glue.c"
+_FLAGS = ["-O2", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared"]
+_P = ctypes.c_void_p
+
+_lock = threading.Lock()
+_glue: CompositeGlue | None = None
+_failure: str | None = None
+
+
+def _pointer(t: Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+class CompositeGlue:
+    """The loaded library. ``part`` checks what it is given (dtype, device, shapes, layout) and
+    raises ValueError where the compiled pass cannot take it."""
+
+    def __init__(self, lib: ctypes.CDLL) -> None:
+        lib.rndf_glue_part.restype = None
+        lib.rndf_glue_part.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int,
+                                       ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_long, _P,
+                                       ctypes.c_int, _P, _P, _P]
+        self._lib = lib
+
+    @staticmethod
+    def takes(*tensors: Tensor | None) -> bool:
+        """Whether these tensors are float32 on the CPU (the compiled pass's only dtype)."""
+        return all(t is None or (t.dtype == torch.float32 and t.device.type == "cpu" and not t.requires_grad)
+                   for t in tensors)
+
+    def part(self, d_c: Tensor, dq_c: Tensor | None, dp_c: Tensor | None, *, link0: int, joint0: int,
+             d: Tensor, dd_dq: Tensor | None, dd_dp: Tensor | None, pose: Tensor | None = None,
+             moving: Tensor | None = None) -> None:
+        """Write one part's rows: d_c (n, l_c), dq_c (n, l_c, m_c) | None, dp_c (n, l_c, 3) | None
+        (the part's frame) into d (n, L), dd_dq (n, L, m) | None, dd_dp (n, L, 3) | None at links
+        link0.., joints joint0..; pose (n, 4, 4) the part's frame in the base frame (rows may be
+        one pose broadcast: stride 0), None for the base frame; moving (n, 3, m_a) | None the arm
+        joints' columns' velocities (``rndf.composite._hand_velocity`` stacked)."""
+        n, n_links = d.shape
+        l_c = d_c.shape[1]
+        m = 0 if dd_dq is None else dd_dq.shape[2]
+        m_c = 0 if dq_c is None else dq_c.shape[2]
+        m_a = 0 if moving is None else moving.shape[2]
+        if not self.takes(d_c, dq_c, dp_c, d, dd_dq, dd_dp, pose, moving):
+            raise ValueError("the compiled composite glue takes float32 CPU tensors only")
+        if (dd_dq is None) != (dq_c is None) or (dd_dp is not None and dp_c is None):
+            raise ValueError("dd_dq needs the part's dq_c (and dq_c dd_dq); dd_dp needs the part's dp_c")
+        if moving is not None and (dp_c is None or pose is None or m_a > m):
+            raise ValueError("moving needs dp_c, a pose and at most the composite's joints")
+        contiguous = [t for t in (d_c, dq_c, dp_c, d, dd_dq, dd_dp, moving) if t is not None]
+        if not all(t.is_contiguous() and t.shape[0] == n for t in contiguous):
+            raise ValueError("the composite glue takes contiguous tensors of one row count")
+        joints_fit = dd_dq is None or (0 <= joint0 and joint0 + m_c <= m)
+        if not (0 <= link0 and link0 + l_c <= n_links and joints_fit):
+            raise ValueError(f"links {link0}..{link0 + l_c} or joints {joint0}..{joint0 + m_c} beyond the "
+                             f"composite's {n_links} links and {m} joints")
+        pose_stride = 0
+        if pose is not None:
+            if pose.shape != (n, 4, 4) or pose.stride()[1:] != (4, 1) or pose.stride(0) not in (0, 16):
+                raise ValueError(f"pose must be (n, 4, 4) row-major, rows 16 or 0 floats apart, got "
+                                 f"{tuple(pose.shape)} strides {pose.stride()}")
+            pose_stride = pose.stride(0)
+        self._lib.rndf_glue_part(n, n_links, m, link0, l_c, joint0, m_c, _pointer(d_c), _pointer(dq_c),
+                                 _pointer(dp_c), _pointer(pose), pose_stride, _pointer(moving), m_a,
+                                 _pointer(d), _pointer(dd_dq), _pointer(dd_dp))
+
+
+def composite_glue() -> CompositeGlue | None:
+    """The compiled glue, built on the first call; None where it cannot be (why is logged once)."""
+    global _glue, _failure
+    with _lock:
+        if _glue is not None or _failure is not None:
+            return _glue
+        try:
+            if not native_enabled():
+                raise NativeUnavailable("native code is turned off (RNDF_NATIVE=0)")
+            lib = compile_shared("composite_glue", (_SOURCE,), native_cache(), _FLAGS)
+            lib.rndf_glue_abi.restype = ctypes.c_int
+            if lib.rndf_glue_abi() != _ABI:
+                raise NativeUnavailable(f"{lib._name} reports ABI {lib.rndf_glue_abi()}, rndf.composite_glue "
+                                        f"expects {_ABI}")
+            _glue = CompositeGlue(lib)
+        except NativeUnavailable as exc:
+            _failure = str(exc)
+            logger.info("compiled composite glue unavailable, the torch path serves: %s", exc)
+        return _glue
