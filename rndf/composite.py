@@ -69,7 +69,7 @@ from torch import Tensor
 
 from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
-from rndf.composite_glue import CompositeGlue, composite_glue
+from rndf.composite_glue import MAX_WALK, CompositeGlue, HandWalk, composite_glue
 from rndf.domain import Domain
 from rndf.far_field import SphereFarField
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
@@ -341,6 +341,20 @@ class CompositeModel:
         self.evaluation = description.evaluation
         self.domain = _system_box(arm, chains, description.hand_mount)
         self.glue = True  # assemble float32 CPU outputs by the compiled pass (rndf.composite_glue)
+        # chains that share one network (the index, middle and ring fingers): evaluated together,
+        # their rows stacked, in one pass of that network (one kernel call, one box and far-field
+        # pass, not three)
+        groups: dict[int, list[int]] = {}
+        for index, chain in enumerate(chains):
+            groups.setdefault(id(chain.impl), []).append(index)
+        self._chain_groups = list(groups.values())
+        # the arm's walk to the mount link for the compiled frames (None: a branching walk, or
+        # mounts missing: the torch kinematics serve)
+        walk = mount_chain.serial_walk()
+        mounts = [c.mount.double().cpu().numpy() for c in chains if c.mount is not None]
+        self._hand_walk = (HandWalk(walk, self.n_arm_joints, description.hand_mount, mounts)
+                           if walk is not None and len(mounts) == len(chains) and len(walk[1]) <= MAX_WALK
+                           else None)
         # the narrowest joint-limit widening of the parts' training samplers: the composite's
         # trained joint range (the server refuses q beyond it)
         expansions = [float(part.checkpoint.dataset.get("sampler", {}).get("limit_expansion", 0.0))
@@ -363,10 +377,16 @@ class CompositeModel:
         n = q_arm.shape[0]
         shared = n > 1 and q_arm.stride(0) == 0
         rows = q_arm[:1] if shared else q_arm
-        fk = self._mount_chain.forward(rows)
-        hand = fk.poses[:, 0] @ self._hand_mount  # (k, 4, 4): the mount link's pose times the mount
-        frames = [_compose(hand, c.mount) for c in self.chains if c.mount is not None]
-        jacobian = self._mount_chain.geometric_jacobian(fk, hand[:, :3, 3], 0) if with_jacobian else None
+        compiled = self.glue and self._hand_walk is not None and CompositeGlue.takes(rows)
+        glue = composite_glue() if compiled else None
+        if glue is not None:
+            assert self._hand_walk is not None
+            hand, frames, jacobian = glue.frames(self._hand_walk, rows, with_jacobian=with_jacobian)
+        else:
+            fk = self._mount_chain.forward(rows)
+            hand = fk.poses[:, 0] @ self._hand_mount  # (k, 4, 4): the mount link's pose times the mount
+            frames = [_compose(hand, c.mount) for c in self.chains if c.mount is not None]
+            jacobian = self._mount_chain.geometric_jacobian(fk, hand[:, :3, 3], 0) if with_jacobian else None
         if shared:
             hand = hand.expand(n, 4, 4)
             frames = [f.expand(n, 4, 4) for f in frames]
@@ -399,9 +419,32 @@ class CompositeModel:
             return d
         d[:, self.arm.link_slice] = self.arm.values(q[:, self.arm.joint_index], p)
         _, frames, _ = self._chain_frames(q, False)
-        for chain, frame in zip(self.chains, frames, strict=True):
-            d[:, chain.link_slice] = chain.values(q[:, chain.joint_index], self._into(frame, p))
+        for chain, out in zip(self.chains, self._chain_outputs(q, p, frames), strict=True):
+            d[:, chain.link_slice] = out.d
         return d
+
+    def _chain_outputs(self, q: Tensor, p: Tensor, frames: list[Tensor], derivatives: bool = False,
+                       wrt_q: bool = False) -> list[DistanceJacobian]:
+        """Every chain's outputs in its own frame, in the order of ``chains``: d (K, L_c) and,
+        with ``derivatives``, dd_dp (K, L_c, 3) and where ``wrt_q`` dd_dq (K, L_c, m_c). Chains
+        that share a network go through it together, their rows stacked (G K rows), and get
+        their rows back as views."""
+        n = q.shape[0]
+        outputs: list[DistanceJacobian | None] = [None] * len(self.chains)
+        for group in self._chain_groups:
+            part = self.chains[group[0]]
+            q_c = [q[:, self.chains[i].joint_index] for i in group]
+            p_c = [self._into(frames[i], p) for i in group]
+            stacked = len(group) > 1
+            q_in, p_in = (torch.cat(q_c), torch.cat(p_c)) if stacked else (q_c[0], p_c[0])
+            out = (part.outputs(q_in, p_in, wrt_q=wrt_q, wrt_p=True) if derivatives
+                   else DistanceJacobian(part.values(q_in, p_in), None, None))
+            for k, i in enumerate(group):
+                rows = slice(k * n, (k + 1) * n)
+                outputs[i] = (DistanceJacobian(out.d[rows], None if out.dd_dq is None else out.dd_dq[rows],
+                                               None if out.dd_dp is None else out.dd_dp[rows])
+                              if stacked else out)
+        return [out for out in outputs if out is not None]
 
     def __call__(self, q: Tensor, p: Tensor) -> Tensor:
         return self.distance(q, p)
@@ -419,8 +462,7 @@ class CompositeModel:
                                     q.new_empty((0, self.n_links, 3)) if wrt_p else None)
         arm = self.arm.outputs(q[:, self.arm.joint_index], p, wrt_q=wrt_q, wrt_p=wrt_p)
         hand, frames, jacobian = self._chain_frames(q, wrt_q)
-        chains = [chain.outputs(q[:, chain.joint_index], self._into(frame, p), wrt_q=wrt_q, wrt_p=True)
-                  for chain, frame in zip(self.chains, frames, strict=True)]
+        chains = self._chain_outputs(q, p, frames, derivatives=True, wrt_q=wrt_q)
         moving = None if jacobian is None else _hand_velocity(p, hand[:, :3, 3], jacobian)
         glue = composite_glue() if self.glue and CompositeGlue.takes(q, p) else None
         if glue is not None:

@@ -20,18 +20,20 @@ import logging
 import threading
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from rndf.native import NativeUnavailable, compile_shared, native_cache, native_enabled
 
-__all__ = ["CompositeGlue", "composite_glue"]
+__all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "composite_glue"]
 
 logger = logging.getLogger(__name__)
 
-_ABI = 1  # composite_glue.c's RNDF_GLUE_ABI
+_ABI = 2  # composite_glue.c's RNDF_GLUE_ABI
 _SOURCE = Path(__file__).with_name("csrc") / "composite_glue.c"
-_FLAGS = ["-O2", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared"]
+_FLAGS = ["-O3", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared", "-lm"]
+MAX_WALK = 64  # joints on the walk to the mount link (composite_glue.c's arrays)
 _P = ctypes.c_void_p
 
 _lock = threading.Lock()
@@ -52,7 +54,30 @@ class CompositeGlue:
         lib.rndf_glue_part.argtypes = [ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_int,
                                        ctypes.c_int, ctypes.c_int, _P, _P, _P, _P, ctypes.c_long, _P,
                                        ctypes.c_int, _P, _P, _P]
+        lib.rndf_glue_frames.restype = None
+        lib.rndf_glue_frames.argtypes = [ctypes.c_long, _P, ctypes.c_long, ctypes.c_int, _P, _P, _P, _P, _P,
+                                         ctypes.c_int, _P, ctypes.c_int, _P, _P, _P]
         self._lib = lib
+
+    def frames(self, walk: HandWalk, q: Tensor, *,
+               with_jacobian: bool) -> tuple[Tensor, list[Tensor], Tensor | None]:
+        """q (n, m_a) float32 CPU (rows may be apart by any stride, inner stride 1) -> the hand
+        frame's pose (n, 4, 4), every chain's frame (n, 4, 4) each, and with_jacobian the hand
+        origin's geometric Jacobian (n, 6, m_a): what ``rndf.kinematics`` and
+        ``CompositeModel._chain_frames`` compute in torch."""
+        if (not self.takes(q) or q.ndim != 2 or q.shape[1] != walk.n_joints
+                or (q.shape[0] > 1 and q.stride(1) != 1)):
+            raise ValueError(f"q must be (n, {walk.n_joints}) float32 on the CPU, got {tuple(q.shape)} "
+                             f"{q.dtype}")
+        n = q.shape[0]
+        hand = torch.empty((n, 4, 4))
+        frames = torch.empty((walk.n_mounts, n, 4, 4))
+        jacobian = torch.empty((n, 6, walk.n_joints)) if with_jacobian else None
+        self._lib.rndf_glue_frames(
+            n, q.data_ptr(), q.stride(0), walk.n_steps, walk.constants.ctypes.data, walk.columns.ctypes.data,
+            walk.prismatic.ctypes.data, walk.tail.ctypes.data, walk.hand.ctypes.data, walk.n_mounts,
+            walk.mounts.ctypes.data, walk.n_joints, hand.data_ptr(), frames.data_ptr(), _pointer(jacobian))
+        return hand, list(frames.unbind(0)), jacobian
 
     @staticmethod
     def takes(*tensors: Tensor | None) -> bool:
@@ -95,6 +120,28 @@ class CompositeGlue:
         self._lib.rndf_glue_part(n, n_links, m, link0, l_c, joint0, m_c, _pointer(d_c), _pointer(dq_c),
                                  _pointer(dp_c), _pointer(pose), pose_stride, _pointer(moving), m_a,
                                  _pointer(d), _pointer(dd_dq), _pointer(dd_dp))
+
+
+class HandWalk:
+    """The arm's walk to its mount link, the hand mount and the chains' mounts, as the compiled
+    frames pass reads them (float64, C order)."""
+
+    def __init__(self, walk: tuple[Tensor, tuple[int, ...], tuple[bool, ...], Tensor], n_joints: int,
+                 hand_mount: np.ndarray, mounts: list[np.ndarray]) -> None:
+        constants, columns, prismatic, tail = walk
+        if len(columns) > MAX_WALK:
+            raise ValueError(f"the compiled frames take at most {MAX_WALK} joints to the mount, "
+                             f"got {len(columns)}")
+        self.n_steps, self.n_joints, self.n_mounts = len(columns), n_joints, len(mounts)
+        self.constants = np.ascontiguousarray(constants.numpy(), dtype=np.float64).reshape(-1, 16)
+        self.columns = np.asarray(columns, dtype=np.int32)
+        self.prismatic = np.asarray(prismatic, dtype=np.int32)
+        self.tail = np.ascontiguousarray(tail.numpy(), dtype=np.float64)
+        self.hand = np.ascontiguousarray(hand_mount, dtype=np.float64)
+        self.mounts = np.ascontiguousarray(np.stack(mounts) if mounts else np.zeros((0, 4, 4)),
+                                           dtype=np.float64)
+        if self.columns.size and (self.columns.min() < 0 or self.columns.max() >= n_joints):
+            raise ValueError(f"walk columns {self.columns.tolist()} beyond the arm's {n_joints} joints")
 
 
 def composite_glue() -> CompositeGlue | None:

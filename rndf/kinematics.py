@@ -112,6 +112,21 @@ class KinematicTree:
         self.link_names = link_names
         self.root = root
 
+    def serial_walk(self) -> tuple[Tensor, tuple[int, ...], tuple[bool, ...], Tensor] | None:
+        """The walk to this tree's one link where it is a chain of joints, each after the one
+        before (an arm to its mount link): the joints' constants (J, 4, 4), their q columns and
+        whether each is prismatic, and the link's constant after the last (4, 4), float64 CPU
+        (``rndf.composite_glue``'s walk). None for several links or a branching walk."""
+        if len(self._links) != 1 or any(j.parent != i - 1 for i, j in enumerate(self._joints)):
+            return None
+        link = self._links[0]
+        if link.after != len(self._joints) - 1:
+            return None
+        constants = (torch.stack([j.constant for j in self._joints]) if self._joints
+                     else torch.zeros((0, 4, 4), dtype=torch.float64))
+        return (constants.detach().to("cpu", torch.float64), tuple(j.column for j in self._joints),
+                tuple(j.prismatic for j in self._joints), link.constant.detach().to("cpu", torch.float64))
+
     @property
     def n_joints(self) -> int:
         return len(self.joint_names)

@@ -98,8 +98,9 @@ def test_a_configuration_shared_by_every_point_is_computed_once_with_the_same_an
 @pytest.mark.parametrize(("wrt_q", "wrt_p"), [(True, True), (True, False), (False, True)])
 @pytest.mark.parametrize("shared", [False, True])
 def test_the_compiled_glue_gives_the_torch_assembly(composite_path, wrt_q, wrt_p, shared):
-    """float32 on the CPU: the compiled pass (rndf.composite_glue) and the torch assembly give one
-    answer, every element of it (zeros where a link does not move with a joint included)."""
+    """float32 on the CPU: the compiled passes (rndf.composite_glue: the hand's frames, the
+    assembly) and the torch kinematics and assembly give one answer, every element of it (zeros
+    where a link does not move with a joint included)."""
     composite = load_composite(composite_path)  # float32
     q = configurations(composite, 1 if shared else 64, seed=7).float()
     q = q.expand(64, -1) if shared else q
@@ -112,8 +113,9 @@ def test_the_compiled_glue_gives_the_torch_assembly(composite_path, wrt_q, wrt_p
         assert (a is None) == (b is None)
         if a is not None:
             assert a.shape == b.shape
-            # float32 rounding of three-term sums in another order (torch may fuse them)
-            assert float((a - b).abs().max()) <= 1e-6 * float(b.abs().max())
+            # float32 rounding: the compiled frames are walked in double, torch's in float32 (1e-7 m
+            # apart), and three-term sums run in another order (torch may fuse them)
+            assert float((a - b).abs().max()) <= 1e-5 * float(b.abs().max())
     if wrt_q:
         assert float(compiled.dd_dq[:, 9:14, 19:23].abs().max()) == 0.0  # index links, thumb joints
         assert float(compiled.dd_dq[:, :8, 7:].abs().max()) == 0.0  # arm links, hand joints

@@ -53,7 +53,8 @@ def check_gradients(net, want: dict) -> None:
         assert ((got[n] - want[n]).norm() / want[n].norm().clamp_min(1e-30)).item() <= 1e-3, n
 
 
-@pytest.mark.parametrize("k, n_joints, n_links, heads", [(64, M, L, None), (32, M, L, None), (128, M, L, None),
+@pytest.mark.parametrize("k, n_joints, n_links, heads", [(64, M, L, None), (32, M, L, None),
+                                                        (128, M, L, None),
                                                         (64, 16, 21, None), (24, 4, 5, (24, 16, 8)),
                                                         (24, 0, 1, (24, 16, 8))])
 @pytest.mark.parametrize("n", [1, 31, 32, 33, 100])
