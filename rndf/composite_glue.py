@@ -24,13 +24,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from rndf.kinematics import Walk
 from rndf.native import NativeUnavailable, compile_shared, native_cache, native_enabled
 
-__all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "composite_glue"]
+__all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "SphereTable", "composite_glue"]
 
 logger = logging.getLogger(__name__)
 
-_ABI = 2  # composite_glue.c's RNDF_GLUE_ABI
+_ABI = 3  # composite_glue.c's RNDF_GLUE_ABI
 _SOURCE = Path(__file__).with_name("csrc") / "composite_glue.c"
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared", "-lm"]
 MAX_WALK = 64  # joints on the walk to the mount link (composite_glue.c's arrays)
@@ -57,7 +58,35 @@ class CompositeGlue:
         lib.rndf_glue_frames.restype = None
         lib.rndf_glue_frames.argtypes = [ctypes.c_long, _P, ctypes.c_long, ctypes.c_int, _P, _P, _P, _P, _P,
                                          ctypes.c_int, _P, ctypes.c_int, _P, _P, _P]
+        lib.rndf_glue_spheres.restype = None
+        lib.rndf_glue_spheres.argtypes = [ctypes.c_long, _P, ctypes.c_long, _P, ctypes.c_int, _P, _P, _P,
+                                          _P, ctypes.c_int, _P, _P, ctypes.c_int, _P, _P, _P, ctypes.c_int,
+                                          _P, _P, _P]
         self._lib = lib
+
+    def spheres(self, table: SphereTable, q: Tensor, x: Tensor, *, direction: bool,
+                wrt_q: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """q (R, m) (rows may be one configuration broadcast: stride 0), x (R, 3), float32 CPU ->
+        the distance to each link's sphere union (R, L), with ``direction`` the nearest sphere's
+        unit direction (R, L, 3) (dd/dx), with ``wrt_q`` dd/dq (R, L, m):
+        ``rndf.far_field.SphereFarField``'s answer."""
+        rows = x.shape[0]
+        if (not self.takes(q, x) or q.ndim != 2 or q.shape != (rows, table.n_joints) or x.shape != (rows, 3)
+                or (table.n_joints and q.stride(1) != 1) or not x.is_contiguous()):
+            raise ValueError(f"q (R, {table.n_joints}) and x (R, 3) float32 CPU, got {tuple(q.shape)} "
+                             f"{tuple(x.shape)}")
+        gap = torch.empty((rows, table.n_links))
+        dd_dx = torch.empty((rows, table.n_links, 3)) if direction or wrt_q else None
+        dd_dq = torch.empty((rows, table.n_links, table.n_joints)) if wrt_q else None
+        q_stride = q.stride(0) if rows > 1 else 0
+        self._lib.rndf_glue_spheres(
+            rows, q.data_ptr() if table.n_joints else None, q_stride, x.data_ptr(), table.n_steps,
+            table.constants.ctypes.data, table.parents.ctypes.data, table.columns.ctypes.data,
+            table.prismatic.ctypes.data, table.n_links, table.after.ctypes.data,
+            table.link_constants.ctypes.data,
+            table.n_spheres, table.centers.ctypes.data, table.radii.ctypes.data, table.ancestors.ctypes.data,
+            table.n_joints, gap.data_ptr(), _pointer(dd_dx), _pointer(dd_dq))
+        return gap, dd_dx if direction else None, dd_dq
 
     def frames(self, walk: HandWalk, q: Tensor, *,
                with_jacobian: bool) -> tuple[Tensor, list[Tensor], Tensor | None]:
@@ -142,6 +171,31 @@ class HandWalk:
                                            dtype=np.float64)
         if self.columns.size and (self.columns.min() < 0 or self.columns.max() >= n_joints):
             raise ValueError(f"walk columns {self.columns.tolist()} beyond the arm's {n_joints} joints")
+
+
+class SphereTable:
+    """A chain's walk and its links' bounding spheres as the compiled far field reads them
+    (float64 and int32, C order): ``rndf.far_field.SphereFarField`` builds one."""
+
+    def __init__(self, walk: Walk, n_joints: int, ancestors: Tensor, centers: np.ndarray,
+                 radii: np.ndarray) -> None:
+        constants, parents, columns, prismatic, after, link_constants = walk
+        if len(columns) > MAX_WALK:
+            raise ValueError(f"the compiled far field takes at most {MAX_WALK} joints, got {len(columns)}")
+        self.n_steps, self.n_joints, self.n_links = len(columns), n_joints, len(after)
+        self.n_spheres = int(radii.shape[1])
+        self.constants = np.ascontiguousarray(constants.numpy(), dtype=np.float64).reshape(-1, 16)
+        self.parents = np.asarray(parents, dtype=np.int32)
+        self.columns = np.asarray(columns, dtype=np.int32)
+        self.prismatic = np.asarray(prismatic, dtype=np.int32)
+        self.after = np.asarray(after, dtype=np.int32)
+        self.link_constants = np.ascontiguousarray(link_constants.numpy(), dtype=np.float64).reshape(-1, 16)
+        self.centers = np.ascontiguousarray(centers, dtype=np.float64)  # (L, S, 3)
+        self.radii = np.ascontiguousarray(radii, dtype=np.float64)  # (L, S)
+        self.ancestors = np.ascontiguousarray(ancestors.cpu().numpy(), dtype=np.uint8)  # (L, m)
+        if (self.centers.shape != (self.n_links, self.n_spheres, 3)
+                or self.ancestors.shape != (self.n_links, n_joints)):
+            raise ValueError("spheres or ancestors do not fit the walk's links")
 
 
 def composite_glue() -> CompositeGlue | None:

@@ -37,6 +37,7 @@ import torch
 from torch import Tensor
 
 from rndf.bounds import LinkBounds
+from rndf.composite_glue import MAX_WALK, CompositeGlue, SphereTable, composite_glue
 from rndf.kinematics import Kinematics, KinematicTree
 
 __all__ = ["BAND_M", "SphereDistances", "SphereFarField", "blend_weight"]
@@ -92,6 +93,19 @@ class SphereFarField:
         # (L, S, 1) per axis, link frames (rows last: broadcast along the rows)
         self._centers = [centers[:, :, i, None].to(dtype=dtype, device=device).contiguous() for i in range(3)]
         self.radii = radii.to(dtype=dtype, device=device)  # (L, S)
+        # float32 on the CPU: the same answer by one compiled pass (rndf.composite_glue), where it
+        # builds and the walk fits it; the torch pass below otherwise (and with compiled False)
+        self.compiled = torch.device(device).type == "cpu" and dtype == torch.float32
+        self._table: SphereTable | None = None
+        if self.compiled and len(tree.joint_names) <= MAX_WALK:
+            self._table = SphereTable(tree.walk(), tree.n_joints, tree.ancestors, centers.numpy(),
+                                      radii.numpy())
+
+    def _compiled(self, q: Tensor, x: Tensor) -> tuple[CompositeGlue, SphereTable] | None:
+        if not self.compiled or self._table is None or not CompositeGlue.takes(q, x):
+            return None
+        glue = composite_glue()
+        return None if glue is None else (glue, self._table)
 
     @property
     def n_links(self) -> int:
@@ -133,10 +147,20 @@ class SphereFarField:
 
     def distance(self, q: Tensor, x: Tensor) -> Tensor:
         """q (R, m), x (R, 3) -> (R, L) distances to the links' sphere unions."""
+        compiled = self._compiled(q, x)
+        if compiled is not None:
+            glue, table = compiled
+            return glue.spheres(table, q, x.contiguous(), direction=False, wrt_q=False)[0]
         return self._nearest(q, x, direction=False).gap
 
     def distance_and_derivatives(self, q: Tensor, x: Tensor, *, wrt_q: bool) -> SphereDistances:
         """q (R, m), x (R, 3) -> d (R, L), dd/dq (R, L, m) if ``wrt_q``, dd/dx (R, L, 3)."""
+        compiled = self._compiled(q, x)
+        if compiled is not None:
+            glue, table = compiled
+            gap, dd_dx, dd_dq = glue.spheres(table, q, x.contiguous(), direction=True, wrt_q=wrt_q)
+            assert dd_dx is not None
+            return SphereDistances(gap, dd_dq, dd_dx)
         near = self._nearest(q, x, direction=True)
         assert near.direction is not None
         dd_dq = self._by_joints(near, x, near.direction, self.tree.ancestors[:, :, None]) if wrt_q else None

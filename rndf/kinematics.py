@@ -39,9 +39,12 @@ from torch import Tensor
 
 from rndf.meshes import origin_matrix
 
-__all__ = ["KinematicTree", "Kinematics"]
+__all__ = ["KinematicTree", "Kinematics", "Walk"]
 
 _MOVING = ("revolute", "continuous", "prismatic")
+# KinematicTree.walk(): the joints' constants (J, 4, 4), parents, q columns and prismatic flags;
+# the links' joints and constants (L, 4, 4)
+Walk = tuple[Tensor, tuple[int, ...], tuple[int, ...], tuple[bool, ...], tuple[int, ...], Tensor]
 
 
 @dataclass(frozen=True)
@@ -111,6 +114,18 @@ class KinematicTree:
         self.joint_names = joint_names
         self.link_names = link_names
         self.root = root
+
+    def walk(self) -> Walk:
+        """The whole walk as the compiled passes read it (``rndf.composite_glue``), float64 CPU:
+        the joints' constants (J, 4, 4), each joint's parent (-1: the root), q column and whether
+        it is prismatic; each link's joint (-1: the root) and constant after it (L, 4, 4)."""
+        constants = (torch.stack([j.constant for j in self._joints]) if self._joints
+                     else torch.zeros((0, 4, 4), dtype=torch.float64))
+        links = (torch.stack([link.constant for link in self._links]) if self._links
+                 else torch.zeros((0, 4, 4), dtype=torch.float64))
+        return (constants.detach().to("cpu", torch.float64), tuple(j.parent for j in self._joints),
+                tuple(j.column for j in self._joints), tuple(j.prismatic for j in self._joints),
+                tuple(link.after for link in self._links), links.detach().to("cpu", torch.float64))
 
     def serial_walk(self) -> tuple[Tensor, tuple[int, ...], tuple[bool, ...], Tensor] | None:
         """The walk to this tree's one link where it is a chain of joints, each after the one

@@ -20,7 +20,7 @@
 #include <math.h>
 #include <stddef.h>
 
-#define RNDF_GLUE_ABI 2
+#define RNDF_GLUE_ABI 3
 
 int rndf_glue_abi(void) { return RNDF_GLUE_ABI; }
 
@@ -128,6 +128,92 @@ void rndf_glue_frames(long n, const float *q, long q_stride, int nj, const doubl
             jac[1 * ma + j] = (float)(w[2] * d[0] - w[0] * d[2]);
             jac[2 * ma + j] = (float)(w[0] * d[1] - w[1] * d[0]);
             for (int i = 0; i < 3; i++) jac[(3 + i) * ma + j] = (float)w[i];
+        }
+    }
+}
+
+/* A chain's links' bounding spheres for R rows (rndf.far_field.SphereFarField's answer, compiled):
+   row r's joints at q + r * q_stride, its point x[r] (3). The walk as rndf.kinematics: joint s
+   follows the turned pose of joint parent[s] (-1: the root) times constants[s], then moves by
+   q[column[s]]; link l is joint after[l]'s turned pose (-1: the root) times link_constants[l].
+   Link l's spheres: centers (nl, ns, 3) in its frame, radii (nl, ns) (rows padded with a repeat).
+   Writes gap (R, nl) = min_i |x - C_i| - r_i; where dd_dx is not NULL, the nearest sphere's unit
+   direction u (R, nl, 3) in the root frame; where dd_dq is not NULL, -u . (w_j x (x - o_j)) for
+   the revolute joints j that move the link (ancestors (nl, m), 1 where joint column j moves link
+   l), -u . w_j for the prismatic, 0 for the others: (R, nl, m). */
+void rndf_glue_spheres(long R, const float *q, long q_stride, const float *x, int nj, const double *constants,
+                       const int *parent, const int *column, const int *prismatic, int nl, const int *after,
+                       const double *link_constants, int ns, const double *centers, const double *radii,
+                       const unsigned char *ancestors, int m, float *gap, float *dd_dx, float *dd_dq) {
+    double turned[64][16], axes[64][3], origins[64][3];
+    for (long r = 0; r < R; r++) {
+        const float *row_q = q + r * q_stride;
+        const double p[3] = {x[3 * r], x[3 * r + 1], x[3 * r + 2]};
+        for (int s = 0; s < nj && s < 64; s++) {
+            static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+            double *pose = turned[s];
+            times(parent[s] < 0 ? eye : turned[parent[s]], constants + 16 * s, pose);
+            for (int i = 0; i < 3; i++) {
+                axes[s][i] = pose[4 * i + 2];
+                origins[s][i] = pose[4 * i + 3];
+            }
+            const double value = row_q[column[s]];
+            if (prismatic[s]) {
+                for (int i = 0; i < 3; i++) pose[4 * i + 3] += value * pose[4 * i + 2];
+            } else {
+                const double c = cos(value), sn = sin(value);
+                for (int i = 0; i < 3; i++) {
+                    const double a = pose[4 * i], b = pose[4 * i + 1];
+                    pose[4 * i] = c * a + sn * b;
+                    pose[4 * i + 1] = c * b - sn * a;
+                }
+            }
+        }
+        for (int l = 0; l < nl; l++) {
+            static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+            double link[16];
+            times(after[l] < 0 ? eye : turned[after[l]], link_constants + 16 * l, link);
+            const double off[3] = {p[0] - link[3], p[1] - link[7], p[2] - link[11]};
+            double local[3]; /* R^T (x - t) */
+            for (int j = 0; j < 3; j++) local[j] = link[j] * off[0] + link[4 + j] * off[1] + link[8 + j] * off[2];
+            double best = 0.0, along[3] = {0.0, 0.0, 0.0}, norm = 0.0;
+            for (int i = 0; i < ns; i++) {
+                const double *c = centers + ((long)l * ns + i) * 3;
+                const double v[3] = {local[0] - c[0], local[1] - c[1], local[2] - c[2]};
+                const double length = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2]);
+                const double g = length - radii[l * ns + i];
+                if (i == 0 || g < best) {
+                    best = g;
+                    norm = length;
+                    for (int k = 0; k < 3; k++) along[k] = v[k];
+                }
+            }
+            gap[r * nl + l] = (float)best;
+            if (!dd_dx && !dd_dq) continue;
+            if (norm < 1e-300) norm = 1e-300;
+            double u[3]; /* the unit direction in the root frame: R (v / |v|) */
+            for (int i = 0; i < 3; i++)
+                u[i] = (link[4 * i] * along[0] + link[4 * i + 1] * along[1] + link[4 * i + 2] * along[2]) / norm;
+            if (dd_dx)
+                for (int i = 0; i < 3; i++) dd_dx[(r * nl + l) * 3 + i] = (float)u[i];
+            if (!dd_dq) continue;
+            float *row = dd_dq + (r * nl + l) * m;
+            for (int j = 0; j < m; j++) row[j] = 0.0f;
+            for (int s = 0; s < nj && s < 64; s++) {
+                const int j = column[s];
+                if (!ancestors[l * m + j]) continue;
+                const double *w = axes[s];
+                double v[3];
+                if (prismatic[s]) {
+                    for (int i = 0; i < 3; i++) v[i] = w[i];
+                } else {
+                    const double d[3] = {p[0] - origins[s][0], p[1] - origins[s][1], p[2] - origins[s][2]};
+                    v[0] = w[1] * d[2] - w[2] * d[1];
+                    v[1] = w[2] * d[0] - w[0] * d[2];
+                    v[2] = w[0] * d[1] - w[1] * d[0];
+                }
+                row[j] = (float)(-(u[0] * v[0] + u[1] * v[1] + u[2] * v[2]));
+            }
         }
     }
 }

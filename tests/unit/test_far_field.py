@@ -8,6 +8,7 @@ import pytest
 import torch
 from composite_fixtures import link_bounds
 
+from rndf.composite_glue import composite_glue
 from rndf.far_field import SphereFarField, blend_weight
 from rndf.kinematics import KinematicTree
 from rndf.robot import RobotDescription
@@ -61,6 +62,27 @@ def test_one_configuration_for_every_row_is_walked_once_with_the_same_answer():
     a = field.distance_and_derivatives(shared, p, wrt_q=True)
     b = field.distance_and_derivatives(shared.contiguous(), p, wrt_q=True)
     assert torch.allclose(a.d, b.d, atol=1e-15) and torch.allclose(a.dd_dq, b.dd_dq, atol=1e-15)
+
+
+@pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled far field")
+@pytest.mark.parametrize("preset", ["iiwa", "allegro-finger", "allegro-palm"])
+@pytest.mark.parametrize("shared", [False, True])
+def test_the_compiled_pass_gives_the_torch_answer(preset, shared):
+    """float32 on the CPU: rndf.composite_glue's compiled far field against the torch pass (the
+    same spheres, walk and derivatives, to float32 rounding; it walks in double)."""
+    robot = RobotDescription.load(preset)
+    tree = KinematicTree.from_urdf(robot.urdf_text, robot.joint_names, robot.link_names)
+    field = SphereFarField(tree, link_bounds(preset), dtype=torch.float32, device="cpu")
+    q, p = (torch.as_tensor(x, dtype=torch.float32) for x in _samples(robot, 64, 1.0, seed=3))
+    q = q[:1].expand(64, -1) if shared else q
+    compiled = field.distance_and_derivatives(q, p, wrt_q=True)
+    values = field.distance(q, p)
+    field.compiled = False
+    plain = field.distance_and_derivatives(q, p, wrt_q=True)
+    assert torch.allclose(compiled.d, plain.d, atol=2e-6) and torch.equal(values, compiled.d)
+    assert torch.allclose(compiled.dd_dx, plain.dd_dx, atol=2e-6)
+    assert compiled.dd_dq.shape == plain.dd_dq.shape == (64, robot.n_links, robot.n_joints)
+    assert torch.allclose(compiled.dd_dq, plain.dd_dq, atol=1e-5)
 
 
 def test_the_blend_weight_is_smooth_and_saturates():
