@@ -368,9 +368,9 @@ class CompositeModel:
         return f"composite: {parts}"
 
     # ---------------------------------------------------------------- kinematics
-    def _chain_frames(self, q: Tensor, with_jacobian: bool) -> tuple[Tensor, list[Tensor], Tensor | None]:
+    def _chain_frames(self, q: Tensor, with_jacobian: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         """q (K, m) -> the hand frame's pose (K, 4, 4) in the base frame, every chain's base pose
-        (K, 4, 4), and when asked the hand frame's geometric Jacobian (K, 6, m_a) (rows v of
+        (chains, K, 4, 4), and when asked the hand frame's geometric Jacobian (K, 6, m_a) (rows v of
         its origin, then w). A q broadcast along its rows (a cloud's samples: row stride 0) is
         computed once and broadcast."""
         q_arm = q[:, : self.n_arm_joints]
@@ -385,11 +385,11 @@ class CompositeModel:
         else:
             fk = self._mount_chain.forward(rows)
             hand = fk.poses[:, 0] @ self._hand_mount  # (k, 4, 4): the mount link's pose times the mount
-            frames = [_compose(hand, c.mount) for c in self.chains if c.mount is not None]
+            frames = torch.stack([_compose(hand, c.mount) for c in self.chains if c.mount is not None])
             jacobian = self._mount_chain.geometric_jacobian(fk, hand[:, :3, 3], 0) if with_jacobian else None
         if shared:
             hand = hand.expand(n, 4, 4)
-            frames = [f.expand(n, 4, 4) for f in frames]
+            frames = frames.expand(frames.shape[0], n, 4, 4)
             jacobian = None if jacobian is None else jacobian.expand(n, *jacobian.shape[1:])
         return hand, frames, jacobian
 
@@ -419,14 +419,23 @@ class CompositeModel:
             return d
         d[:, self.arm.link_slice] = self.arm.values(q[:, self.arm.joint_index], p)
         _, frames, _ = self._chain_frames(q, False)
-        for chain, out in zip(self.chains, self._chain_outputs(q, p, frames), strict=True):
+        outputs = self._chain_outputs(q, p, self._chain_points(frames, p))
+        for chain, out in zip(self.chains, outputs, strict=True):
             d[:, chain.link_slice] = out.d
         return d
 
-    def _chain_outputs(self, q: Tensor, p: Tensor, frames: list[Tensor], derivatives: bool = False,
+    def _chain_points(self, frames: Tensor, p: Tensor) -> Tensor:
+        """p (K, 3) in every chain's frame: (chains, K, 3) (compiled for float32 on the CPU)."""
+        glue = composite_glue() if self.glue and CompositeGlue.takes(frames, p) else None
+        if glue is not None:
+            return glue.into(frames, p.contiguous())
+        return torch.stack([self._into(frame, p) for frame in frames])
+
+    def _chain_outputs(self, q: Tensor, p: Tensor, points: Tensor, derivatives: bool = False,
                        wrt_q: bool = False) -> list[DistanceJacobian]:
-        """Every chain's outputs in its own frame, in the order of ``chains``: d (K, L_c) and,
-        with ``derivatives``, dd_dp (K, L_c, 3) and where ``wrt_q`` dd_dq (K, L_c, m_c). Chains
+        """Every chain's outputs at p seen from its frame (``points`` (chains, K, 3)), in the order
+        of ``chains``: d (K, L_c) and, with ``derivatives``, dd_dp (K, L_c, 3) and where
+        ``wrt_q`` dd_dq (K, L_c, m_c). Chains
         that share a network go through it together, their rows stacked (G K rows), and get
         their rows back as views."""
         n = q.shape[0]
@@ -434,9 +443,11 @@ class CompositeModel:
         for group in self._chain_groups:
             part = self.chains[group[0]]
             q_c = [q[:, self.chains[i].joint_index] for i in group]
-            p_c = [self._into(frames[i], p) for i in group]
             stacked = len(group) > 1
-            q_in, p_in = (torch.cat(q_c), torch.cat(p_c)) if stacked else (q_c[0], p_c[0])
+            q_in = torch.cat(q_c) if stacked else q_c[0]
+            consecutive = group == list(range(group[0], group[0] + len(group)))
+            p_in = (points[group[0]: group[-1] + 1].reshape(-1, 3) if consecutive  # a view: no copy
+                    else torch.cat([points[i] for i in group]))
             out = (part.outputs(q_in, p_in, wrt_q=wrt_q, wrt_p=True) if derivatives
                    else DistanceJacobian(part.values(q_in, p_in), None, None))
             for k, i in enumerate(group):
@@ -462,14 +473,14 @@ class CompositeModel:
                                     q.new_empty((0, self.n_links, 3)) if wrt_p else None)
         arm = self.arm.outputs(q[:, self.arm.joint_index], p, wrt_q=wrt_q, wrt_p=wrt_p)
         hand, frames, jacobian = self._chain_frames(q, wrt_q)
-        chains = self._chain_outputs(q, p, frames, derivatives=True, wrt_q=wrt_q)
+        chains = self._chain_outputs(q, p, self._chain_points(frames, p), derivatives=True, wrt_q=wrt_q)
         moving = None if jacobian is None else _hand_velocity(p, hand[:, :3, 3], jacobian)
         glue = composite_glue() if self.glue and CompositeGlue.takes(q, p) else None
         if glue is not None:
             return self._assemble_compiled(glue, arm, chains, frames, moving, wrt_q, wrt_p)
         return self._assemble(arm, chains, frames, moving, wrt_q, wrt_p)
 
-    def _assemble(self, arm: DistanceJacobian, chains: list[DistanceJacobian], frames: list[Tensor],
+    def _assemble(self, arm: DistanceJacobian, chains: list[DistanceJacobian], frames: Tensor,
                   moving: tuple[Tensor, Tensor, Tensor] | None, wrt_q: bool, wrt_p: bool) -> DistanceJacobian:
         """The composite's outputs from its parts' (torch): the arm's as they are; a chain's
         gradients turned into the base frame, g = R_c dd/dp_c, and its arm-joint columns through
@@ -502,7 +513,7 @@ class CompositeModel:
         return DistanceJacobian(d, dd_dq, dd_dp)
 
     def _assemble_compiled(self, glue: CompositeGlue, arm: DistanceJacobian, chains: list[DistanceJacobian],
-                           frames: list[Tensor], moving: tuple[Tensor, Tensor, Tensor] | None, wrt_q: bool,
+                           frames: Tensor, moving: tuple[Tensor, Tensor, Tensor] | None, wrt_q: bool,
                            wrt_p: bool) -> DistanceJacobian:
         """``_assemble`` in one compiled pass per part (``rndf.composite_glue``): each element of
         the outputs written once, no zeroed array and no temporaries."""

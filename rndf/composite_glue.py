@@ -31,7 +31,7 @@ __all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "SphereTable", "composite_gl
 
 logger = logging.getLogger(__name__)
 
-_ABI = 3  # composite_glue.c's RNDF_GLUE_ABI
+_ABI = 4  # composite_glue.c's RNDF_GLUE_ABI
 _SOURCE = Path(__file__).with_name("csrc") / "composite_glue.c"
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared", "-lm"]
 MAX_WALK = 64  # joints on the walk to the mount link (composite_glue.c's arrays)
@@ -62,7 +62,24 @@ class CompositeGlue:
         lib.rndf_glue_spheres.argtypes = [ctypes.c_long, _P, ctypes.c_long, _P, ctypes.c_int, _P, _P, _P,
                                           _P, ctypes.c_int, _P, _P, ctypes.c_int, _P, _P, _P, ctypes.c_int,
                                           _P, _P, _P]
+        lib.rndf_glue_into.restype = None
+        lib.rndf_glue_into.argtypes = [ctypes.c_long, _P, ctypes.c_int, _P, ctypes.c_long, ctypes.c_long, _P]
         self._lib = lib
+
+    def into(self, frames: Tensor, p: Tensor) -> Tensor:
+        """p (n, 3) in the base frame seen from each frame of frames (c, n, 4, 4) (rows may be one
+        frame broadcast: stride 0) -> (c, n, 3), R^T (p - t), float32 CPU."""
+        n = p.shape[0]
+        if (not self.takes(frames, p) or p.shape != (n, 3) or not p.is_contiguous() or frames.ndim != 4
+                or frames.shape[1:] != (n, 4, 4) or frames.stride()[2:] != (4, 1)
+                or (n > 1 and frames.stride(1) not in (0, 16))):
+            raise ValueError(f"frames (c, n, 4, 4) and p (n, 3) float32 CPU, got {tuple(frames.shape)} "
+                             f"{tuple(p.shape)}")
+        points = torch.empty((frames.shape[0], n, 3))
+        frame_stride = frames.stride(1) if n > 1 else 0
+        self._lib.rndf_glue_into(n, p.data_ptr(), frames.shape[0], frames.data_ptr(), frames.stride(0),
+                                 frame_stride, points.data_ptr())
+        return points
 
     def spheres(self, table: SphereTable, q: Tensor, x: Tensor, *, direction: bool,
                 wrt_q: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:
@@ -89,9 +106,9 @@ class CompositeGlue:
         return gap, dd_dx if direction else None, dd_dq
 
     def frames(self, walk: HandWalk, q: Tensor, *,
-               with_jacobian: bool) -> tuple[Tensor, list[Tensor], Tensor | None]:
+               with_jacobian: bool) -> tuple[Tensor, Tensor, Tensor | None]:
         """q (n, m_a) float32 CPU (rows may be apart by any stride, inner stride 1) -> the hand
-        frame's pose (n, 4, 4), every chain's frame (n, 4, 4) each, and with_jacobian the hand
+        frame's pose (n, 4, 4), every chain's frame (chains, n, 4, 4), and with_jacobian the hand
         origin's geometric Jacobian (n, 6, m_a): what ``rndf.kinematics`` and
         ``CompositeModel._chain_frames`` compute in torch."""
         if (not self.takes(q) or q.ndim != 2 or q.shape[1] != walk.n_joints
@@ -106,7 +123,7 @@ class CompositeGlue:
             n, q.data_ptr(), q.stride(0), walk.n_steps, walk.constants.ctypes.data, walk.columns.ctypes.data,
             walk.prismatic.ctypes.data, walk.tail.ctypes.data, walk.hand.ctypes.data, walk.n_mounts,
             walk.mounts.ctypes.data, walk.n_joints, hand.data_ptr(), frames.data_ptr(), _pointer(jacobian))
-        return hand, list(frames.unbind(0)), jacobian
+        return hand, frames, jacobian
 
     @staticmethod
     def takes(*tensors: Tensor | None) -> bool:

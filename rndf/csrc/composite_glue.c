@@ -20,7 +20,7 @@
 #include <math.h>
 #include <stddef.h>
 
-#define RNDF_GLUE_ABI 3
+#define RNDF_GLUE_ABI 4
 
 int rndf_glue_abi(void) { return RNDF_GLUE_ABI; }
 
@@ -214,6 +214,22 @@ void rndf_glue_spheres(long R, const float *q, long q_stride, const float *x, in
                 }
                 row[j] = (float)(-(u[0] * v[0] + u[1] * v[1] + u[2] * v[2]));
             }
+        }
+    }
+}
+
+/* n points p (n, 3) in the base frame seen from each of nc frames (frames[c] rows of 16 floats,
+   row-major, frame_stride floats apart: 0 for one frame for every row; frames nc_stride floats
+   apart): points (nc, n, 3) = R^T (p - t). */
+void rndf_glue_into(long n, const float *p, int nc, const float *frames, long nc_stride, long frame_stride,
+                    float *points) {
+    for (int c = 0; c < nc; c++) {
+        const float *base = frames + c * nc_stride;
+        float *out = points + (long)c * n * 3;
+        for (long r = 0; r < n; r++) {
+            const float *f = base + r * frame_stride;
+            const float d[3] = {p[3 * r] - f[3], p[3 * r + 1] - f[7], p[3 * r + 2] - f[11]};
+            for (int j = 0; j < 3; j++) out[3 * r + j] = f[j] * d[0] + f[4 + j] * d[1] + f[8 + j] * d[2];
         }
     }
 }
