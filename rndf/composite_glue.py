@@ -88,6 +88,8 @@ class CompositeGlue:
         unit direction (R, L, 3) (dd/dx), with ``wrt_q`` dd/dq (R, L, m):
         ``rndf.far_field.SphereFarField``'s answer."""
         rows = x.shape[0]
+        if q.ndim == 2 and rows > 1 and table.n_joints and q.stride(1) != 1:
+            q = q.contiguous()  # the walk reads a row's joints side by side
         if (not self.takes(q, x) or q.ndim != 2 or q.shape != (rows, table.n_joints) or x.shape != (rows, 3)
                 or (table.n_joints and q.stride(1) != 1) or not x.is_contiguous()):
             raise ValueError(f"q (R, {table.n_joints}) and x (R, 3) float32 CPU, got {tuple(q.shape)} "
@@ -111,8 +113,9 @@ class CompositeGlue:
         frame's pose (n, 4, 4), every chain's frame (chains, n, 4, 4), and with_jacobian the hand
         origin's geometric Jacobian (n, 6, m_a): what ``rndf.kinematics`` and
         ``CompositeModel._chain_frames`` compute in torch."""
-        if (not self.takes(q) or q.ndim != 2 or q.shape[1] != walk.n_joints
-                or (q.shape[0] > 1 and q.stride(1) != 1)):
+        if q.ndim == 2 and q.shape[0] > 1 and q.stride(1) != 1:
+            q = q.contiguous()  # the walk reads a row's joints side by side
+        if not self.takes(q) or q.ndim != 2 or q.shape[1] != walk.n_joints:
             raise ValueError(f"q must be (n, {walk.n_joints}) float32 on the CPU, got {tuple(q.shape)} "
                              f"{q.dtype}")
         n = q.shape[0]

@@ -96,14 +96,15 @@ def test_a_configuration_shared_by_every_point_is_computed_once_with_the_same_an
 
 @pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled composite glue")
 @pytest.mark.parametrize(("wrt_q", "wrt_p"), [(True, True), (True, False), (False, True)])
-@pytest.mark.parametrize("shared", [False, True])
-def test_the_compiled_glue_gives_the_torch_assembly(composite_path, wrt_q, wrt_p, shared):
+@pytest.mark.parametrize("layout", ["rows", "shared", "columns"])
+def test_the_compiled_glue_gives_the_torch_assembly(composite_path, wrt_q, wrt_p, layout):
     """float32 on the CPU: the compiled passes (rndf.composite_glue: the hand's frames, the
     assembly) and the torch kinematics and assembly give one answer, every element of it (zeros
     where a link does not move with a joint included)."""
     composite = load_composite(composite_path)  # float32
-    q = configurations(composite, 1 if shared else 64, seed=7).float()
-    q = q.expand(64, -1) if shared else q
+    q = configurations(composite, 1 if layout == "shared" else 64, seed=7).float()
+    # one configuration broadcast to every row (a cloud), or q column-major (a transposed array)
+    q = {"rows": q, "shared": q.expand(64, -1), "columns": q.T.contiguous().T}[layout]
     p = points_near_links(composite, q.contiguous(), seed=8).float()
     p[:8] += 0.4  # some beyond the hand's boxes: the far field and the band
     compiled = composite.distance_and_jacobian(q, p, wrt_q=wrt_q, wrt_p=wrt_p)
