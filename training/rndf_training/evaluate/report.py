@@ -45,7 +45,7 @@ def _header_lines(results: dict[str, Any]) -> list[str]:
     """The title and what was evaluated on what, where, and how fast."""
     m, ds, dist, t = results["model"], results["dataset"], results["distance"], results["timing"]
     net = m["network"]
-    arch = NetworkConfig.from_dict(net).describe()
+    arch = net["arch"] if net["arch"] == "composite" else NetworkConfig.from_dict(net).describe()
     held = {True: "held out (not the training set)", False: "THE TRAINING SET (not held out)",
             None: "training set unknown"}[ds["held_out"]]
     if ds.get("same_seed_as_training"):
