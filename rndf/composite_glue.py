@@ -31,10 +31,10 @@ __all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "SphereTable", "composite_gl
 
 logger = logging.getLogger(__name__)
 
-_ABI = 4  # composite_glue.c's RNDF_GLUE_ABI
+_ABI = 5  # composite_glue.c's RNDF_GLUE_ABI
 _SOURCE = Path(__file__).with_name("csrc") / "composite_glue.c"
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared", "-lm"]
-MAX_WALK = 64  # joints on the walk to the mount link (composite_glue.c's arrays)
+MAX_WALK = 64  # joints on a walk, and links of a far field (composite_glue.c's arrays)
 _P = ctypes.c_void_p
 
 _lock = threading.Lock()

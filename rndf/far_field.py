@@ -97,7 +97,7 @@ class SphereFarField:
         # builds and the walk fits it; the torch pass below otherwise (and with compiled False)
         self.compiled = torch.device(device).type == "cpu" and dtype == torch.float32
         self._table: SphereTable | None = None
-        if self.compiled and len(tree.joint_names) <= MAX_WALK:
+        if self.compiled and len(tree.joint_names) <= MAX_WALK and len(tree.link_names) <= MAX_WALK:
             self._table = SphereTable(tree.walk(), tree.n_joints, tree.ancestors, centers.numpy(),
                                       radii.numpy())
 

@@ -20,7 +20,7 @@
 #include <math.h>
 #include <stddef.h>
 
-#define RNDF_GLUE_ABI 4
+#define RNDF_GLUE_ABI 5
 
 int rndf_glue_abi(void) { return RNDF_GLUE_ABI; }
 
@@ -145,34 +145,38 @@ void rndf_glue_spheres(long R, const float *q, long q_stride, const float *x, in
                        const int *parent, const int *column, const int *prismatic, int nl, const int *after,
                        const double *link_constants, int ns, const double *centers, const double *radii,
                        const unsigned char *ancestors, int m, float *gap, float *dd_dx, float *dd_dq) {
-    double turned[64][16], axes[64][3], origins[64][3];
+    double turned[64][16], axes[64][3], origins[64][3], links[64][16];
     for (long r = 0; r < R; r++) {
         const float *row_q = q + r * q_stride;
         const double p[3] = {x[3 * r], x[3 * r + 1], x[3 * r + 2]};
-        for (int s = 0; s < nj && s < 64; s++) {
-            static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
-            double *pose = turned[s];
-            times(parent[s] < 0 ? eye : turned[parent[s]], constants + 16 * s, pose);
-            for (int i = 0; i < 3; i++) {
-                axes[s][i] = pose[4 * i + 2];
-                origins[s][i] = pose[4 * i + 3];
-            }
-            const double value = row_q[column[s]];
-            if (prismatic[s]) {
-                for (int i = 0; i < 3; i++) pose[4 * i + 3] += value * pose[4 * i + 2];
-            } else {
-                const double c = cos(value), sn = sin(value);
+        if (r == 0 || q_stride != 0) { /* one configuration for every row (stride 0): walked once */
+            for (int s = 0; s < nj && s < 64; s++) {
+                static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+                double *pose = turned[s];
+                times(parent[s] < 0 ? eye : turned[parent[s]], constants + 16 * s, pose);
                 for (int i = 0; i < 3; i++) {
-                    const double a = pose[4 * i], b = pose[4 * i + 1];
-                    pose[4 * i] = c * a + sn * b;
-                    pose[4 * i + 1] = c * b - sn * a;
+                    axes[s][i] = pose[4 * i + 2];
+                    origins[s][i] = pose[4 * i + 3];
+                }
+                const double value = row_q[column[s]];
+                if (prismatic[s]) {
+                    for (int i = 0; i < 3; i++) pose[4 * i + 3] += value * pose[4 * i + 2];
+                } else {
+                    const double c = cos(value), sn = sin(value);
+                    for (int i = 0; i < 3; i++) {
+                        const double a = pose[4 * i], b = pose[4 * i + 1];
+                        pose[4 * i] = c * a + sn * b;
+                        pose[4 * i + 1] = c * b - sn * a;
+                    }
                 }
             }
+            for (int l = 0; l < nl && l < 64; l++) {
+                static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+                times(after[l] < 0 ? eye : turned[after[l]], link_constants + 16 * l, links[l]);
+            }
         }
-        for (int l = 0; l < nl; l++) {
-            static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
-            double link[16];
-            times(after[l] < 0 ? eye : turned[after[l]], link_constants + 16 * l, link);
+        for (int l = 0; l < nl && l < 64; l++) {
+            const double *link = links[l];
             const double off[3] = {p[0] - link[3], p[1] - link[7], p[2] - link[11]};
             double local[3]; /* R^T (x - t) */
             for (int j = 0; j < 3; j++) local[j] = link[j] * off[0] + link[4 + j] * off[1] + link[8 + j] * off[2];
