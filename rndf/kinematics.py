@@ -132,10 +132,15 @@ class KinematicTree:
         before (an arm to its mount link): the joints' constants (J, 4, 4), their q columns and
         whether each is prismatic, and the link's constant after the last (4, 4), float64 CPU
         (``rndf.composite_glue``'s walk). None for several links or a branching walk."""
-        constants, parents, columns, prismatic, after, links = self.walk()
-        if len(after) != 1 or after[0] != len(columns) - 1 or any(p != i - 1 for i, p in enumerate(parents)):
+        if len(self._links) != 1 or any(j.parent != i - 1 for i, j in enumerate(self._joints)):
             return None
-        return constants, columns, prismatic, links[0]
+        link = self._links[0]
+        if link.after != len(self._joints) - 1:
+            return None
+        constants = (torch.stack([j.constant for j in self._joints]) if self._joints
+                     else torch.zeros((0, 4, 4), dtype=torch.float64))
+        return (constants.detach().to("cpu", torch.float64), tuple(j.column for j in self._joints),
+                tuple(j.prismatic for j in self._joints), link.constant.detach().to("cpu", torch.float64))
 
     @property
     def n_joints(self) -> int:
