@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import grpc
 import torch
-from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_health.v1 import health, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from rndf_client._gen.rndf.v1 import rndf_service_pb2
@@ -33,6 +33,7 @@ from rndf_server.auth import BearerTokenInterceptor
 from rndf_server.codec import Limits
 from rndf_server.config import ServerConfig
 from rndf_server.errors import StartupError
+from rndf_server.health import DrainingHealthServicer
 from rndf_server.hosting import ModelHost
 from rndf_server.metrics import Metrics
 from rndf_server.registry import ModelRegistry, resolve_device
@@ -111,30 +112,6 @@ def _bind(server: grpc.Server, config: ServerConfig) -> int:
     return port
 
 
-class DrainingHealthServicer(health.HealthServicer):
-    """grpc.health.v1 whose status follows the server: SERVING once its models are warmed
-    up (and, unless allowed otherwise, while at least one is loaded); NOT_SERVING from the
-    first moment of a drain, on Check as on Watch; ``end_watches`` ends every open Watch
-    (status OK), so that no health stream holds the shutdown for its grace period."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        for name in ("", SERVICE_NAME):
-            self.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
-
-    def serve(self, serving: bool) -> None:
-        statuses = health_pb2.HealthCheckResponse
-        status = statuses.SERVING if serving else statuses.NOT_SERVING
-        for name in ("", SERVICE_NAME):
-            self.set(name, status)  # ignored once the drain has begun
-
-    def end_watches(self) -> None:
-        with self._lock:
-            callbacks = [cb for group in self._send_response_callbacks.values() for cb in group]
-        for callback in callbacks:
-            callback(None)  # ends that Watch call with status OK
-
-
 @contextlib.contextmanager
 def run_server(config: ServerConfig) -> Iterator[RunningServer]:
     """Start a server for ``config``; stop it (draining for up to ``grace_s``) on exit.
@@ -163,7 +140,7 @@ def run_server(config: ServerConfig) -> Iterator[RunningServer]:
         raise StartupError(f"scene settings: {exc}") from None
     servicer = RndfServicer(ModelRegistry({}), {}, limits, metrics, max_streams=config.resolved_max_streams,
                             scene_limits=scene_limits)
-    health_servicer = DrainingHealthServicer()
+    health_servicer = DrainingHealthServicer(services=("", SERVICE_NAME))
     ready = threading.Event()
 
     def on_swap(serving: ServingSet) -> None:

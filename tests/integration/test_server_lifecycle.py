@@ -357,3 +357,60 @@ def test_a_port_in_use_fails_at_once_and_says_how_to_pick_another(model_dir):
     assert time.monotonic() - started < 5  # before loading any model
     assert f"cannot listen on 127.0.0.1:{port}" in str(info.value)
     assert "--address HOST:PORT (or RNDF_ADDRESS)" in str(info.value)
+
+
+def test_health_keeps_answering_while_connections_age_out_under_watches(model_dir):
+    """Every SDK channel opens a health Watch per connection. Connections closed by
+    max_connection_age (0.2 s) while Watches are answered and statuses change must never
+    stop the server: Check answers throughout, and the stop takes no grace period.
+    (grpcio-health-checking's servicer deadlocked here: see rndf_server.health.) The run is
+    on a daemon thread, so that a deadlock fails the test instead of hanging it."""
+    stop_at = time.monotonic() + 3.0
+    failures: list[BaseException] = []
+    outcome: dict[str, float] = {}
+
+    def watcher(address: str) -> None:
+        while time.monotonic() < stop_at:
+            with grpc.insecure_channel(address) as channel:
+                request = health_pb2.HealthCheckRequest()
+                watch = health_pb2_grpc.HealthStub(channel).Watch(request, timeout=1.0)
+                try:
+                    for _ in watch:
+                        pass
+                except grpc.RpcError as exc:
+                    if exc.code() not in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED):
+                        failures.append(exc)
+
+    def scenario() -> None:
+        checks = 0
+        with run_server(config(model_dir, max_connection_age_s=0.2, grace_s=0.5)) as server:
+            threads = [threading.Thread(target=watcher, args=(server.address,), daemon=True)
+                       for _ in range(6)]
+            for t in threads:
+                t.start()
+            with grpc.insecure_channel(server.address) as channel:
+                check = health_pb2_grpc.HealthStub(channel).Check
+                while time.monotonic() < stop_at:
+                    server.health.serve(checks % 2 == 0)  # status changes: sends to every open Watch
+                    try:
+                        check(health_pb2.HealthCheckRequest(), timeout=2.0)
+                        checks += 1
+                    except grpc.RpcError as exc:
+                        if exc.code() != grpc.StatusCode.UNAVAILABLE:  # UNAVAILABLE: a connection aged out
+                            failures.append(exc)
+                            break
+                    time.sleep(0.005)
+            for t in threads:
+                t.join(5)
+            outcome["watches_left"] = sum(t.is_alive() for t in threads)
+            outcome["checks"] = checks
+            started = time.monotonic()
+        outcome["stop_s"] = time.monotonic() - started
+
+    runner = threading.Thread(target=scenario, daemon=True)
+    runner.start()
+    runner.join(30)
+    assert not runner.is_alive(), f"the server stopped answering (deadlock); so far {outcome}, {failures}"
+    assert not failures, failures
+    assert outcome["checks"] > 50 and outcome["watches_left"] == 0, outcome
+    assert outcome["stop_s"] < 3.0, outcome
