@@ -164,7 +164,7 @@ def test_streams_outlive_the_servers_connection_age(tmp_path):
                 futures.append(stream.distance(q, points))
                 await asyncio.sleep(0.02)
             # bounded: a query lost across a reconnect fails the test instead of hanging it
-            # (once in a CI run this waited for good; not reproduced in isolation)
+            # (once in a CI run this waited for good: the health deadlock that rndf_server.health fixes)
             return await asyncio.wait_for(asyncio.gather(*futures), timeout=60)
 
     with run_server(config) as server:
