@@ -8,8 +8,11 @@ A part's rows of the composite's d (n, L), dd_dq (n, L, m) and dd_dp (n, L, 3): 
 gradients turned into the base frame, its own joints' columns, the arm joints' columns through the
 hand's motion, and zeros elsewhere, every element once. The torch path it replaces wrote a zeroed
 (n, L, m) array, then each part's blocks, each through temporaries: at B = 4,096 near the hand
-that glue cost about as much as the arm's values (docs/bench/composite). Float32 CPU tensors
-only; ``CompositeModel`` keeps the torch path for the others (float64, CUDA) and where no C
+that glue cost about as much as the arm's values (docs/bench/composite). The same library holds
+the other compiled passes around the networks: the hand's frames, the points in each chain's
+frame, the far field's spheres (``rndf.far_field``) and a network held to its box
+(``box_project``, ``box_bound``: ``rndf.bounded``, about 10 % of a finger network's own time
+in torch ops before). Float32 CPU tensors only; ``CompositeModel`` keeps the torch path for the others (float64, CUDA) and where no C
 compiler is found. Built on first use like the native kernel (``rndf.native.compile_shared``).
 """
 
@@ -31,7 +34,7 @@ __all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "SphereTable", "composite_gl
 
 logger = logging.getLogger(__name__)
 
-_ABI = 5  # composite_glue.c's RNDF_GLUE_ABI
+_ABI = 6  # composite_glue.c's RNDF_GLUE_ABI
 _SOURCE = Path(__file__).with_name("csrc") / "composite_glue.c"
 _FLAGS = ["-O3", "-march=native", "-std=gnu11", "-ffp-contract=off", "-fPIC", "-shared", "-lm"]
 MAX_WALK = 64  # joints on a walk, and links of a far field (composite_glue.c's arrays)
@@ -62,6 +65,11 @@ class CompositeGlue:
         lib.rndf_glue_spheres.argtypes = [ctypes.c_long, _P, ctypes.c_long, _P, ctypes.c_int, _P, _P, _P,
                                           _P, ctypes.c_int, _P, _P, ctypes.c_int, _P, _P, _P, ctypes.c_int,
                                           _P, _P, _P]
+        lib.rndf_box_project.restype = ctypes.c_long
+        lib.rndf_box_project.argtypes = [ctypes.c_long, _P, _P, _P, ctypes.c_float, _P, _P, _P, _P]
+        lib.rndf_box_bound.restype = None
+        lib.rndf_box_bound.argtypes = [ctypes.c_long, _P, ctypes.c_int, ctypes.c_int, _P, _P, _P,
+                                       ctypes.c_float, _P, _P, _P, _P, _P, _P]
         lib.rndf_glue_into.restype = None
         lib.rndf_glue_into.argtypes = [ctypes.c_long, _P, ctypes.c_int, _P, ctypes.c_long, ctypes.c_long, _P]
         self._lib = lib
@@ -80,6 +88,53 @@ class CompositeGlue:
         self._lib.rndf_glue_into(n, p.data_ptr(), frames.shape[0], frames.data_ptr(), frames.stride(0),
                                  frame_stride, points.data_ptr())
         return points
+
+    def box_project(self, p: Tensor, lower: np.ndarray, upper: np.ndarray,
+                    band: float) -> tuple[Tensor, Tensor, Tensor, int]:
+        """p (n, 3) float32 CPU, contiguous; lower, upper (3,) float32 -> c (n, 3) p clamped to the
+        box, a (n,) = |p - c|, rows (R,) int64 the rows beyond the box (c != p, a NaN among them),
+        and how many of those lie at a >= band (0 for band <= 0): ``rndf.domain.Domain.project``
+        and ``rndf.bounded``'s regions in one pass."""
+        n = p.shape[0]
+        if not self.takes(p) or p.shape != (n, 3) or not p.is_contiguous():
+            raise ValueError(f"p must be (n, 3) contiguous float32 on the CPU, got {tuple(p.shape)}")
+        c, a = torch.empty((n, 3)), torch.empty(n)
+        rows = torch.empty(n, dtype=torch.int64)
+        beyond = ctypes.c_long(0)
+        count = self._lib.rndf_box_project(n, p.data_ptr(), lower.ctypes.data, upper.ctypes.data, band,
+                                           c.data_ptr(), a.data_ptr(), rows.data_ptr(), ctypes.byref(beyond))
+        return c, a, rows[:count], int(beyond.value)
+
+    def box_bound(self, rows: Tensor, p: Tensor, c: Tensor, a: Tensor, band: float, d: Tensor,
+                  dd_dq: Tensor | None, dd_dp: Tensor | None,
+                  spheres: tuple[Tensor, Tensor | None, Tensor | None] | None) -> None:
+        """In place on the rows beyond the box (``box_project``'s): d (n, L), dd_dq (n, L, m) |
+        None, dd_dp (n, L, 3) | None, the network's answer at c, become the box bound at p, and
+        with ``spheres`` (d (R, L), dd_dq (R, L, m) where dd_dq, dd_dx (R, L, 3) where dd_dp, on
+        those rows) the spheres' answer beyond the band and the blend within it:
+        ``rndf.bounded.BoundedNetwork``'s arithmetic."""
+        n, n_links = d.shape
+        m = 0 if dd_dq is None else dd_dq.shape[2]
+        s_d, s_dq, s_dx = spheres if spheres is not None else (None, None, None)
+        tensors = (rows, p, c, a, d, dd_dq, dd_dp, s_d, s_dq, s_dx)
+        if not all(t is None or (t.device.type == "cpu" and t.is_contiguous()) for t in tensors):
+            raise ValueError("the compiled box bound takes contiguous CPU tensors")
+        if not self.takes(p, c, a, d, dd_dq, dd_dp, s_d, s_dq, s_dx) or rows.dtype != torch.int64:
+            raise ValueError("the compiled box bound takes float32 tensors and int64 rows")
+        r = rows.shape[0]
+        if r and (int(rows.min()) < 0 or int(rows.max()) >= n):
+            raise ValueError(f"rows beyond the {n} rows given")
+        if (p.shape != (n, 3) or c.shape != (n, 3) or a.shape != (n,)
+                or (dd_dq is not None and dd_dq.shape != (n, n_links, m))
+                or (dd_dp is not None and dd_dp.shape != (n, n_links, 3))):
+            raise ValueError("p, c, a and the outputs must share their rows")
+        if s_d is not None and (s_d.shape != (r, n_links) or (dd_dq is not None and (
+                s_dq is None or s_dq.shape != (r, n_links, m))) or (dd_dp is not None and (
+                s_dx is None or s_dx.shape != (r, n_links, 3)))):
+            raise ValueError("the spheres' answer must cover the rows beyond the box and the outputs asked")
+        self._lib.rndf_box_bound(r, rows.data_ptr(), n_links, m, p.data_ptr(), c.data_ptr(), a.data_ptr(),
+                                 band, d.data_ptr(), _pointer(dd_dq), _pointer(dd_dp), _pointer(s_d),
+                                 _pointer(s_dq), _pointer(s_dx))
 
     def spheres(self, table: SphereTable, q: Tensor, x: Tensor, *, direction: bool,
                 wrt_q: bool) -> tuple[Tensor, Tensor | None, Tensor | None]:

@@ -20,7 +20,7 @@
 #include <math.h>
 #include <stddef.h>
 
-#define RNDF_GLUE_ABI 5
+#define RNDF_GLUE_ABI 6
 
 int rndf_glue_abi(void) { return RNDF_GLUE_ABI; }
 
@@ -234,6 +234,96 @@ void rndf_glue_into(long n, const float *p, int nc, const float *frames, long nc
             const float *f = base + r * frame_stride;
             const float d[3] = {p[3 * r] - f[3], p[3 * r + 1] - f[7], p[3 * r + 2] - f[11]};
             for (int j = 0; j < 3; j++) out[3 * r + j] = f[j] * d[0] + f[4 + j] * d[1] + f[8 + j] * d[2];
+        }
+    }
+}
+
+/* ---------------------------------------------------------------- a network held to its box
+   rndf/bounded.py's BoundedNetwork in two passes, for float32 on the CPU, with the arithmetic of
+   its torch and numpy code in the same order (rndf/domain.py's project and extend,
+   rndf/far_field.py's blend_weight), so that the compiled and the torch answers agree to the
+   last bits or nearly.
+
+   rndf_box_project: p (n, 3) -> c (n, 3) = p clamped to [lower, upper] (a NaN stays NaN: it is
+   "outside" and its answer NaN, refused later), a (n) = |p - c|, rows (R) the rows where c != p,
+   in order; returns R, and in *beyond the rows with a >= band (0 where band <= 0). */
+long rndf_box_project(long n, const float *p, const float *lower, const float *upper, float band, float *c,
+                      float *a, long *rows, long *beyond) {
+    long count = 0, far = 0;
+    for (long r = 0; r < n; r++) {
+        float gap[3];
+        int out = 0;
+        for (int i = 0; i < 3; i++) {
+            const float x = p[3 * r + i];
+            float v = x < lower[i] ? lower[i] : x; /* not fmaxf: a NaN must stay NaN */
+            v = v > upper[i] ? upper[i] : v;
+            c[3 * r + i] = v;
+            out |= !(v == x);
+            gap[i] = x - v;
+        }
+        a[r] = sqrtf(gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]);
+        if (out) {
+            rows[count++] = r;
+            if (band > 0.0f && !(a[r] < band)) far++;
+        }
+    }
+    *beyond = far;
+    return count;
+}
+
+/* The answer on the R rows beyond the box (rows[i], from rndf_box_project), in place: d (n, L),
+   dd_dq (n, L, m) or NULL, dd_dp (n, L, 3) or NULL hold the network's answer at c; they become
+   the box bound at p (Domain.extend), and where the spheres' answer is given (s_d (R, L),
+   s_dq (R, L, m) where dd_dq, s_dx (R, L, 3) where dd_dp; s_d NULL: the box bound alone) the
+   spheres' beyond the band, and within it the blend (1 - w) e + w s, w = smoothstep(a / band). */
+void rndf_box_bound(long R, const long *rows, int L, int m, const float *p, const float *c, const float *a,
+                    float band, float *d, float *dd_dq, float *dd_dp, const float *s_d, const float *s_dq,
+                    const float *s_dx) {
+    for (long i = 0; i < R; i++) {
+        const long r = rows[i];
+        const float ar = a[r];
+        float delta[3], free_axis[3];
+        for (int k = 0; k < 3; k++) {
+            delta[k] = p[3 * r + k] - c[3 * r + k];
+            free_axis[k] = delta[k] == 0.0f ? 1.0f : 0.0f; /* c moves with p on these axes */
+        }
+        const int far = s_d && !(ar < band);
+        float w = 0.0f, dw = 0.0f;
+        if (s_d && !far) {
+            float t = ar / band;
+            t = t < 0.0f ? 0.0f : (t > 1.0f ? 1.0f : t);
+            w = t * t * (3.0f - 2.0f * t);
+            dw = 6.0f * t * (1.0f - t) / band;
+        }
+        for (int l = 0; l < L; l++) {
+            const long at = r * L + l, s_at = i * L + l;
+            if (far) { /* beyond the band: the spheres' answer alone */
+                d[at] = s_d[s_at];
+                if (dd_dq)
+                    for (int j = 0; j < m; j++) dd_dq[at * m + j] = s_dq[s_at * m + j];
+                if (dd_dp)
+                    for (int k = 0; k < 3; k++) dd_dp[at * 3 + k] = s_dx[s_at * 3 + k];
+                continue;
+            }
+            const float b = d[at];
+            const float hypot = sqrtf(ar * ar + b * b);
+            const int sure = b >= 0.0f;
+            const float e = sure ? hypot : ar + b;
+            const float by_b = sure ? b / hypot : 1.0f;
+            const float by_a = sure ? ar / hypot : 1.0f;
+            d[at] = s_d ? e + w * (s_d[s_at] - e) : e;
+            if (dd_dq)
+                for (int j = 0; j < m; j++) {
+                    const float g = dd_dq[at * m + j] * by_b;
+                    dd_dq[at * m + j] = s_d ? g + w * (s_dq[s_at * m + j] - g) : g;
+                }
+            if (dd_dp) {
+                const float slope = s_d ? (s_d[s_at] - e) * dw : 0.0f;
+                for (int k = 0; k < 3; k++) {
+                    const float g = by_b * dd_dp[at * 3 + k] * free_axis[k] + by_a * delta[k] / ar;
+                    dd_dp[at * 3 + k] = s_d ? g + w * (s_dx[s_at * 3 + k] - g) + slope * (delta[k] / ar) : g;
+                }
+            }
         }
     }
 }

@@ -11,6 +11,7 @@ from composite_fixtures import finite_differences
 from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.bundled import bundled_model_dir
 from rndf.checkpoint import load_checkpoint
+from rndf.composite_glue import composite_glue
 from rndf.far_field import BAND_M
 from rndf.fast import EagerEvaluator
 from rndf_server import compute
@@ -129,3 +130,73 @@ def test_the_server_serves_the_far_field_of_a_plain_model_only_when_asked(tmp_pa
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=2e-5)
     box_only = BoundedNetwork(EagerEvaluator(ck.network), ck.domain).distance(q, p).numpy()
     assert far_field == bool(np.abs(got - box_only).max() > 0.01)  # the spheres' answer is another
+
+
+# --- float32 on the CPU: the compiled regions and bound (rndf.composite_glue) -------------------
+
+
+@pytest.fixture(scope="module")
+def bounded32():
+    checkpoint = load_checkpoint(bundled_model_dir() / "iiwa-rndf-k64.safetensors")
+    return checkpoint, BoundedNetwork(EagerEvaluator(checkpoint.network), checkpoint.domain,
+                                      far_field_of(checkpoint))
+
+
+def _both(bounded, q, p, **kwargs):
+    """The answer by the compiled passes and by the torch code, for the same rows."""
+    bounded.compiled = True
+    try:
+        got = bounded.distance_and_jacobian(q, p, **kwargs)
+        bounded.compiled = False
+        want = bounded.distance_and_jacobian(q, p, **kwargs)
+    finally:
+        bounded.compiled = True
+    return got, want
+
+
+@pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled bound")
+@pytest.mark.parametrize("far_field", [True, False])
+@pytest.mark.parametrize("derivatives", [(True, True), (True, False), (False, True), (False, False)])
+def test_the_compiled_bound_gives_the_torch_answer(bounded32, far_field, derivatives):
+    """Two thirds of the rows within the band of the box (the compiled passes serve), every
+    region present; with the far field and with the box bound alone; each derivative asked or
+    not. The same arithmetic in the same order: equal to within float32 rounding."""
+    checkpoint, with_spheres = bounded32
+    bounded = with_spheres if far_field else BoundedNetwork(with_spheres.impl, checkpoint.domain)
+    q, p, a = (t.float() for t in _rows(checkpoint, 90, seed=5))
+    wrt_q, wrt_p = derivatives
+    assert bounded._compiled_answer(q, p, wrt_q, wrt_p) is not None  # the compiled passes serve these rows
+    got, want = _both(bounded, q, p, wrt_q=wrt_q, wrt_p=wrt_p)
+    torch.testing.assert_close(got.d, want.d, rtol=0, atol=2e-7)
+    for g, w, asked in ((got.dd_dq, want.dd_dq, wrt_q), (got.dd_dp, want.dd_dp, wrt_p)):
+        assert (g is None) == (w is None) == (not asked)
+        if asked:
+            torch.testing.assert_close(g, w, rtol=0, atol=2e-6)
+    assert bool((got.d[a > 0] > 0).all() or not far_field)  # beyond the box: never inside
+
+
+@pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled bound")
+def test_the_compiled_bound_hands_mostly_far_rows_to_the_torch_code_and_keeps_nan(bounded32):
+    checkpoint, bounded = bounded32
+    q, p, a = (t.float() for t in _rows(checkpoint, 90, seed=6))
+    far = a >= BAND_M
+    q_far, p_far = torch.cat([q[far], q[:3]]), torch.cat([p[far], p[:3]])  # mostly beyond the band
+    assert bounded._compiled_answer(q_far, p_far, True, False) is None
+    got, want = _both(bounded, q_far, p_far, wrt_q=True)
+    torch.testing.assert_close(got.d, want.d, rtol=0, atol=2e-7)
+    p_nan = p.clone()
+    p_nan[4, 1] = float("nan")  # a NaN point is not turned into an answer
+    got, _ = _both(bounded, q, p_nan, wrt_q=True, wrt_p=True)
+    assert bool(got.d[4].isnan().all()) and bool(got.d[torch.arange(90) != 4].isfinite().all())
+
+
+@pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled bound")
+def test_the_closest_link_pass_agrees_with_the_compiled_full_answer(bounded32):
+    checkpoint, bounded = bounded32
+    q, p, _ = (t.float() for t in _rows(checkpoint, 90, seed=7))
+    full = bounded.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    got = bounded.min_distance_and_gradient(q, p, wrt_q=True, wrt_p=True)
+    rows = torch.arange(90)
+    assert torch.equal(got.link, full.d.min(dim=1).indices)
+    torch.testing.assert_close(got.d, full.d, rtol=0, atol=2e-7)
+    torch.testing.assert_close(got.dd_dq, full.dd_dq[rows, got.link], rtol=0, atol=2e-6)
