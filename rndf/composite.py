@@ -74,6 +74,7 @@ from rndf.domain import Domain
 from rndf.far_field import SphereFarField
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
 from rndf.kinematics import KinematicTree
+from rndf.large_arrays import empty_float32
 from rndf.meshes import origin_matrix
 from rndf.networks import DistanceJacobian, MinDistanceGradient, check_inputs, check_links
 
@@ -519,8 +520,9 @@ class CompositeModel:
         the outputs written once, no zeroed array and no temporaries."""
         n, m = arm.d.shape[0], self.n_joints
         d = arm.d.new_empty((n, self.n_links))
-        dd_dq = arm.d.new_empty((n, self.n_links, m)) if wrt_q else None
-        dd_dp = arm.d.new_empty((n, self.n_links, 3)) if wrt_p else None
+        # (n, L, m) reaches tens of MB: on huge pages (rndf.large_arrays), not faulted 4 KiB at a time
+        dd_dq = empty_float32((n, self.n_links, m)) if wrt_q else None
+        dd_dp = empty_float32((n, self.n_links, 3)) if wrt_p else None
         glue.part(arm.d.contiguous(), _contiguous(arm.dd_dq), _contiguous(arm.dd_dp), link0=0, joint0=0,
                   d=d, dd_dq=dd_dq, dd_dp=dd_dp)
         velocity = None if moving is None else torch.stack(moving, dim=1)  # (K, 3, m_a)

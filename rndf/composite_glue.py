@@ -12,8 +12,9 @@ that glue cost about as much as the arm's values (docs/bench/composite). The sam
 the other compiled passes around the networks: the hand's frames, the points in each chain's
 frame, the far field's spheres (``rndf.far_field``) and a network held to its box
 (``box_project``, ``box_bound``: ``rndf.bounded``, about 10 % of a finger network's own time
-in torch ops before). Float32 CPU tensors only; ``CompositeModel`` keeps the torch path for the others (float64, CUDA) and where no C
-compiler is found. Built on first use like the native kernel (``rndf.native.compile_shared``).
+in torch ops before). Float32 CPU tensors only; ``CompositeModel`` keeps the torch path for
+the others (float64, CUDA) and where no C compiler is found. Built on first use like the native
+kernel (``rndf.native.compile_shared``).
 """
 
 from __future__ import annotations

@@ -275,3 +275,20 @@ def test_a_chain_checkpoint_of_another_robot_version_is_refused(composite_path, 
     path = _edited(composite_path, tmp_path, edit)
     with pytest.raises(CheckpointError, match=r"chain 'index': .* is of robot 'allegro-finger' .* expects"):
         load_composite(path)
+
+
+@pytest.mark.skipif(composite_glue() is None, reason="no C compiler for the compiled composite glue")
+def test_outputs_on_huge_pages_give_the_same_answer(composite_path, monkeypatch):
+    """Above rndf.large_arrays' threshold dd/dq and dd/dp are mapped on huge pages: the same
+    answer as from torch's allocator (the threshold lowered here so that 64 rows reach it)."""
+    import rndf.large_arrays as large_arrays
+
+    composite = load_composite(composite_path)
+    q = configurations(composite, 64, seed=9).float()
+    p = points_near_links(composite, q, seed=10).float()
+    want = composite.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    monkeypatch.setattr(large_arrays, "HUGE_PAGE_BYTES", 1)
+    got = composite.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
+    assert got.dd_dq.untyped_storage().data_ptr() % 4096 == 0  # its own mapping
+    for a, b in zip(got, want, strict=True):
+        assert torch.equal(a, b)
