@@ -60,9 +60,9 @@ composite() {  # the iiwa-allegro composite over the arm model and the chain mod
   for model in palm finger thumb; do
     [ -f "rndf/models/chains/allegro-$model.safetensors" ] || { echo "composite: allegro-$model not shipped yet" >&2; return 0; }
   done
-  # 3.0.0: the K=24 chain models with narrow heads (2.0.0: K=32 fingers and thumb, K=64 palm;
-  # 1.0.0: all K=64)
-  "$BIN/python" scripts/make_composite.py --model-version 3.0.0
+  # 4.0.0: the finger and thumb with heads 16-16 (3.0.0: every chain K=24 with heads 24-16-8;
+  # 2.0.0: K=32 fingers and thumb, K=64 palm; 1.0.0: all K=64)
+  "$BIN/python" scripts/make_composite.py --model-version 4.0.0
   "$BIN/rndf-train" data --robot iiwa-allegro --configs 1000 --seed 1 --out data/iiwa-allegro-test --quiet
   "$BIN/rndf-train" eval --model rndf/models/iiwa-allegro.composite.json --data data/iiwa-allegro-test \
     --out docs/models/iiwa-allegro --threads "$THREADS" --record
@@ -71,24 +71,26 @@ composite() {  # the iiwa-allegro composite over the arm model and the chain mod
 # chain        configurations  points per link (x links = points per configuration)
 # (the palm has no joints: its configurations are all alike, so it takes more points per one)
 # and epochs of 4 M samples in one cosine schedule (EPOCHS=N overrides them). The shipped runs
-# (21 December 2026) trained so, each in one schedule, one thread each on the 2-core machine,
-# side by side: finger 18.5 min, thumb 18.4 min, the palm 30.1 min after 12.5 min of data generation.
+# trained so, each in one schedule, one thread each on the 2-core machine, side by side: finger
+# and thumb 4.0.0 (22 December 2026) 15.9 min each, the palm 2.0.0 (21 December) 30.1 min after
+# 12.5 min of data generation.
 declare -A CONFIGS=([palm]=20000 [finger]=48000 [thumb]=48000)
 declare -A POINTS=([palm]=200 [finger]=25 [thumb]=25)
-declare -A EPOCHS_OF=([palm]=30 [finger]=24 [thumb]=24)
+declare -A EPOCHS_OF=([palm]=30 [finger]=40 [thumb]=40)
 # the global feature size K, the heads' widths (the passed feature, then the tail's hidden
-# widths) and the version shipped: every chain at K=24 with heads 24-16-8 (palm 2.0.0, finger
-# and thumb 3.0.0). Before: the paper's heads (64-32-16-8) at K=32 for the finger and thumb
-# (2.0.0) and K=64 for the palm (1.0.0), 0.16-0.37 mm against a 1.0 mm target, while their
-# Jacobians made the composite's dd/dq near the hand cost 13x the arm's values; all K=64 (1.0.0),
-# 17-20x (docs/bench/composite, docs/models/README.md)
+# widths) and the version shipped: every chain at K=24; the finger and thumb (4.0.0) with heads
+# 16-16 (a 16-wide passed feature, one hidden layer of 16), the palm (2.0.0) 24-16-8. Before: all
+# three with heads 24-16-8 (finger and thumb 3.0.0, 0.52 and 0.55 mm; the composite's dd/dq near
+# the hand 8.7x the arm's values, 7.5x with 4.0.0 and the compiled box bound); the paper's heads
+# (64-32-16-8) at K=32 for the finger and thumb (2.0.0) and K=64 for the palm (1.0.0), 0.16-0.37 mm
+# against a 1.0 mm target, 13x; all K=64 (1.0.0), 17-20x (docs/bench/composite, docs/models/README.md)
 declare -A K_OF=([palm]=24 [finger]=24 [thumb]=24)
-declare -A HEADS_OF=([palm]=24,16,8 [finger]=24,16,8 [thumb]=24,16,8)
+declare -A HEADS_OF=([palm]=24,16,8 [finger]=16,16 [thumb]=16,16)
 # the palm (2.0.0) is trained over the whole hand's reach, not its own: its box then holds every
 # finger's, so wherever a finger's network answers the palm's does too (1.0.0, over its own reach,
 # answered 37 % of the points within 0.15 m of the palm from its bounding spheres)
 declare -A DATA_ARGS_OF=([palm]="--workspace-of allegro")
-declare -A VERSION_OF=([palm]=2.0.0 [finger]=3.0.0 [thumb]=3.0.0)
+declare -A VERSION_OF=([palm]=2.0.0 [finger]=4.0.0 [thumb]=4.0.0)
 for name in "${@:-palm finger thumb composite}"; do
   for one in $name; do
     if [ "$one" = composite ]; then composite
