@@ -62,7 +62,7 @@ class PlannerConfig:
     obstacle_clearance: float = 0.01  # d_min, m
     free_clearance: float = 0.005  # free links from the object, m, at least (`PlanningProblem`)
     tau: float = 0.002  # smooth max temperature, m
-    restarts: int = 2  # at most; a second only after a miss (`good_enough`)
+    restarts: int = 6  # at most (one per IK start); the next only after a miss (`good_enough`)
     max_iterations: int = 40
     ftol: float = 1e-4  # SLSQP's tolerance on the objective (centimetres)
     object_points: int = 300

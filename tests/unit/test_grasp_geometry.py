@@ -114,4 +114,4 @@ def test_a_restart_ends_the_search_with_two_digits_or_antipodal_tips():
     power, pinch = (SimpleNamespace(problem=SimpleNamespace(grasp_type=t)) for t in ("power", "pinch"))
     assert good_enough(power, touching=2, quality=0) and not good_enough(power, touching=1, quality=2)
     assert good_enough(pinch, touching=0, quality=2) and not good_enough(pinch, touching=2, quality=1)
-    assert PlannerConfig().restarts == 2  # a miss gets a second start
+    assert PlannerConfig().restarts == 6  # a miss gets the next start, until every start is tried
