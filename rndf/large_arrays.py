@@ -20,17 +20,18 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["HUGE_PAGE_BYTES", "empty_float32"]
+__all__ = ["MMAP_THRESHOLD_BYTES", "empty_float32"]
 
-HUGE_PAGE_BYTES = 32 << 20  # glibc's DEFAULT_MMAP_THRESHOLD_MAX on 64-bit: above it every malloc is an mmap
+# glibc's DEFAULT_MMAP_THRESHOLD_MAX on 64-bit: every malloc above it is a fresh mmap
+MMAP_THRESHOLD_BYTES = 32 << 20
 _ADVICE = getattr(mmap, "MADV_HUGEPAGE", None)  # Linux only
 
 
 def empty_float32(shape: tuple[int, ...]) -> Tensor:
     """An uninitialised float32 CPU tensor of ``shape``: on huge pages where it is at least
-    HUGE_PAGE_BYTES and the platform has them, from torch otherwise."""
+    MMAP_THRESHOLD_BYTES and the platform has them, from torch otherwise."""
     nbytes = 4 * math.prod(shape)
-    if nbytes < HUGE_PAGE_BYTES or _ADVICE is None:
+    if nbytes < MMAP_THRESHOLD_BYTES or _ADVICE is None:
         return torch.empty(shape, dtype=torch.float32)
     region = mmap.mmap(-1, nbytes, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
     try:

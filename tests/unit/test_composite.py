@@ -287,7 +287,7 @@ def test_outputs_on_huge_pages_give_the_same_answer(composite_path, monkeypatch)
     q = configurations(composite, 64, seed=9).float()
     p = points_near_links(composite, q, seed=10).float()
     want = composite.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
-    monkeypatch.setattr(large_arrays, "HUGE_PAGE_BYTES", 1)
+    monkeypatch.setattr(large_arrays, "MMAP_THRESHOLD_BYTES", 1)
     got = composite.distance_and_jacobian(q, p, wrt_q=True, wrt_p=True)
     assert got.dd_dq.untyped_storage().data_ptr() % 4096 == 0  # its own mapping
     for a, b in zip(got, want, strict=True):
