@@ -71,6 +71,28 @@ static void times(const double *a, const double *b, double *out) { /* out = a b,
     for (int i = 0; i < 16; i++) out[i] = t[i];
 }
 
+static const double identity[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
+
+/* One joint of a walk: pose (4 x 4, row-major, z the joint's axis) is the joint's frame at zero;
+   record its axis and origin (what the Jacobians need), then move pose by the joint's value: a
+   turn about z, or prismatic a shift along it. */
+static void joint_step(double *pose, double value, int prismatic, double *axis, double *origin) {
+    for (int i = 0; i < 3; i++) {
+        axis[i] = pose[4 * i + 2];
+        origin[i] = pose[4 * i + 3];
+    }
+    if (prismatic) {
+        for (int i = 0; i < 3; i++) pose[4 * i + 3] += value * pose[4 * i + 2];
+        return;
+    }
+    const double c = cos(value), sn = sin(value);
+    for (int i = 0; i < 3; i++) {
+        const double x = pose[4 * i], y = pose[4 * i + 1];
+        pose[4 * i] = c * x + sn * y;
+        pose[4 * i + 1] = c * y - sn * x;
+    }
+}
+
 /* The hand's frames for n configurations of the arm (row r's joints at q + r * q_stride), as
    rndf.kinematics walks them: each of the nj joints' constant (constants (nj, 16), row-major,
    z its axis), then its motion by q[column] (a turn about z, or prismatic a shift along it);
@@ -88,21 +110,7 @@ void rndf_glue_frames(long n, const float *q, long q_stride, int nj, const doubl
         const float *row_q = q + r * q_stride;
         for (int s = 0; s < nj && s < 64; s++) {
             times(pose, constants + 16 * s, pose);
-            const double value = row_q[column[s]];
-            for (int i = 0; i < 3; i++) {
-                axes[s][i] = pose[4 * i + 2];
-                origins[s][i] = pose[4 * i + 3];
-            }
-            if (prismatic[s]) {
-                for (int i = 0; i < 3; i++) pose[4 * i + 3] += value * pose[4 * i + 2];
-            } else {
-                const double c = cos(value), sn = sin(value);
-                for (int i = 0; i < 3; i++) {
-                    const double x = pose[4 * i], y = pose[4 * i + 1];
-                    pose[4 * i] = c * x + sn * y;
-                    pose[4 * i + 1] = c * y - sn * x;
-                }
-            }
+            joint_step(pose, row_q[column[s]], prismatic[s], axes[s], origins[s]);
         }
         times(pose, tail, pose);
         times(pose, hand, pose);
@@ -151,29 +159,11 @@ void rndf_glue_spheres(long R, const float *q, long q_stride, const float *x, in
         const double p[3] = {x[3 * r], x[3 * r + 1], x[3 * r + 2]};
         if (r == 0 || q_stride != 0) { /* one configuration for every row (stride 0): walked once */
             for (int s = 0; s < nj && s < 64; s++) {
-                static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
-                double *pose = turned[s];
-                times(parent[s] < 0 ? eye : turned[parent[s]], constants + 16 * s, pose);
-                for (int i = 0; i < 3; i++) {
-                    axes[s][i] = pose[4 * i + 2];
-                    origins[s][i] = pose[4 * i + 3];
-                }
-                const double value = row_q[column[s]];
-                if (prismatic[s]) {
-                    for (int i = 0; i < 3; i++) pose[4 * i + 3] += value * pose[4 * i + 2];
-                } else {
-                    const double c = cos(value), sn = sin(value);
-                    for (int i = 0; i < 3; i++) {
-                        const double a = pose[4 * i], b = pose[4 * i + 1];
-                        pose[4 * i] = c * a + sn * b;
-                        pose[4 * i + 1] = c * b - sn * a;
-                    }
-                }
+                times(parent[s] < 0 ? identity : turned[parent[s]], constants + 16 * s, turned[s]);
+                joint_step(turned[s], row_q[column[s]], prismatic[s], axes[s], origins[s]);
             }
-            for (int l = 0; l < nl && l < 64; l++) {
-                static const double eye[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
-                times(after[l] < 0 ? eye : turned[after[l]], link_constants + 16 * l, links[l]);
-            }
+            for (int l = 0; l < nl && l < 64; l++)
+                times(after[l] < 0 ? identity : turned[after[l]], link_constants + 16 * l, links[l]);
         }
         for (int l = 0; l < nl && l < 64; l++) {
             const double *link = links[l];
