@@ -21,12 +21,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from rndf.checkpoint import Checkpoint
-from rndf.composite_glue import CompositeGlue, composite_glue
+from rndf.composite_glue import CompositeGlue, composite_glue, contiguous
 from rndf.domain import Domain
 from rndf.far_field import BAND_M, SphereFarField, blend_weight
 from rndf.fast import EagerEvaluator, FastRNDF
@@ -56,10 +55,6 @@ def _put(targets: tuple[Tensor, Tensor | None, Tensor | None], rows: Tensor,
         if target is not None:
             assert value is not None
             target[rows] = value
-
-
-def _contiguous(t: Tensor | None) -> Tensor | None:
-    return None if t is None else t.contiguous()
 
 
 class _Regions(NamedTuple):
@@ -102,8 +97,6 @@ class BoundedNetwork:
         # where they build, the same arithmetic as the torch code below (used otherwise, and with
         # compiled False)
         self.compiled = True
-        self._box32 = (None if domain is None else (np.asarray(domain.lower, dtype=np.float32),
-                                                    np.asarray(domain.upper, dtype=np.float32)))
 
     def _regions(self, p: Tensor) -> _Regions | None:
         """None where there is no box or every row is inside it."""
@@ -141,25 +134,25 @@ class BoundedNetwork:
         """``distance_and_jacobian`` by the compiled passes where they serve (float32 CPU, a box,
         most rows within the band of it: the network on every row at its projection, the spheres
         on the rows beyond the box); None where the torch code must answer."""
-        if self._box32 is None or not self.compiled or not CompositeGlue.takes(q, p):
+        if self.domain is None or not self.compiled or not CompositeGlue.takes(q, p):
             return None
         glue = composite_glue()
         if glue is None:
             return None
         band = BAND_M if self.far_field is not None else 0.0
         p = p.contiguous()
-        c, a, rows, beyond = glue.box_project(p, *self._box32, band)
+        c, a, rows, beyond = glue.box_project(p, *self.domain.bound_arrays(torch.float32), band)
         if rows.numel() == 0:
             return self._network(q, p, wrt_q, wrt_p)
         n = p.shape[0]
         if self.far_field is not None and 2 * (n - beyond) <= n:
             return None  # mostly beyond the band: the torch code runs the network on the near rows only
         at_c = self._network(q, c, wrt_q, wrt_p)
-        d, dd_dq, dd_dp = at_c.d.contiguous(), _contiguous(at_c.dd_dq), _contiguous(at_c.dd_dp)
+        d, dd_dq, dd_dp = at_c.d.contiguous(), contiguous(at_c.dd_dq), contiguous(at_c.dd_dp)
         spheres = None
         if self.far_field is not None:  # this call's own outputs: the bound goes into them
             s = self._spheres(q[rows], p[rows], wrt_q, wrt_p)
-            spheres = (s.d.contiguous(), _contiguous(s.dd_dq), _contiguous(s.dd_dx))
+            spheres = (s.d.contiguous(), contiguous(s.dd_dq), contiguous(s.dd_dx))
         glue.box_bound(rows, p, c, a, band, d, dd_dq, dd_dp, spheres)
         return DistanceJacobian(d, dd_dq, dd_dp)
 

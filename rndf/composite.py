@@ -69,7 +69,7 @@ from torch import Tensor
 
 from rndf.bounded import BoundedNetwork, far_field_of
 from rndf.checkpoint import Checkpoint, CheckpointError, RobotInfo, load_checkpoint
-from rndf.composite_glue import MAX_WALK, CompositeGlue, HandWalk, composite_glue
+from rndf.composite_glue import MAX_WALK, CompositeGlue, HandWalk, composite_glue, contiguous
 from rndf.domain import Domain
 from rndf.far_field import SphereFarField
 from rndf.fast import EagerEvaluator, FastRNDF, fast_evaluator
@@ -523,12 +523,12 @@ class CompositeModel:
         # (n, L, m) reaches tens of MB: on huge pages (rndf.large_arrays), not faulted 4 KiB at a time
         dd_dq = empty_float32((n, self.n_links, m)) if wrt_q else None
         dd_dp = empty_float32((n, self.n_links, 3)) if wrt_p else None
-        glue.part(arm.d.contiguous(), _contiguous(arm.dd_dq), _contiguous(arm.dd_dp), link0=0, joint0=0,
+        glue.part(arm.d.contiguous(), contiguous(arm.dd_dq), contiguous(arm.dd_dp), link0=0, joint0=0,
                   d=d, dd_dq=dd_dq, dd_dp=dd_dp)
         velocity = None if moving is None else torch.stack(moving, dim=1)  # (K, 3, m_a)
         for chain, out, frame in zip(self.chains, chains, frames, strict=True):
             pose = frame if frame.stride(0) == 0 else frame.contiguous()
-            glue.part(out.d.contiguous(), _contiguous(out.dd_dq), _contiguous(out.dd_dp),
+            glue.part(out.d.contiguous(), contiguous(out.dd_dq), contiguous(out.dd_dp),
                       link0=int(chain.link_slice.start), joint0=int(chain.joint_index.start), d=d,
                       dd_dq=dd_dq, dd_dp=dd_dp, pose=pose, moving=velocity)
         return DistanceJacobian(d, dd_dq, dd_dp)
@@ -575,10 +575,6 @@ class CompositeModel:
                 dd_dq[rows, : self.n_arm_joints] = _through_mount(
                     g[:, None], p[rows], hand[rows, :3, 3], jacobian[rows])[:, 0]
         return MinDistanceGradient(d, chosen, dd_dq, dd_dp)
-
-
-def _contiguous(t: Tensor | None) -> Tensor | None:
-    return None if t is None else t.contiguous()
 
 
 def _through_mount(g: Tensor, p: Tensor, t_hand: Tensor, jacobian: Tensor) -> Tensor:

@@ -31,7 +31,7 @@ from torch import Tensor
 from rndf.kinematics import Walk
 from rndf.native import NativeUnavailable, compile_shared, native_cache, native_enabled
 
-__all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "SphereTable", "composite_glue"]
+__all__ = ["MAX_WALK", "CompositeGlue", "HandWalk", "SphereTable", "composite_glue", "contiguous"]
 
 logger = logging.getLogger(__name__)
 
@@ -48,6 +48,11 @@ _failure: str | None = None
 
 def _pointer(t: Tensor | None) -> int | None:
     return None if t is None else t.data_ptr()
+
+
+def contiguous(t: Tensor | None) -> Tensor | None:
+    """``t.contiguous()``, None for None: what the compiled passes take of an optional output."""
+    return None if t is None else t.contiguous()
 
 
 class CompositeGlue:

@@ -75,12 +75,17 @@ class Domain:
     def _bounds(self, like: Tensor) -> tuple[Tensor, Tensor]:
         return _bound_tensors(self.lower, self.upper, like.dtype, like.device)
 
+    def bound_arrays(self, dtype: torch.dtype) -> tuple[np.ndarray, np.ndarray]:
+        """The box's lower and upper corners (3,) as numpy arrays of ``dtype`` (float32 or
+        float64; cached, not to be written to)."""
+        return _bound_arrays(self.lower, self.upper, dtype)
+
     def project(self, p: Tensor) -> tuple[Tensor, Tensor]:
         """p (K, 3) -> (c (K, 3), p clamped to the box; outside (K,) bool, True where c != p).
         On the CPU by numpy: a small request's pass pays torch's dispatch per op several times
         over (the same values, as tensors sharing numpy's memory)."""
         if _numpy_ok(p):
-            lower_np, upper_np = _bound_arrays(self.lower, self.upper, p.dtype)
+            lower_np, upper_np = self.bound_arrays(p.dtype)
             p_np = p.numpy()
             c_np = np.minimum(np.maximum(p_np, lower_np), upper_np)
             return torch.from_numpy(c_np), torch.from_numpy((c_np != p_np).any(axis=1))
